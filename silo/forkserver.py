@@ -46,6 +46,10 @@ def warm_up(run_dir: Path) -> None:
     """Import what every silo needs and build the run's overlay once, before forking."""
     import numpy  # noqa: F401
     import torch  # noqa: F401
+    # imported lazily by torch.use_deterministic_algorithms and by every optimizer's
+    # constructor: 1.1 s of CPU and private pages in each child unless imported here, once
+    import torch._dynamo  # noqa: F401
+    import torch._inductor.config  # noqa: F401
     import zenoh  # noqa: F401
 
     from proto.zenoh_bus import ZenohBus  # noqa: F401
@@ -100,7 +104,9 @@ def _status(raw: int) -> int:
 
 
 def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger_s: float = 0.0) -> int:
+    began = time.monotonic()
     warm_up(run_dir)
+    print(f"warm-up {time.monotonic() - began:.2f} s", file=sys.stderr, flush=True)
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     children: dict[int, str] = {}

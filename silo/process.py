@@ -115,8 +115,17 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
     from silo.learner import configure_torch
     from silo.node import SiloNode
 
+    phases, mark = {}, time.monotonic()
+
+    def phase(name: str) -> None:  # start-up costs, logged on join: a slow start says where
+        nonlocal mark
+        now = time.monotonic()
+        phases[name] = now - mark
+        mark = now
+
     _install_signal_handlers()
     configure_torch()
+    phase("torch")
     layout = RunDir(Path(run_dir))
     config = RunConfig.load(layout.config)
     if not 0 <= silo_id < config.silos:
@@ -127,6 +136,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
 
         set_default_mac(config.bus.mac)  # receivers verify either MAC; see proto/wire.py
     dataset = open_dataset(config.data)
+    phase("data")
     from silo.learner import exchanged_float_count, init_model
 
     overlay = _PREBUILT.get(str(layout.root)) or \
@@ -137,6 +147,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
 
         support = np.asarray(overlay.expected_matrix())[silo_id]
         sources = [j for j in range(config.silos) if j != silo_id and support[j] > 0]
+    phase("overlay")
     node = SiloNode(config, silo_id, None, dataset.train(silo_id), dataset.image_size, secret, overlay)
     if config.max_concurrent_compute:
         from silo.slots import ComputeSlots
@@ -146,20 +157,25 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
     if resume:
         start_round = node.restore(layout.checkpoints(f"silo-{silo_id}"), resume_round_limit(layout))
         truncate_records(layout.silo_records(silo_id), start_round)
+    phase("learner")
     bus = ZenohBus(zenoh_config_for(config, "silo", silo_id, sources))
     node.bus = bus
     try:
+        phase("session")
         node.join()
+        phase("join")
         peers = {keys.alive(config.run_id, "coordinator", "0")}
         peers |= {keys.alive(config.run_id, "silo", str(keys.silo_id_of(s))) for s in node.expected_peers()}
         missing = bus.wait_for_alive(peers, STARTUP_TIMEOUT_S)
         if missing:
             raise TimeoutError(f"silo {silo_id}: peers not up after {STARTUP_TIMEOUT_S:.0f} s: {sorted(missing)}")
         node.liveness()  # the peers just confirmed count as seen: if they vanish now, they are dead
+        phase("peers")
     except BaseException:
         bus.close()
         raise
-    log.info("silo %d joined run %s", silo_id, config.run_id)
+    log.info("silo %d joined run %s (start-up s: %s)", silo_id, config.run_id,
+             ", ".join(f"{name} {seconds:.2f}" for name, seconds in phases.items()))
     return node, bus, layout, start_round
 
 
