@@ -73,10 +73,14 @@ def table(
                 current["task"] = None
             progress.advance(overall)
 
+        def on_busy(run, holder):
+            progress.console.print(f"  [yellow]{run.row.name} s{run.seed}: being run by {holder}, left to it[/]")
+            progress.advance(overall)
+
         try:
             with progress:
                 run_table(spec, scale, seed_list, out, default_cache_dir(), data, data_iid,
-                          on_start=on_start, on_round=on_round, on_done=on_done)
+                          on_start=on_start, on_round=on_round, on_done=on_done, on_busy=on_busy)
         except (TableError, ValueError, RuntimeError, FileNotFoundError) as err:
             Console(stderr=True).print(f"[bold red]error:[/] {err}")
             write_table(full, scale, seed_list, out)

@@ -25,6 +25,7 @@ import io
 import json
 import logging
 import math
+import os
 import re
 import time
 import tomllib
@@ -272,30 +273,55 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
               data: Path | None = None, data_iid: Path | None = None,
               on_start: Callable[[RowRun, int, int], None] | None = None,
               on_round: Callable[[int, Any], None] | None = None,
-              on_done: Callable[[RowRun, dict | None, float], None] | None = None) -> list[RowRun]:
-    """Run every unfinished (row, seed); finished ones (summary.json present) are kept."""
+              on_done: Callable[[RowRun, dict | None, float], None] | None = None,
+              on_busy: Callable[[RowRun, str], None] | None = None) -> list[RowRun]:
+    """Run every unfinished (row, seed); finished ones (summary.json present) are kept.
+
+    Each (row, seed) is run under a lock file beside its run directory: a (row, seed) that
+    another process is running is left to it (``on_busy``), never started over under it, so
+    several ``fedcdl table`` processes on one file share out its rows."""
+    from silo.slots import release_lock, try_lock
+
     runs = plan(table, scale, seeds, out)
     for index, run in enumerate(runs):
-        if run.done:
-            wanted = row_config(table, run.row, scale, run.seed,
-                                ensure_dataset(table, run.row, scale, cache_dir, data, data_iid, build=False))
-            stale = stale_reason(run.run_dir, wanted)
-            if stale is None:
-                if on_done is not None:
-                    on_done(run, None, 0.0)
-                continue
-            aside = run.run_dir.with_name(f"{run.run_dir.name}.stale-{time.strftime('%Y%m%d-%H%M%S')}")
-            run.run_dir.rename(aside)  # kept, not deleted: it was a real run, just not this one
-            log.warning("%s: finished under other settings (%s), moved to %s and run again", run.row.name, stale, aside)
-        path = ensure_dataset(table, run.row, scale, cache_dir, data, data_iid)
-        run.config = row_config(table, run.row, scale, run.seed, path)
-        if on_start is not None:
-            on_start(run, index, len(runs))
-        started = time.perf_counter()
-        summary = execute_run(run.config, run.run_dir, on_round)
-        if on_done is not None:
-            on_done(run, summary, time.perf_counter() - started)
+        lock_path = run.run_dir.with_name(f".{run.run_dir.name}.lock")
+        lock_path.parent.mkdir(parents=True, exist_ok=True)
+        lock = try_lock(lock_path, note=f"pid {os.getpid()}")
+        if lock is None:
+            holder = lock_path.read_text(errors="replace").strip() or "another process"
+            log.warning("%s s%d: being run by %s, left to it", run.row.name, run.seed, holder)
+            if on_busy is not None:
+                on_busy(run, holder)
+            continue
+        try:
+            _run_locked(table, scale, run, index, len(runs), cache_dir, data, data_iid, on_start, on_round, on_done)
+        finally:
+            release_lock(lock)
     return runs
+
+
+def _run_locked(table: Table, scale: str, run: RowRun, index: int, count: int, cache_dir: Path,
+                data: Path | None, data_iid: Path | None, on_start, on_round, on_done) -> None:
+    """One (row, seed) of ``run_table``, its lock held: keep it if finished, else (re)run it."""
+    if run.done:
+        wanted = row_config(table, run.row, scale, run.seed,
+                            ensure_dataset(table, run.row, scale, cache_dir, data, data_iid, build=False))
+        stale = stale_reason(run.run_dir, wanted)
+        if stale is None:
+            if on_done is not None:
+                on_done(run, None, 0.0)
+            return
+        aside = run.run_dir.with_name(f"{run.run_dir.name}.stale-{time.strftime('%Y%m%d-%H%M%S')}")
+        run.run_dir.rename(aside)  # kept, not deleted: it was a real run, just not this one
+        log.warning("%s: finished under other settings (%s), moved to %s and run again", run.row.name, stale, aside)
+    path = ensure_dataset(table, run.row, scale, cache_dir, data, data_iid)
+    run.config = row_config(table, run.row, scale, run.seed, path)
+    if on_start is not None:
+        on_start(run, index, count)
+    started = time.perf_counter()
+    summary = execute_run(run.config, run.run_dir, on_round)
+    if on_done is not None:
+        on_done(run, summary, time.perf_counter() - started)
 
 
 def stale_reason(run_dir: Path, wanted: RunConfig) -> str | None:

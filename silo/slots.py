@@ -29,6 +29,29 @@ def _malloc_trim() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
+def try_lock(path: str | os.PathLike, note: str = "") -> int | None:
+    """An exclusive ``flock`` on ``path`` taken without waiting: its fd, or None if another
+    open file holds it. ``note`` (say, our pid) is written into the file for whoever finds it
+    held; release with ``release_lock``."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    if note:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, note.encode(), 0)
+    return fd
+
+
+def release_lock(fd: int) -> None:
+    try:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
 class ComputeSlots:
     """``with slots.hold(): ...`` runs the body while holding one of ``slots`` lock files."""
 
@@ -54,12 +77,9 @@ class ComputeSlots:
         """Take a free slot (try each without blocking, then block on the preferred one); returns its fd."""
         order = [(self.preferred + k) % self.slots for k in range(self.slots)]
         for index in order:
-            fd = self._open(index)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fd = try_lock(self.path(index))
+            if fd is not None:
                 return fd
-            except BlockingIOError:
-                os.close(fd)
         fd = self._open(order[0])
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)  # releases the GIL while it waits
@@ -68,12 +88,7 @@ class ComputeSlots:
             raise
         return fd
 
-    @staticmethod
-    def release(fd: int) -> None:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_UN)
-        finally:
-            os.close(fd)
+    release = staticmethod(release_lock)
 
     @contextlib.contextmanager
     def hold(self) -> Iterator[None]:

@@ -210,3 +210,33 @@ def test_a_mini_table_runs_end_to_end_and_resumes(tmp_path):
 def _write(path, text):
     path.write_text(text)
     return path
+
+
+def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
+    """Two `fedcdl table` processes on one file share its rows: a (row, seed) whose lock is
+    held elsewhere is neither run nor started over (its unfinished directory survives)."""
+    from silo.slots import release_lock, try_lock
+
+    path = tmp_path / "mini.toml"
+    path.write_text(MINI)
+    table = load_table(path)
+    out, cache = tmp_path / "results", tmp_path / "cache"
+    runs = plan(table, "smoke", [0], out)
+    held = []
+    for run in runs:
+        run.run_dir.mkdir(parents=True)
+        (run.run_dir / "partial.txt").write_text("mid-run")
+        fd = try_lock(run.run_dir.with_name(f".{run.run_dir.name}.lock"), note="pid 4242")
+        assert fd is not None
+        held.append(fd)
+    assert try_lock(runs[0].run_dir.with_name(f".{runs[0].run_dir.name}.lock")) is None  # held: a second open fails
+    busy, done = [], []
+    try:
+        run_table(table, "smoke", [0], out, cache, on_done=lambda run, summary, _: done.append(run.row.name),
+                  on_busy=lambda run, holder: busy.append((run.row.name, holder)))
+    finally:
+        for fd in held:
+            release_lock(fd)
+    assert done == [] and busy == [(run.row.name, "pid 4242") for run in runs]
+    assert all((run.run_dir / "partial.txt").read_text() == "mid-run" for run in runs)
+    assert not any((run.run_dir / "summary.json").exists() for run in runs)
