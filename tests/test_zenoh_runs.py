@@ -98,3 +98,49 @@ def test_stopping_the_launcher_leaves_no_process_behind(triangle, tmp_path, sign
                 os.kill(pid, signal.SIGKILL)
             except (ProcessLookupError, PermissionError):
                 pass
+
+
+FAR_TRIANGLE_GML = """graph [
+  node [ id 0 label "A" ]
+  node [ id 1 label "B" ]
+  node [ id 2 label "C" ]
+  edge [ source 0 target 1 distance 150000.0 ]
+  edge [ source 1 target 2 distance 200000.0 ]
+  edge [ source 0 target 2 distance 250000.0 ]
+]
+"""
+
+
+def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, tmp_path):
+    """Links of 1.3-2.1 s (0.0085 ms/km): with --emulate-wan no silo may mix round k before
+    each in-neighbour's round-k message could have crossed its link; without the hold a tiny
+    triangle's round takes a fraction of that."""
+    from silo.config import RunConfig
+    from silo.learner import exchanged_float_count, init_model
+    from silo.process import build_run_overlay
+
+    _, data = triangle
+    gml = tmp_path / "far.gml"
+    gml.write_text(FAR_TRIANGLE_GML)
+    out = tmp_path / "run"
+    args = run_args(data, out, "dfl", "zenoh", "--emulate-wan")
+    args[args.index("--topology") + 1] = str(gml)
+    result = fedcdl(*args)
+    assert result.returncode == 0, result.stdout + result.stderr
+    config = RunConfig.load(out / "config.toml")
+    assert config.bus.emulate_wan
+    overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, 64, 0)))
+    rows = {i: [json.loads(line) for line in (out / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
+            for i in range(3)}
+    checked = 0
+    for i in range(3):
+        for k in range(1, ROUNDS):
+            for j in rows[i][k]["heard"]:
+                transit_ns = overlay.transit_ms(j, i) * 1e6
+                assert transit_ns > 1.2e9
+                # j sent round k after it ended round k-1; i mixed it only once it had arrived
+                assert rows[i][k]["end_ns"] >= rows[j][k - 1]["end_ns"] + transit_ns, (i, j, k)
+                checked += 1
+    assert checked == 3 * (ROUNDS - 1)
+    summary = summary_of(out)
+    assert summary["cycle_time_ms_measured"]["p50"] > 1200 and summary["cycle_time_ms_simulated"] > 1200
