@@ -50,11 +50,11 @@ def test_average_and_hash():
 def test_proximal_term_is_half_mu_squared_distance():
     layer = torch.nn.Linear(3, 1)
     anchor = [p.detach().clone() for p in layer.parameters()]
-    assert float(proximal_term(layer, anchor, 0.1)) == 0.0
+    assert float(proximal_term(layer, anchor, 0.1).detach()) == 0.0
     with torch.no_grad():
         for p in layer.parameters():
             p.add_(1.0)
-    assert float(proximal_term(layer, anchor, 0.1)) == pytest.approx(0.5 * 0.1 * 4)
+    assert float(proximal_term(layer, anchor, 0.1).detach()) == pytest.approx(0.5 * 0.1 * 4)
 
 
 def test_fedprox_pulls_towards_the_round_start(toy):
