@@ -65,5 +65,5 @@ def test_fedprox_pulls_towards_the_round_start(toy):
         learner = LocalLearner(cfg, data, image_size=32)
         start = [p.detach().clone() for p in learner.backbone.parameters()]
         learner.train_round(0)
-        far.append(float(sum(torch.sum((p - s) ** 2) for p, s in zip(learner.backbone.parameters(), start))))
+        far.append(float(sum(torch.sum((p.detach() - s) ** 2) for p, s in zip(learner.backbone.parameters(), start))))
     assert far[1] < far[0]
