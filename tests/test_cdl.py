@@ -54,7 +54,7 @@ def test_sub_network_term_updates_only_the_sub_network():
 def test_beta_one_leaves_the_sub_network_loss_at_zero():
     b, s, x, y = _outputs()
     terms = cdl_losses(b(x).squeeze(1), s(x).squeeze(1), y, beta=1.0)
-    assert float(terms.sub_network_loss) == 0.0
+    assert float(terms.sub_network_loss.detach()) == 0.0
     terms.total.backward()
     assert all(g is None or float(g.abs().sum()) == 0.0 for g in _grads(s))
 
