@@ -236,6 +236,12 @@ class RowRun:
     def done(self) -> bool:
         return (self.run_dir / "summary.json").exists()
 
+    @property
+    def lock_path(self) -> Path:
+        """Held by the process running this (row, seed); beside the run directory, which a
+        re-run deletes."""
+        return self.run_dir.with_name(f".{self.run_dir.name}.lock")
+
 
 def plan(table: Table, scale: str, seeds: list[int], out: Path) -> list[RowRun]:
     root = out / table.name / scale
@@ -284,44 +290,38 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
 
     runs = plan(table, scale, seeds, out)
     for index, run in enumerate(runs):
-        lock_path = run.run_dir.with_name(f".{run.run_dir.name}.lock")
-        lock_path.parent.mkdir(parents=True, exist_ok=True)
-        lock = try_lock(lock_path, note=f"pid {os.getpid()}")
+        run.lock_path.parent.mkdir(parents=True, exist_ok=True)
+        lock = try_lock(run.lock_path, note=f"pid {os.getpid()}")
         if lock is None:
-            holder = lock_path.read_text(errors="replace").strip() or "another process"
+            holder = run.lock_path.read_text(errors="replace").strip() or "another process"
             log.warning("%s s%d: being run by %s, left to it", run.row.name, run.seed, holder)
             if on_busy is not None:
                 on_busy(run, holder)
             continue
         try:
-            _run_locked(table, scale, run, index, len(runs), cache_dir, data, data_iid, on_start, on_round, on_done)
+            if run.done:
+                wanted = row_config(table, run.row, scale, run.seed,
+                                    ensure_dataset(table, run.row, scale, cache_dir, data, data_iid, build=False))
+                stale = stale_reason(run.run_dir, wanted)
+                if stale is None:
+                    if on_done is not None:
+                        on_done(run, None, 0.0)
+                    continue
+                aside = run.run_dir.with_name(f"{run.run_dir.name}.stale-{time.strftime('%Y%m%d-%H%M%S')}")
+                run.run_dir.rename(aside)  # kept, not deleted: it was a real run, just not this one
+                log.warning("%s: finished under other settings (%s), moved to %s and run again",
+                            run.row.name, stale, aside)
+            path = ensure_dataset(table, run.row, scale, cache_dir, data, data_iid)
+            run.config = row_config(table, run.row, scale, run.seed, path)
+            if on_start is not None:
+                on_start(run, index, len(runs))
+            started = time.perf_counter()
+            summary = execute_run(run.config, run.run_dir, on_round)
+            if on_done is not None:
+                on_done(run, summary, time.perf_counter() - started)
         finally:
             release_lock(lock)
     return runs
-
-
-def _run_locked(table: Table, scale: str, run: RowRun, index: int, count: int, cache_dir: Path,
-                data: Path | None, data_iid: Path | None, on_start, on_round, on_done) -> None:
-    """One (row, seed) of ``run_table``, its lock held: keep it if finished, else (re)run it."""
-    if run.done:
-        wanted = row_config(table, run.row, scale, run.seed,
-                            ensure_dataset(table, run.row, scale, cache_dir, data, data_iid, build=False))
-        stale = stale_reason(run.run_dir, wanted)
-        if stale is None:
-            if on_done is not None:
-                on_done(run, None, 0.0)
-            return
-        aside = run.run_dir.with_name(f"{run.run_dir.name}.stale-{time.strftime('%Y%m%d-%H%M%S')}")
-        run.run_dir.rename(aside)  # kept, not deleted: it was a real run, just not this one
-        log.warning("%s: finished under other settings (%s), moved to %s and run again", run.row.name, stale, aside)
-    path = ensure_dataset(table, run.row, scale, cache_dir, data, data_iid)
-    run.config = row_config(table, run.row, scale, run.seed, path)
-    if on_start is not None:
-        on_start(run, index, count)
-    started = time.perf_counter()
-    summary = execute_run(run.config, run.run_dir, on_round)
-    if on_done is not None:
-        on_done(run, summary, time.perf_counter() - started)
 
 
 def stale_reason(run_dir: Path, wanted: RunConfig) -> str | None:

@@ -226,10 +226,10 @@ def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
     for run in runs:
         run.run_dir.mkdir(parents=True)
         (run.run_dir / "partial.txt").write_text("mid-run")
-        fd = try_lock(run.run_dir.with_name(f".{run.run_dir.name}.lock"), note="pid 4242")
+        fd = try_lock(run.lock_path, note="pid 4242")
         assert fd is not None
         held.append(fd)
-    assert try_lock(runs[0].run_dir.with_name(f".{runs[0].run_dir.name}.lock")) is None  # held: a second open fails
+    assert try_lock(runs[0].lock_path) is None  # held: a second open fails
     busy, done = [], []
     try:
         run_table(table, "smoke", [0], out, cache, on_done=lambda run, summary, _: done.append(run.row.name),
