@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from runs_support import triangle_gml
 from silo.learner import ArraySplit, configure_torch
 
 configure_torch()
@@ -65,15 +66,6 @@ def gaia_tiny(tmp_path_factory):
     return path
 
 
-TRIANGLE_GML = """graph [
-  node [ id 0 label "A" ]
-  node [ id 1 label "B" ]
-  node [ id 2 label "C" ]
-  edge [ source 0 target 1 distance 100.0 ]
-  edge [ source 1 target 2 distance 200.0 ]
-  edge [ source 0 target 2 distance 250.0 ]
-]
-"""
 
 
 @pytest.fixture(scope="session")
@@ -82,7 +74,7 @@ def triangle(tmp_path_factory) -> tuple[Path, Path]:
     from silo.data import synthesize
 
     root = tmp_path_factory.mktemp("triangle")
-    (root / "triangle.gml").write_text(TRIANGLE_GML)
+    (root / "triangle.gml").write_text(triangle_gml(100.0, 200.0, 250.0))
     synthesize(root / "data", silos=3, per_silo=24, seed=0, image_size=64, test_size=32, val_fraction=0.25)
     return root / "triangle.gml", root / "data"
 

@@ -22,6 +22,16 @@ def run_args(data: Path, out: Path, mode: str, bus: str, *extra: str) -> list[st
             "--deadline", "60", "--out", str(out), *extra]
 
 
+def triangle_gml(d01: float, d12: float, d02: float) -> str:
+    """A 3-node Topology-Zoo-style underlay with the given link distances (km)."""
+    return ("graph [\n"
+            '  node [ id 0 label "A" ]\n  node [ id 1 label "B" ]\n  node [ id 2 label "C" ]\n'
+            f"  edge [ source 0 target 1 distance {d01:.1f} ]\n"
+            f"  edge [ source 1 target 2 distance {d12:.1f} ]\n"
+            f"  edge [ source 0 target 2 distance {d02:.1f} ]\n"
+            "]\n")
+
+
 def summary_of(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 

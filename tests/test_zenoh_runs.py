@@ -18,7 +18,7 @@ import psutil
 import pytest
 
 from proto.zenoh_bus import free_tcp_port
-from runs_support import ROUNDS, fedcdl, run_args, summary_of, wait_for
+from runs_support import ROUNDS, fedcdl, run_args, summary_of, triangle_gml, wait_for
 
 
 
@@ -100,17 +100,6 @@ def test_stopping_the_launcher_leaves_no_process_behind(triangle, tmp_path, sign
                 pass
 
 
-FAR_TRIANGLE_GML = """graph [
-  node [ id 0 label "A" ]
-  node [ id 1 label "B" ]
-  node [ id 2 label "C" ]
-  edge [ source 0 target 1 distance 150000.0 ]
-  edge [ source 1 target 2 distance 200000.0 ]
-  edge [ source 0 target 2 distance 250000.0 ]
-]
-"""
-
-
 def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, tmp_path):
     """Links of 1.3-2.1 s (0.0085 ms/km): with --emulate-wan no silo may mix round k before
     each in-neighbour's round-k message could have crossed its link; without the hold a tiny
@@ -121,7 +110,7 @@ def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, 
 
     _, data = triangle
     gml = tmp_path / "far.gml"
-    gml.write_text(FAR_TRIANGLE_GML)
+    gml.write_text(triangle_gml(150_000.0, 200_000.0, 250_000.0))
     out = tmp_path / "run"
     args = run_args(data, out, "dfl", "zenoh", "--emulate-wan")
     args[args.index("--topology") + 1] = str(gml)
