@@ -19,7 +19,6 @@ from topologies.spanning import christofides_tour, cube_hamiltonian_path, tour_l
 from topologies.overlays import _Pairs
 
 REPO = Path(__file__).resolve().parents[1]
-REFERENCE = REPO.parent / "shared" / "reference" / "networks"
 
 # DESIGN.md test vectors: star, MST, delta-MBST, ring (ms), M=44,961,717, T_c=25.4, core 1e9, access 1e10
 VECTORS = {
@@ -32,39 +31,82 @@ VECTORS = {
 SIZES = {"gaia": 11, "amazon_us": 22, "geantdistance": 40, "exodus": 79, "ebone": 87}
 
 
-def reference_dir() -> Path:
-    """The reference GML folder; its absence is a failure, not a skip."""
-    assert REFERENCE.is_dir(), f"reference networks missing: expected {REFERENCE} (../shared beside the repo)"
-    return REFERENCE
+# Invariants of the committed data files (no outside file needed): silos, links, total link
+# length in km, and the sha256 of the canonical JSON. `python -m topologies.tools_build_data
+# REFERENCE_DIR --check` is what compares them with the reference GML files.
+DATA_INVARIANTS = {
+    "gaia": (11, 55, 527888.631, "b3d0bd8c60f75396f155ccd8c6e940473a67b02bc456edc775237524e221ed11"),
+    "amazon_us": (22, 231, 497782.214, "a7fc2ced1cd97ae0c04439a19b62a4180e5936007e418669cc94f063f5874d81"),
+    "geantdistance": (40, 61, 65930.890, "f0d565f5474a3ad919b8d32cfc62f9a73fcafd2e6b53294eb1341ebb434adfa0"),
+    "exodus": (79, 147, 120474.700, "95cf074c8afbc86cb5a77f0d4be00c5544d0c927d27bb5c69952d73c9c89af3b"),
+    "ebone": (87, 161, 52777.724, "014cce327cfbd991a73c80100302f435e415b9e1e6e4f89660788df949a7161a"),
+}
+
+
+def gml_of(data: dict) -> str:
+    """A Topology-Zoo-style GML of a data file: what the reference folder holds, rebuilt."""
+    lines = ["graph ["]
+    for node in data["nodes"]:
+        label = "".join(c if ord(c) < 128 else f"&#{ord(c)};" for c in node["name"])  # GML is ASCII
+        lines += ["  node [", f"    id {node['id']}", f'    label "{label}"']
+        if "latitude" in node:
+            lines += [f"    Latitude {node['latitude']!r}", f"    Longitude {node['longitude']!r}"]
+        lines.append("  ]")
+    for u, v, km in data["edges"]:
+        lines += ["  edge [", f"    source {u}", f"    target {v}", f"    distance {km!r}", "  ]"]
+    return "\n".join(lines + ["]"]) + "\n"
+
+
+def committed(name: str) -> dict:
+    from topologies.tools_build_data import DATA_DIR
+
+    return json.loads((DATA_DIR / f"{name}.json").read_text(encoding="utf-8"))
 
 
 # ------------------------------------------------------------------ data
 
 
 @pytest.mark.parametrize("name", NETWORKS)
-def test_builtin_data_matches_reference_gml(name):
-    reference = nx.read_gml(reference_dir() / f"{name}.gml", label="id")
+def test_builtin_data_keeps_its_pinned_invariants(name):
+    from topologies.tools_build_data import data_digest
+
+    silos, links, total_km, digest = DATA_INVARIANTS[name]
     underlay = load_underlay(name)
-    assert underlay.name == name and underlay.num_silos == SIZES[name]
-    ids = sorted(reference.nodes)
-    assert ids == list(range(len(ids)))
-    assert list(underlay.node_names) == [reference.nodes[i]["label"] for i in ids]
-    ours = {frozenset((u, v)): d["distance_km"] for u, v, d in underlay.graph.edges(data=True)}
-    theirs = {frozenset((u, v)): float(d["distance"]) for u, v, d in reference.edges(data=True)}
-    assert ours.keys() == theirs.keys()
-    for edge, km in theirs.items():
-        assert ours[edge] == pytest.approx(km, rel=1e-12, abs=1e-9)
-    if all("Latitude" in reference.nodes[i] for i in ids):
-        assert underlay.positions is not None
-        np.testing.assert_allclose(underlay.positions[:, 0], [reference.nodes[i]["Latitude"] for i in ids])
-        np.testing.assert_allclose(underlay.positions[:, 1], [reference.nodes[i]["Longitude"] for i in ids])
-    else:
-        assert underlay.positions is None
+    assert underlay.name == name and underlay.num_silos == SIZES[name] == silos
+    assert underlay.num_links == links
+    assert sum(km for _, _, km in underlay.links) == pytest.approx(total_km, abs=1e-3)
+    assert nx.is_connected(underlay.graph)
+    assert data_digest(committed(name)) == digest
+
+
+def test_build_tool_writes_and_checks_the_data_files(tmp_path, capsys):
+    """The tool turns GML files into the committed JSON files, byte for byte, and --check
+    names a file that no longer matches."""
+    from topologies.tools_build_data import DATA_DIR, main
+
+    reference = tmp_path / "networks"
+    reference.mkdir()
+    for name in NETWORKS:
+        (reference / f"{name}.gml").write_text(gml_of(committed(name)), encoding="utf-8")
+    out = tmp_path / "data"
+    assert main([str(reference), "--out", str(out)]) == 0
+    for name in NETWORKS:
+        assert (out / f"{name}.json").read_bytes() == (DATA_DIR / f"{name}.json").read_bytes(), name
+    assert main([str(reference), "--check"]) == 0
+    changed = committed("gaia")
+    changed["edges"][0][2] += 1.0
+    (reference / "gaia.gml").write_text(gml_of(changed), encoding="utf-8")
+    capsys.readouterr()
+    assert main([str(reference), "--check"]) == 1
+    assert "gaia.json: differs" in capsys.readouterr().err
+    assert main([str(tmp_path / "nowhere"), "--check"]) == 2
 
 
 def test_gml_path_alias_and_bad_input(tmp_path):
     assert load_underlay("nws") is load_underlay("amazon_us")
-    from_gml = load_underlay(reference_dir() / "gaia.gml")
+    gaia_gml = tmp_path / "gaia.gml"
+    gaia_gml.write_text(gml_of(committed("gaia")))
+    from_gml = load_underlay(gaia_gml)
     assert from_gml.node_names == load_underlay("gaia").node_names
     assert from_gml.num_links == 55
     with pytest.raises(ValueError, match="unknown network 'atlantis'"):
@@ -75,8 +117,11 @@ def test_gml_path_alias_and_bad_input(tmp_path):
     broken.write_text("graph [ node [ id 0 ")
     with pytest.raises(ValueError, match="broken.gml"):
         load_underlay(broken)
+    split = tmp_path / "split.gml"
+    split.write_text(gml_of({"nodes": [{"id": i, "name": f"n{i}"} for i in range(4)],
+                             "edges": [[0, 1, 10.0], [2, 3, 10.0]]}))
     with pytest.raises(ValueError, match="not connected"):
-        load_underlay(reference_dir() / "telstra.gml")
+        load_underlay(split)
     no_distance = tmp_path / "nodist.gml"
     no_distance.write_text("graph [ node [ id 0 label \"a\" ] node [ id 1 label \"b\" ] edge [ source 0 target 1 ] ]")
     with pytest.raises(ValueError, match="no 'distance'"):
