@@ -44,7 +44,7 @@ sys.path.insert(0, str(ROOT))
 
 def plain_worker(data: str, silos: list[int], rounds: int, seed: int, conn) -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
-    from silo.config import RunConfig
+    from runtime.settings import RunConfig
     from silo.data import open_dataset
     from silo.learner import LocalLearner, configure_torch
 

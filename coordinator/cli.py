@@ -105,7 +105,7 @@ def demo(
 @app.command()
 def report(run_dir: Path = typer.Argument(..., help="a run directory")) -> None:
     """Rebuild summary.json and the plots of a run from its records."""
-    from coordinator.report import finalize
+    from runtime.report import finalize
     from coordinator.runner import print_summary
 
     try:

@@ -46,7 +46,7 @@ def _fail(message: str, code: int = 2) -> None:
 # ------------------------------------------------------------------------------ prepare
 def clear_run_outputs(root: Path) -> None:
     """Remove what a previous run left in ``root`` (only the run directory's own entries)."""
-    from coordinator.rundir import RunDir
+    from runtime.rundir import RunDir
 
     layout = RunDir(root)
     for folder in (layout.records, layout.root / "backbones", layout.root / "checkpoints", layout.plots, layout.logs):
@@ -78,7 +78,7 @@ def prepare(
 ) -> None:
     """Write config.toml and the secret of a client-mode Zenoh run; its processes start later."""
     from coordinator.launcher import prepare as write_run_files
-    from coordinator.rundir import RunDir
+    from runtime.rundir import RunDir
     from coordinator.runner import RunRequest, build_config
 
     if mode == "cll":
@@ -157,7 +157,7 @@ def compose(
     if out is None:
         typer.echo(text, nl=False)
         return
-    from silo.storage import atomic_write_text
+    from runtime.storage import atomic_write_text
 
     atomic_write_text(out, text)
     services = len(compose_spec.parse_yaml(text)["services"])
@@ -364,7 +364,7 @@ def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), wo
                         timeout_s: float = DEFAULT_RUN_LOCAL_TIMEOUT_S) -> int:
     """Start the services of compose file ``path`` as local processes; 0 once all but the routers exit 0."""
     from coordinator.launcher import Children
-    from silo.storage import atomic_write_json
+    from runtime.storage import atomic_write_json
 
     document = compose_spec.load_compose(path)
     workdir = Path(workdir).resolve() if workdir is not None else Path(tempfile.mkdtemp(prefix="fedcdl-compose-"))

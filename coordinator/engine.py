@@ -15,18 +15,18 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from coordinator.report import finalize, write_run_meta
-from coordinator.rundir import RunDir
+from runtime.report import finalize, write_run_meta
+from runtime.rundir import RunDir
 from coordinator.server import CoordinatorRecord, DflObserver, SflServer, score_per_silo
 from proto.bus import MemoryHub
 from silo.aggregate import state_hash
-from silo.config import RunConfig
+from runtime.settings import RunConfig
 from silo.evaluate import constant_baseline, evaluate, random_baseline
 from silo.learner import LocalLearner, configure_torch, exchanged_float_count, init_model, run_parameter_count
 from silo.node import SiloNode
 from silo.process import build_run_overlay
-from silo.records import JsonlWriter
-from silo.storage import atomic_write_bytes
+from runtime.records import JsonlWriter
+from runtime.storage import atomic_write_bytes
 
 Progress = Callable[[int, CoordinatorRecord | None], None]
 

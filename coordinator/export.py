@@ -47,9 +47,9 @@ def load_global_backbone(run_dir: Path) -> tuple[torch.nn.Module, dict[str, Any]
     """The run's global backbone in eval mode, and facts about it (model, image size, run)."""
     from safetensors.numpy import load_file
 
-    from silo.config import RunConfig
+    from runtime.settings import RunConfig
     from silo.learner import init_model, load_state_arrays
-    from silo.rundir import RunDir
+    from runtime.rundir import RunDir
 
     layout = RunDir(Path(run_dir))
     if not layout.global_backbone.exists():
@@ -75,7 +75,7 @@ def export_run(run_dir: str | Path, out: str | Path) -> dict[str, Path]:
     from safetensors.numpy import save
 
     from silo.learner import state_arrays
-    from silo.storage import atomic_write_bytes, atomic_write_text
+    from runtime.storage import atomic_write_bytes, atomic_write_text
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

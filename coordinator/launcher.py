@@ -20,11 +20,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from coordinator.rundir import RunDir
-from silo.config import RunConfig
+from runtime.rundir import RunDir
+from runtime.settings import RunConfig
 from silo.process import EXIT_STARTUP_FAILED
-from silo.records import read_jsonl
-from silo.storage import atomic_write_json
+from runtime.records import read_jsonl
+from runtime.storage import atomic_write_json
 
 GRACE_S = 5.0
 
@@ -51,7 +51,7 @@ def plan_resume(run_dir: RunDir, config: RunConfig) -> int:
     Writes resume.json so every process loads the same round and the run continues as if it
     had never stopped; returns that round (-1: start from scratch).
     """
-    from silo.checkpoint import latest_round
+    from runtime.checkpoint import latest_round
 
     rounds = [latest_round(run_dir.checkpoints(f"silo-{i}")) for i in range(config.silos)]
     if config.mode == "sfl":
@@ -291,7 +291,7 @@ def launch(run_dir: RunDir, config: RunConfig, show_progress: bool = True,
     atomic_write_json(run_dir.records / "failures.json", failed)
     if code != 0 or not run_dir.summary.exists():
         return code or 1, {}
-    from coordinator.report import finalize
+    from runtime.report import finalize
 
     summary = finalize(run_dir)  # again, now that the launcher knows who failed
     if failed:

@@ -14,15 +14,15 @@ import time
 from pathlib import Path
 
 from coordinator.engine import baselines, save_state
-from coordinator.report import finalize, write_run_meta
+from runtime.report import finalize, write_run_meta
 from proto import keys
 from silo.aggregate import state_hash
-from silo.config import RunConfig
+from runtime.settings import RunConfig
 from silo.learner import init_model
 from silo.node import alive_silos
 from silo.process import STARTUP_TIMEOUT_S, build_run_overlay, resume_round_limit, truncate_records, zenoh_config_for
-from silo.records import JsonlWriter
-from silo.rundir import RunDir
+from runtime.records import JsonlWriter
+from runtime.rundir import RunDir
 
 log = logging.getLogger("fedcdl.coordinator")
 

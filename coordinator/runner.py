@@ -13,8 +13,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from coordinator.rundir import RunDir
-from silo.config import BusConfig, ConfigError, RunConfig, TrainConfig
+from runtime.rundir import RunDir
+from runtime.settings import BusConfig, ConfigError, RunConfig, TrainConfig
 
 console = Console()
 

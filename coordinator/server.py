@@ -24,7 +24,7 @@ from proto.inbox import Inbox
 from proto.wire import Message, WireError, encode, peek_header
 from silo.aggregate import average, fedavg, state_hash
 from silo.compression import StarServer, parameter_names, stc_wire_specs
-from silo.config import RunConfig
+from runtime.settings import RunConfig
 from silo.evaluate import evaluate_state, predict, scores
 from silo.learner import ArraySplit, init_model, state_arrays, tensor_specs
 from silo.node import Liveness, alive_silos, hold_wan, star_transit_ms
@@ -296,7 +296,7 @@ class SflServer(Coordinator):
         """The server's state after aggregating round ``round_k`` (global model k+1)."""
         import torch
 
-        from silo.checkpoint import save_checkpoint
+        from runtime.checkpoint import save_checkpoint
 
         tensors = {name: torch.from_numpy(np.array(value)) for name, value in self.global_state.items()}
         keep = max(2, self.config.checkpoint_every + 1)  # a whole-run resume may go back to a silo checkpoint
@@ -304,7 +304,7 @@ class SflServer(Coordinator):
 
     def restore(self, folder: Path, at_most_round: int | None = None) -> int:
         """Load the newest usable server checkpoint; returns the round to run next (0 if none)."""
-        from silo.checkpoint import load_latest
+        from runtime.checkpoint import load_latest
 
         if self.config.train.codec == "stc":
             raise ValueError("resuming a STAR (codec stc) server is not supported: its codec state is not checkpointed")

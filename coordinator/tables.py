@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from silo.config import BusConfig, ConfigError, RunConfig, TrainConfig
+from runtime.settings import BusConfig, ConfigError, RunConfig, TrainConfig
 
 log = logging.getLogger(__name__)
 
@@ -253,7 +253,7 @@ def execute_run(config: RunConfig, run_dir: Path, progress: Callable[[int, Any],
     """One run, over the bus its config names; a Zenoh run that fails raises RuntimeError."""
     import shutil
 
-    from coordinator.rundir import RunDir
+    from runtime.rundir import RunDir
 
     if run_dir.exists():  # an unfinished earlier attempt: start it over
         shutil.rmtree(run_dir)
@@ -286,7 +286,7 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
     Each (row, seed) is run under a lock file beside its run directory: a (row, seed) that
     another process is running is left to it (``on_busy``), never started over under it, so
     several ``fedcdl table`` processes on one file share out its rows."""
-    from silo.slots import release_lock, try_lock
+    from runtime.slots import release_lock, try_lock
 
     runs = plan(table, scale, seeds, out)
     for index, run in enumerate(runs):
@@ -435,7 +435,7 @@ CSV_COLUMNS = ["method", "scheme", "params_ours", "params_paper", "seeds", "rmse
 
 def write_table(table: Table, scale: str, seeds: list[int], out: Path) -> dict[str, Path]:
     """Write ``<out>/<table>-<scale>.md``, ``.csv`` and the convergence / per-silo PNGs."""
-    from silo.storage import atomic_write_bytes, atomic_write_text
+    from runtime.storage import atomic_write_bytes, atomic_write_text
 
     rows = table_rows(table, scale, seeds, out)
     stem = out / f"{table.name}-{scale}"

@@ -54,11 +54,11 @@ def warm_up(run_dir: Path) -> None:
 
     from proto.zenoh_bus import ZenohBus  # noqa: F401
     from silo import process
-    from silo.config import RunConfig
+    from runtime.settings import RunConfig
     from silo.data import open_dataset
     from silo.learner import exchanged_float_count, init_model
     from silo.node import SiloNode  # noqa: F401
-    from silo.rundir import RunDir
+    from runtime.rundir import RunDir
 
     layout = RunDir(run_dir)
     config = RunConfig.load(layout.config)

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from silo.cdl import BetaSchedule, cdl_losses, regression_loss
-from silo.config import RunConfig, TrainConfig
+from runtime.settings import RunConfig, TrainConfig
 from silo.models import build_model
 
 OBJECTIVES = ("plain", "fedprox", "cdl")

@@ -24,7 +24,7 @@ from proto.bus import Bus
 from proto.inbox import Inbox
 from proto.wire import Message, encode
 from silo.aggregate import mix, state_hash
-from silo.config import RunConfig
+from runtime.settings import RunConfig
 from silo.compression import StarSilo, parameter_names, stc_wire_specs
 from silo.learner import LocalLearner, SplitLike, tensor_specs
 
@@ -156,7 +156,7 @@ class SiloNode:
         self._pending: RoundRecord | None = None
         self._last_update: tuple[str, bytes] | None = None  # SFL: re-sent to a restarted server
         self._last_metrics: tuple[str, bytes] | None = None
-        self.compute_slots: Any = None  # silo.slots.ComputeSlots when the run caps concurrent compute
+        self.compute_slots: Any = None  # runtime.slots.ComputeSlots when the run caps concurrent compute
         if config.mode == "dfl" and overlay is None:
             raise ValueError("a DFL silo needs an overlay (consensus matrices)")
 
@@ -350,7 +350,7 @@ class SiloNode:
     # -- checkpoints ---------------------------------------------------------------------------
     def save_checkpoint(self, folder: Path, round_k: int) -> Path:
         """Checkpoint after completing round ``round_k`` (weights, optimiser, RNG, sampler)."""
-        from silo.checkpoint import save_checkpoint
+        from runtime.checkpoint import save_checkpoint
 
         tensors, meta = self.learner.checkpoint_state()
         meta.update({"silo": self.silo_id, "run_id": self.config.run_id, "mode": self.config.mode})
@@ -358,7 +358,7 @@ class SiloNode:
 
     def restore(self, folder: Path, at_most_round: int | None = None) -> int:
         """Load the newest usable checkpoint; returns the round to run next (0 if none)."""
-        from silo.checkpoint import load_latest
+        from runtime.checkpoint import load_latest
 
         checkpoint = load_latest(folder, at_most_round)
         if checkpoint is None:
@@ -439,7 +439,7 @@ class SiloNode:
     def save_backbone(self, path: str | Path) -> Path:
         from safetensors.numpy import save
 
-        from silo.storage import atomic_write_bytes
+        from runtime.storage import atomic_write_bytes
 
         arrays = {name: np.ascontiguousarray(v) for name, v in self.learner.backbone_arrays().items()}
         return atomic_write_bytes(path, save(arrays, metadata={"silo": str(self.silo_id),

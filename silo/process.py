@@ -15,9 +15,9 @@ import time
 from pathlib import Path
 
 from proto import keys
-from silo.config import RunConfig
-from silo.records import JsonlWriter
-from silo.rundir import RunDir
+from runtime.settings import RunConfig
+from runtime.records import JsonlWriter
+from runtime.rundir import RunDir
 
 log = logging.getLogger("fedcdl.silo")
 
@@ -75,8 +75,8 @@ def truncate_records(path: Path, after_round: int) -> None:
     """Keep only the rows of rounds < ``after_round`` (a resumed role rewrites the rest)."""
     import json
 
-    from silo.records import read_jsonl
-    from silo.storage import atomic_write_text
+    from runtime.records import read_jsonl
+    from runtime.storage import atomic_write_text
 
     if not path.exists():
         return
@@ -150,7 +150,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
     phase("overlay")
     node = SiloNode(config, silo_id, None, dataset.train(silo_id), dataset.image_size, secret, overlay)
     if config.max_concurrent_compute:
-        from silo.slots import ComputeSlots
+        from runtime.slots import ComputeSlots
 
         node.compute_slots = ComputeSlots(layout.root / "slots", config.max_concurrent_compute, preferred=silo_id)
     start_round = 0

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from silo.aggregate import consensus_weights, fedavg, mix, state_hash, weighted_sum, average
-from silo.config import RunConfig, TrainConfig
+from runtime.settings import RunConfig, TrainConfig
 from silo.learner import LocalLearner, proximal_term
 
 

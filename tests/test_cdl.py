@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from silo.cdl import BetaSchedule, bernoulli_kl, cdl_losses
-from silo.config import RunConfig, TrainConfig
+from runtime.settings import RunConfig, TrainConfig
 from silo.learner import LocalLearner
 
 

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from silo.aggregate import state_hash
-from silo.checkpoint import CheckpointError, list_checkpoints, load_checkpoint, load_latest, save_checkpoint
-from silo.config import RunConfig, TrainConfig
+from runtime.checkpoint import CheckpointError, list_checkpoints, load_checkpoint, load_latest, save_checkpoint
+from runtime.settings import RunConfig, TrainConfig
 from silo.learner import LocalLearner
 
 

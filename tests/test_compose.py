@@ -22,7 +22,7 @@ from typer.testing import CliRunner
 from coordinator import compose
 from coordinator.cli import app
 from coordinator.cli_compose import RunOverrides, option_value, plan_local, set_option
-from silo.config import RunConfig
+from runtime.settings import RunConfig
 
 REPO = Path(__file__).resolve().parents[1]
 GAIA = compose.ComposeSpec()

@@ -1,6 +1,6 @@
 import pytest
 
-from silo.config import ConfigError, RunConfig
+from runtime.settings import ConfigError, RunConfig
 
 
 def test_round_trip(tmp_path):

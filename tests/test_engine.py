@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from coordinator.engine import run_cll, run_memory
-from coordinator.rundir import RunDir
-from silo.config import RunConfig, TrainConfig
+from runtime.rundir import RunDir
+from runtime.settings import RunConfig, TrainConfig
 
 
 def _config(mode, algo="cdl", overlay="ring", rounds=3, silos=11, seed=0):

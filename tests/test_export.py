@@ -11,8 +11,8 @@ import torch
 
 from coordinator.engine import run_cll
 from coordinator.export import export_run, load_global_backbone, predict_files, prepare_frame
-from coordinator.rundir import RunDir
-from silo.config import RunConfig, TrainConfig
+from runtime.rundir import RunDir
+from runtime.settings import RunConfig, TrainConfig
 from silo.evaluate import predict
 
 

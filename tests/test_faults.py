@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from coordinator.launcher import prepare
-from coordinator.rundir import RunDir
-from silo.config import RunConfig
+from runtime.rundir import RunDir
+from runtime.settings import RunConfig
 from proto import keys
 from proto.wire import Message, encode
 from runs_support import Processes, fedcdl, records, tiny_config, wait_for
@@ -243,7 +243,7 @@ def test_a_rogue_publisher_changes_nothing(triangle, tmp_path):
         procs.start_run(3)
         rogue = subprocess.Popen([sys.executable, "-c", (
             "import sys; sys.path.insert(0, 'tests'); from test_faults import _rogue; "
-            "from silo.config import RunConfig; from coordinator.rundir import RunDir; "
+            "from runtime.settings import RunConfig; from runtime.rundir import RunDir; "
             f"d = RunDir(__import__('pathlib').Path({str(run_dir.root)!r})); "
             "_rogue(RunConfig.load(d.config), d.read_secret(), 90)")])
         codes = procs.wait_all(240)

@@ -11,7 +11,7 @@ import psutil
 
 from coordinator.launcher import big_run
 from runs_support import ROUNDS, run_args, summary_of
-from silo.config import RunConfig
+from runtime.settings import RunConfig
 from silo.forkserver import parse_ids
 
 

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from silo.learner import LocalLearner, exchanged_names
-from silo.config import RunConfig
+from runtime.settings import RunConfig
 from silo.models import build_model, count_parameters
 from silo.models.dronet import DroNet, FADNet, trunk_sizes
 

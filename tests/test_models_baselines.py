@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from silo.config import RunConfig, TrainConfig
+from runtime.settings import RunConfig, TrainConfig
 from silo.learner import ArraySplit, LocalLearner
 from silo.models import PAPER_PARAMS, build_model, count_parameters
 

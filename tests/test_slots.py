@@ -12,15 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from silo.config import ConfigError, RunConfig
-from silo.slots import ComputeSlots
+from runtime.settings import ConfigError, RunConfig
+from runtime.slots import ComputeSlots
 
 ROOT = Path(__file__).resolve().parents[1]
 
 WORKER = textwrap.dedent("""
     import sys, time
     sys.path.insert(0, {root!r})
-    from silo.slots import ComputeSlots
+    from runtime.slots import ComputeSlots
     folder, slots, me, log, hold_s = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], float(sys.argv[5])
     cap = ComputeSlots(folder, slots, preferred=me)
     for _ in range(2):

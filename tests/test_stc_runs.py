@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from coordinator.engine import run_memory
-from coordinator.rundir import RunDir
+from runtime.rundir import RunDir
 from coordinator.server import SflServer
 from proto.bus import MemoryHub
 from silo.aggregate import state_hash
 from silo.compression import StarServer, StarSilo
-from silo.config import RunConfig, TrainConfig
+from runtime.settings import RunConfig, TrainConfig
 from silo.learner import init_model, state_arrays
 from proto.codecs import stc_k
 from silo.node import SiloNode

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from coordinator.engine import run_memory
-from coordinator.rundir import RunDir
+from runtime.rundir import RunDir
 from coordinator.tables import (SCALES, TableError, load_table, parse_seeds, plan, row_config, run_table,
                                 table_rows, write_table)
-from silo.config import RunConfig, TrainConfig
+from runtime.settings import RunConfig, TrainConfig
 from silo.models import MODELS
 from topologies import load_underlay
 
@@ -215,7 +215,7 @@ def _write(path, text):
 def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
     """Two `fedcdl table` processes on one file share its rows: a (row, seed) whose lock is
     held elsewhere is neither run nor started over (its unfinished directory survives)."""
-    from silo.slots import release_lock, try_lock
+    from runtime.slots import release_lock, try_lock
 
     path = tmp_path / "mini.toml"
     path.write_text(MINI)

@@ -104,7 +104,7 @@ def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, 
     """Links of 1.3-2.1 s (0.0085 ms/km): with --emulate-wan no silo may mix round k before
     each in-neighbour's round-k message could have crossed its link; without the hold a tiny
     triangle's round takes a fraction of that."""
-    from silo.config import RunConfig
+    from runtime.settings import RunConfig
     from silo.learner import exchanged_float_count, init_model
     from silo.process import build_run_overlay
 

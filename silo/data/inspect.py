@@ -18,7 +18,7 @@ import numpy as np
 
 from silo.data.cache import Dataset
 from silo.data.scenes import brightness
-from silo.storage import atomic_write_bytes
+from runtime.storage import atomic_write_bytes
 
 QUANTILES = np.linspace(0.005, 0.995, 100)
 MAX_FRAMES_FOR_BRIGHTNESS = 2000

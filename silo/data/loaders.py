@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from silo.data.cache import CacheBuilder, DataError, silos_for_network
-from silo.storage import atomic_directory
+from runtime.storage import atomic_directory
 
 FORMATS = ("aioz", "udacity", "dronet")
 PARTITIONS = ("source", "quantile", "iid")

@@ -17,7 +17,7 @@ import numpy as np
 
 from silo.data.cache import CacheBuilder, DataError
 from silo.data.scenes import SceneRenderer, make_profiles, render_frames
-from silo.storage import atomic_directory
+from runtime.storage import atomic_directory
 
 GENERATOR_VERSION = 1
 BATCH_FRAMES = 16  # frames rendered per vectorised batch (fits the working set in L2)

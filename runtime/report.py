@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from coordinator.rundir import RunDir, cycle_breakdown, percentiles, write_summary
-from silo.config import RunConfig
-from silo.storage import atomic_write_bytes, atomic_write_json
+from runtime.rundir import RunDir, cycle_breakdown, percentiles, write_summary
+from runtime.settings import RunConfig
+from runtime.storage import atomic_write_bytes, atomic_write_json
 
 
 def run_meta_path(run_dir: RunDir) -> Path:

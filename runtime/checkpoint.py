@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from silo.storage import atomic_write_bytes
+from runtime.storage import atomic_write_bytes
 
 log = logging.getLogger("fedcdl.checkpoint")
 

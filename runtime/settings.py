@@ -15,7 +15,7 @@ from typing import Any
 
 import tomli_w
 
-from silo.storage import atomic_write_text
+from runtime.storage import atomic_write_text
 
 MODES = ("cll", "sfl", "dfl")
 ALGOS = ("plain", "fedprox", "cdl")
