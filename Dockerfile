@@ -21,8 +21,11 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY proto ./proto
 COPY topologies ./topologies
+COPY runtime ./runtime
 COPY silo ./silo
 COPY coordinator ./coordinator
+COPY launch ./launch
+COPY cli ./cli
 RUN pip install . && rm -rf /src
 
 # A non-root user. /runs and /data exist in the image and belong to it, so the named

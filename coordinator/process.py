@@ -1,28 +1,28 @@
 """The coordinator OS process: `fedcdl coordinator --run-dir D`.
 
-SFL: the server (publishes global models, FedAvg of the updates). DFL: the observer
-(cycle times, evaluation of the average backbone). Either way it writes the coordinator
-records, waits for the silos to leave, and writes the run's facts and summary.
+SFL: the server (publishes global models, aggregates the updates). DFL: the observer
+(cycle times, evaluation of the average backbone). Either way the round driver runs its
+rounds; then it waits for the silos to leave and writes the run's facts and summary.
 """
 
 from __future__ import annotations
 
 import logging
-import signal
 import sys
 import time
 from pathlib import Path
 
-from coordinator.engine import baselines, save_state
-from runtime.report import finalize, write_run_meta
+from coordinator.base import val_splits_of, write_run_facts
 from proto import keys
-from silo.aggregate import state_hash
-from runtime.settings import RunConfig
-from silo.learner import init_model
-from silo.node import alive_silos
-from silo.process import STARTUP_TIMEOUT_S, build_run_overlay, resume_round_limit, truncate_records, zenoh_config_for
-from runtime.records import JsonlWriter
+from proto.bus import Bus
+from proto.liveness import alive_silos
+from runtime.driver import drive
+from runtime.records import JsonlWriter, truncate_records
+from runtime.report import finalize
 from runtime.rundir import RunDir
+from runtime.session import STARTUP_TIMEOUT_S, build_run_overlay, exit_on_sigterm, use_configured_mac, zenoh_config_for
+from runtime.settings import RunConfig
+from silo.aggregate import state_hash
 
 log = logging.getLogger("fedcdl.coordinator")
 
@@ -42,47 +42,39 @@ def backbone_hashes(layout: RunDir, silos: int) -> dict[str, str]:
 
 
 def run_coordinator(run_dir: Path, resume: bool = False) -> int:
-    from coordinator.server import DflObserver, SflServer
+    from coordinator.roles import coordinator_role
     from proto.zenoh_bus import ZenohBus
     from silo.data import open_dataset
-    from silo.learner import configure_torch, exchanged_float_count, run_parameter_count
+    from silo.learner import configure_torch, exchanged_float_count, init_model
 
-    def stop(signum, _frame):
-        raise SystemExit(128 + signum)
-
-    signal.signal(signal.SIGTERM, stop)
+    exit_on_sigterm()
     configure_torch()
     started = time.perf_counter()
     layout = RunDir(Path(run_dir))
     config = RunConfig.load(layout.config)
     secret = layout.read_secret()
-    if config.bus.mac != "hmac-sha256":
-        from proto.wire import set_default_mac
-
-        set_default_mac(config.bus.mac)
+    use_configured_mac(config)
     dataset = open_dataset(config.data)
     writer = None
     bus = ZenohBus(zenoh_config_for(config, "coordinator"))
     try:
-        role = SflServer if config.mode == "sfl" else DflObserver
-        star = None
-        if config.mode == "sfl":
-            from silo.learner import exchanged_float_count
-
-            star = build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0)))
-        coordinator = role(config, bus, dataset.image_size, secret, dataset.test(), star=star)
-        checkpoints = layout.checkpoints("coordinator")
+        overlay = None
+        if config.mode == "sfl":  # the star, for --emulate-wan
+            overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0)))
+        coordinator = coordinator_role(config.mode)(config, bus, dataset.image_size, secret, dataset.test(),
+                                                     overlay=overlay, val_splits=val_splits_of(dataset, config.silos),
+                                                     checkpoints=layout.checkpoints("coordinator"))
         start_round = 0
         if resume and config.mode == "sfl":
-            start_round = coordinator.restore(checkpoints, resume_round_limit(layout))
-            coordinator.advance_to(start_round)
+            start_round = coordinator.restore(layout.checkpoints("coordinator"), layout.resume_round_limit())
         coordinator.join()
+        coordinator.advance_to(start_round)
         alive = coordinator.wait_for_silos(STARTUP_TIMEOUT_S)
         if config.mode == "sfl" and len(alive) < config.silos and not resume:
             raise TimeoutError(f"only {len(alive)} of {config.silos} silos joined within {STARTUP_TIMEOUT_S:.0f} s")
         log.info("%d silos are up in run %s", len(alive), config.run_id)
         if resume and config.mode == "dfl":
-            planned = resume_round_limit(layout)  # the whole run restarts after this round
+            planned = layout.resume_round_limit()  # the whole run restarts after this round
             start_round = planned + 1 if planned is not None else \
                 observer_resume_round(coordinator, config.bus.deadline_s)
             coordinator.advance_to(start_round)
@@ -92,27 +84,13 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
         writer = JsonlWriter(layout.coordinator_records, truncate=not resume)
         coordinator.on_record = lambda record: writer.write(record.as_row())
         coordinator.start_clock()
-        for k in range(start_round, config.rounds):
-            if config.mode == "sfl":
-                sent = coordinator.broadcast(k)
-                record = coordinator.aggregate(k, bytes_tx=sent)
-                coordinator.save_checkpoint(checkpoints, k)
-            else:
-                record = coordinator.observe(k)
-            log.info("round %d: rmse %s cycle %.1f ms", k, record.rmse, record.cycle_time_ms)
-        if config.mode == "sfl":
-            coordinator.broadcast(config.rounds)
+        drive([], coordinator, config.rounds, start_round,
+              progress=lambda k, record: log.info("round %d: rmse %s cycle %.1f ms", k,
+                                                  record.rmse if record.rmse is not None else record.curve_rmse,
+                                                  record.cycle_time_ms))
         await_silos_leaving(bus, config.run_id, LEAVE_TIMEOUT_S)
-        save_state(layout.global_backbone, coordinator.global_state,
-                   {"model": config.model, "image_size": str(dataset.image_size), "run": config.run_id})
-        write_run_meta(layout, {
-            "params": run_parameter_count(coordinator.model, config.algo),
-            "exchanged_floats": exchanged_float_count(coordinator.model),
-            "wall_s": time.perf_counter() - started, "image_size": dataset.image_size,
-            "test_frames": len(dataset.test().labels), "baselines": baselines(dataset),
-            "backbone_hashes": backbone_hashes(layout, config.silos),
-            "global_hash": state_hash(coordinator.global_state),
-        })
+        write_run_facts(layout, config, coordinator.model, dataset, time.perf_counter() - started,
+                        backbone_hashes(layout, config.silos), coordinator.global_state)
         finalize(layout)
         return 0
     finally:
@@ -121,7 +99,7 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
         bus.close()
 
 
-def await_silos_leaving(bus, run_id: str, timeout_s: float) -> None:
+def await_silos_leaving(bus: Bus, run_id: str, timeout_s: float) -> None:
     """Stay until every silo has closed its session (an SFL silo is then done with the final
     global model). The token view is re-read every second, so one lost going-away event does
     not keep us here for the whole timeout."""

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from proto.bus import Bus, Callback
+from proto.bus import Bus, Callback, check_timeout
 from proto.keys import key_matches
 
 log = logging.getLogger(__name__)
@@ -311,6 +311,7 @@ class ZenohBus(Bus):
     def wait_for_alive(self, token_keys: Iterable[str], timeout_s: float) -> set[str]:
         """Wait until every key in ``token_keys`` holds a token; return those still missing."""
         wanted = set(token_keys)
+        timeout_s = check_timeout(timeout_s, "wait_for_alive")
         for key in wanted:
             if not self._watched(key):
                 self.watch_alive(key, timeout_s=min(1.0, timeout_s))

@@ -56,3 +56,14 @@ def read_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
                 break
             raise ValueError(f"{path}:{number}: not a JSON record: {err}") from None
     return rows
+
+
+def truncate_records(path: str | os.PathLike, after_round: int) -> None:
+    """Keep only the rows of rounds < ``after_round`` (a resumed role rewrites the rest)."""
+    from runtime.storage import atomic_write_text
+
+    path = Path(path)
+    if not path.exists():
+        return
+    rows = [row for row in read_jsonl(path) if int(row.get("round", -1)) < after_round]
+    atomic_write_text(path, "".join(json.dumps(row, sort_keys=True) + "\n" for row in rows))

@@ -7,7 +7,6 @@ plots/*.png. Nothing in a summary is computed anywhere else.
 
 from __future__ import annotations
 
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -16,7 +15,8 @@ import numpy as np
 
 from runtime.rundir import RunDir, cycle_breakdown, percentiles, write_summary
 from runtime.settings import RunConfig
-from runtime.storage import atomic_write_bytes, atomic_write_json
+from runtime.plots import save_png
+from runtime.storage import atomic_write_json
 
 
 def run_meta_path(run_dir: RunDir) -> Path:
@@ -59,8 +59,10 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
     meta = read_run_meta(run_dir)
     coord_rows = run_dir.coordinator_rows()
     silo_rows = run_dir.silo_rows(config.silos)
-    evals = [r for r in coord_rows if r.get("rmse") is not None]
-    last = evals[-1] if evals else {}
+    scored = curve_rows(coord_rows)
+    finals = [r for r in coord_rows if r.get("rmse") is not None]
+    last = finals[-1] if finals else {}
+    last_scored = scored[-1] if scored else {}
     cycle_times = [r.get("cycle_time_ms") for r in coord_rows]
     train_ms = [float(r["t_train"]) * 1e3 for rows in silo_rows.values() for r in rows if "t_train" in r]
     compute_ms = float(np.mean(train_ms)) if train_ms else None
@@ -99,10 +101,13 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         "missed_rounds_by_silo": missed,
         "rejected_messages": rejected,
         "failed": _failures(run_dir),
-        "rmse_curve": [[r["round"], r["rmse"]] for r in evals],
-        "per_silo_rmse": last.get("per_silo_rmse"),
-        "per_silo_rmse_std": last.get("per_silo_rmse_std"),
-        "per_silo_rmse_range": last.get("per_silo_rmse_range"),
+        # every point on the same frames: the fixed evaluation subset (curve_frames of them)
+        "rmse_curve": [[r["round"], curve_value(r, "rmse")] for r in scored],
+        "mae_curve": [[r["round"], curve_value(r, "mae")] for r in scored],
+        "curve_frames": last_scored.get("curve_frames", meta.get("test_frames")),
+        "per_silo_rmse": last_scored.get("per_silo_rmse"),
+        "per_silo_rmse_std": last_scored.get("per_silo_rmse_std"),
+        "per_silo_rmse_range": last_scored.get("per_silo_rmse_range"),
         "codec": config.train.codec,
         "bytes_per_round": bytes_per_round(coord_rows, silo_rows),
     }
@@ -111,6 +116,18 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
     if plots:
         write_plots(run_dir, coord_rows, silo_rows, summary)
     return summary
+
+
+def curve_rows(coord_rows: list[dict]) -> list[dict]:
+    """The coordinator rows that carry a convergence-curve point."""
+    return [r for r in coord_rows if r.get("curve_rmse") is not None or r.get("rmse") is not None]
+
+
+def curve_value(row: dict, metric: str) -> float:
+    """A row's curve point: its score on the fixed subset (records before the subset field:
+    the one score they have)."""
+    value = row.get(f"curve_{metric}")
+    return row[metric] if value is None else value
 
 
 def bytes_per_round(coord_rows: list[dict], silo_rows: dict[int, list[dict]]) -> dict[str, float | None]:
@@ -125,12 +142,6 @@ def bytes_per_round(coord_rows: list[dict], silo_rows: dict[int, list[dict]]) ->
             "coordinator_rx": mean([float(r.get("bytes_rx", 0)) for r in coord_rows])}
 
 
-def _save_figure(figure: Any, path: Path) -> None:
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    atomic_write_bytes(path, buffer.getvalue())
-
-
 def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, list[dict]],
                 summary: dict[str, Any]) -> list[Path]:
     import matplotlib
@@ -142,17 +153,25 @@ def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, li
     if summary.get("codec") == "stc":
         title += " (STC codec: STAR)"
     written = []
-    evals = [r for r in coord_rows if r.get("rmse") is not None]
+    evals = curve_rows(coord_rows)
     if evals:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.plot([r["round"] for r in evals], [r["rmse"] for r in evals], marker="o", label="RMSE")
-        ax.plot([r["round"] for r in evals], [r["mae"] for r in evals], marker="s", label="MAE")
+        frames = summary.get("curve_frames")
+        fig, ax = plt.subplots(figsize=(6.5, 3.8))
+        rounds = [r["round"] for r in evals]
+        for metric, marker in (("rmse", "o"), ("mae", "s")):
+            line, = ax.plot(rounds, [curve_value(r, metric) for r in evals], marker=marker, markersize=3,
+                            label=f"{metric.upper()}, the same {frames} test frames at every point")
+            final = summary.get(metric)
+            if final is not None and summary.get("eval_round") is not None and frames != summary.get("test_frames"):
+                ax.plot([summary["eval_round"]], [final], marker="*", markersize=12, linestyle="none",
+                        color=line.get_color(), label=f"{metric.upper()}, whole test set "
+                                                      f"({summary.get('test_frames')} frames), final")
         ax.set_xlabel("round")
-        ax.set_ylabel("error on the test set")
-        ax.set_title(title)
-        ax.legend()
+        ax.set_ylabel("error of the global model (steering units)")
+        ax.set_title(title, fontsize=10)
+        ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
-        _save_figure(fig, run_dir.plots / "convergence.png")
+        save_png(fig, run_dir.plots / "convergence.png")
         plt.close(fig)
         written.append(run_dir.plots / "convergence.png")
     cycles = [(r["round"], r["cycle_time_ms"]) for r in coord_rows
@@ -160,23 +179,26 @@ def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, li
     if cycles or silo_rows:
         fig, ax = plt.subplots(figsize=(6, 3.5))
         if cycles:
-            ax.plot([c[0] for c in cycles], [c[1] for c in cycles], marker=".", label="measured cycle (coordinator)")
-        for label, col in (("train", "t_train"), ("wait", "t_wait")):
+            ax.plot([c[0] for c in cycles], [c[1] for c in cycles], marker=".",
+                    label="measured cycle: last silo done, round k-1 to round k")
+        for label, col in (("local steps (mean over silos)", "t_train"), ("waiting for neighbours (mean over silos)",
+                                                                          "t_wait")):
             per_round: dict[int, list[float]] = {}
             for rows in silo_rows.values():
                 for row in rows:
                     per_round.setdefault(row["round"], []).append(float(row.get(col, 0.0)) * 1e3)
             if per_round:
                 ks = sorted(per_round)
-                ax.plot(ks, [np.mean(per_round[k]) for k in ks], label=f"silo mean {label}")
+                ax.plot(ks, [np.mean(per_round[k]) for k in ks], label=label)
         if summary.get("cycle_time_ms_simulated"):
-            ax.axhline(summary["cycle_time_ms_simulated"], color="grey", linestyle="--", label="simulated (delay model)")
+            ax.axhline(summary["cycle_time_ms_simulated"], color="grey", linestyle="--",
+                       label="simulated: delay model, measured compute and message size")
         ax.set_xlabel("round")
-        ax.set_ylabel("ms")
+        ax.set_ylabel("milliseconds per round")
         ax.set_title(f"cycle time, {title}")
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-        _save_figure(fig, run_dir.plots / "cycle_time.png")
+        save_png(fig, run_dir.plots / "cycle_time.png")
         plt.close(fig)
         written.append(run_dir.plots / "cycle_time.png")
     per_silo = [r for r in evals if r.get("per_silo_rmse")]
@@ -185,10 +207,10 @@ def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, li
         fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.5))
         left.bar(np.arange(len(final)), final, color="tab:blue")
         if summary.get("rmse") is not None:
-            left.axhline(summary["rmse"], color="grey", linestyle="--", label="test set")
+            left.axhline(summary["rmse"], color="grey", linestyle="--", label="whole test set, final")
             left.legend(fontsize=8)
         left.set_xlabel("silo")
-        left.set_ylabel("RMSE on the silo's held-out frames")
+        left.set_ylabel("RMSE on the silo's own held-out frames")
         left.set_title(f"round {per_silo[-1]['round']}: std {np.nanstd(final):.4f}, "
                        f"max-min {np.nanmax(final) - np.nanmin(final):.4f}", fontsize=9)
         rounds = [r["round"] for r in per_silo]
@@ -201,7 +223,7 @@ def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, li
         right.legend(fontsize=8)
         right.grid(alpha=0.3)
         fig.suptitle(f"per-silo view, {title}")
-        _save_figure(fig, run_dir.plots / "per_silo.png")
+        save_png(fig, run_dir.plots / "per_silo.png")
         plt.close(fig)
         written.append(run_dir.plots / "per_silo.png")
     return written

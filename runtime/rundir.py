@@ -100,6 +100,18 @@ class RunDir:
         except ValueError:
             raise ValueError(f"{self.secret}: not a hex key") from None
 
+    @property
+    def resume_plan(self) -> Path:
+        return self.root / "resume.json"
+
+    def resume_round_limit(self) -> int | None:
+        """The round a whole-run resume restarts after, if the launcher fixed one (resume.json)."""
+        import json
+
+        if not self.resume_plan.exists():
+            return None
+        return int(json.loads(self.resume_plan.read_text())["last_completed_round"])
+
     def silo_rows(self, silos: int) -> dict[int, list[dict[str, Any]]]:
         return {i: read_jsonl(self.silo_records(i)) for i in range(silos) if self.silo_records(i).exists()}
 

@@ -1,7 +1,11 @@
 """The run configuration: typed, frozen, validated once at load; errors name the bad key.
 
 A run directory's ``config.toml`` is the single source every process reads: the launcher
-writes it, ``fedcdl silo`` and ``fedcdl coordinator`` load it.
+writes it, ``fedcdl silo`` and ``fedcdl coordinator`` load it. The dataclass defaults below
+are the only defaults of a run: command-line flags, experiment tables and compose files
+start from them (or from a config file) and change only what they were given, through
+:meth:`RunConfig.with_overrides`. Which algorithm, model and codec names exist is the
+registries' business (``silo.roles.check_methods``), not this file's.
 """
 
 from __future__ import annotations
@@ -18,10 +22,8 @@ import tomli_w
 from runtime.storage import atomic_write_text
 
 MODES = ("cll", "sfl", "dfl")
-ALGOS = ("plain", "fedprox", "cdl")
 BUSES = ("memory", "zenoh")
 ZENOH_MODES = ("peer", "client")
-CODECS = ("raw", "stc")
 
 
 class ConfigError(ValueError):
@@ -48,7 +50,6 @@ class TrainConfig:
         _non_negative(self, "weight_decay", "fedprox_mu")
         _choice(self, "regression_loss", ("mse", "mae"))
         _choice(self, "beta_schedule", ("constant", "linear", "exp"))
-        _choice(self, "codec", CODECS)
         for name in ("beta", "beta_final"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"[train] {name}: must lie in [0, 1], got {getattr(self, name)!r}")
@@ -107,7 +108,7 @@ class RunConfig:
     seed: int = 0
     data: str = ""
     eval_every: int = 1
-    eval_frames: int = 256            # test frames per intermediate evaluation (0: all); the last round uses all
+    eval_frames: int = 256            # test frames every curve point is scored on (0: all); the last round also all
     matcha_budget: float = 0.5
     checkpoint_every: int = 5         # silos checkpoint every K rounds (0: never); SFL server every round
     max_concurrent_compute: int = 0   # silos training at once on this machine (lock files in the run dir); 0: no cap
@@ -116,7 +117,6 @@ class RunConfig:
 
     def validate(self) -> "RunConfig":
         _choice(self, "mode", MODES, section="run")
-        _choice(self, "algo", ALGOS, section="run")
         _positive(self, "silos", "rounds", "eval_every", section="run")
         _non_negative(self, "seed", "checkpoint_every", "eval_frames", "max_concurrent_compute", section="run")
         if not 0.0 < self.matcha_budget <= 1.0:
@@ -129,6 +129,34 @@ class RunConfig:
 
     def replace(self, **changes: Any) -> "RunConfig":
         return dataclasses.replace(self, **changes)
+
+    def get(self, key: str) -> Any:
+        """One setting by field name (``lr``) or ``section.field``."""
+        section, name = _locate(key, "RunConfig.get")
+        return getattr(self if section == "run" else getattr(self, section), name)
+
+    def with_overrides(self, where: str = "override", **given: Any) -> "RunConfig":
+        """A validated copy with only the ``given`` settings changed.
+
+        Keys are field names (``rounds``, ``lr``, ``deadline_s``: unique across the three
+        sections) or ``section.field`` (``bus.kind``); values are type-checked as a config
+        file's are. This is how flags, table rows and compose services apply what they were
+        given on top of a file or the defaults, and nothing else."""
+        sections: dict[str, dict[str, Any]] = {"run": {}, "train": {}, "bus": {}}
+        for key, value in given.items():
+            section, name = _locate(key, where)
+            sections[section][name] = tuple(value) if name == "routers" else value
+        for section, values in sections.items():
+            target = self if section == "run" else getattr(self, section)
+            for name, value in values.items():
+                _check_type(type(target), section, name, value, where)
+        train = dataclasses.replace(self.train, **_floats(TrainConfig, sections["train"]))
+        bus = dataclasses.replace(self.bus, **_floats(BusConfig, sections["bus"]))
+        changed = dataclasses.replace(self, **_floats(RunConfig, sections["run"]), train=train, bus=bus)
+        try:
+            return changed.validate()
+        except ConfigError as err:
+            raise ConfigError(f"{where}: {err}") from None
 
     # -- TOML ---------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -160,14 +188,34 @@ class RunConfig:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "RunConfig":
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such config file") from None
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"{path}: not valid TOML: {err}") from None
-        return cls.from_dict(data, where=str(path))
+        return cls.from_dict(read_toml(path, "config file"), where=str(path))
+
+
+def read_toml(path: str | os.PathLike, what: str) -> dict[str, Any]:
+    """A TOML file's tables; ConfigError names the file when it is missing or malformed."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such {what}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file") from None
+
+
+def _check_type(cls: type, section: str, key: str, value: Any, where: str) -> None:
+    expected = type(getattr(cls(), key))
+    ok = isinstance(value, expected) or (expected is float and isinstance(value, int))
+    if isinstance(value, bool) and expected is not bool:
+        ok = False
+    if not ok:
+        raise ConfigError(f"{where} [{section}] {key}: expected {expected.__name__}, got {value!r}")
+
+
+def _floats(cls: type, values: dict[str, Any]) -> dict[str, Any]:
+    """Integers given for float settings become floats (TOML and flags write 120 for 120.0)."""
+    return {k: float(v) if type(getattr(cls(), k)) is float else v for k, v in values.items()}
 
 
 def _build(cls: type, values: dict[str, Any], section: str, where: str, skip: tuple[str, ...] = ()) -> Any:
@@ -177,14 +225,29 @@ def _build(cls: type, values: dict[str, Any], section: str, where: str, skip: tu
     for key, value in values.items():
         if key not in known:
             raise ConfigError(f"{where} [{section}] {key}: unknown key; known keys: {sorted(known)}")
-        expected = type(getattr(cls(), key))
-        ok = isinstance(value, expected) or (expected is float and isinstance(value, int))
-        if isinstance(value, bool) and expected is not bool:
-            ok = False
-        if not ok:
-            raise ConfigError(f"{where} [{section}] {key}: expected {expected.__name__}, got {value!r}")
-    converted = {k: float(v) if type(getattr(cls(), k)) is float else v for k, v in values.items()}
-    return cls(**converted)
+        _check_type(cls, section, key, value, where)
+    return cls(**_floats(cls, values))
+
+
+def _section_fields() -> dict[str, tuple[str, ...]]:
+    return {"run": tuple(f.name for f in fields(RunConfig) if f.name not in ("train", "bus")),
+            "train": tuple(f.name for f in fields(TrainConfig)),
+            "bus": tuple(f.name for f in fields(BusConfig))}
+
+
+def _locate(key: str, where: str) -> tuple[str, str]:
+    """(section, field) of a flat or dotted settings key."""
+    sections = _section_fields()
+    if "." in key:
+        section, name = key.split(".", 1)
+        if section in sections and name in sections[section]:
+            return section, name
+    else:
+        found = [section for section, names in sections.items() if key in names]
+        if len(found) == 1:
+            return found[0], key
+    known = sorted(f"{s}.{n}" for s, names in sections.items() for n in names)
+    raise ConfigError(f"{where}: unknown setting {key!r}; known: {', '.join(known)}")
 
 
 def _section(obj: Any, section: str | None) -> str:

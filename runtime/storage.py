@@ -97,3 +97,11 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def save_arrays(path: str | os.PathLike, arrays: Any, metadata: dict[str, str]) -> Path:
+    """Named float arrays as a safetensors file (no pickle), written atomically."""
+    import numpy as np
+    from safetensors.numpy import save
+
+    return atomic_write_bytes(path, save({k: np.ascontiguousarray(v) for k, v in arrays.items()}, metadata=metadata))

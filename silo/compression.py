@@ -29,7 +29,8 @@ states to wire tensors and back.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 from torch import nn
@@ -140,3 +141,60 @@ class StarServer:
 
     def residual_norm(self) -> float:
         return float(np.sqrt(sum(float(np.sum(r * r)) for r in self.encoder.residual.values())))
+
+
+class RawSilo:
+    """Plain SFL (FedAvg): the trained backbone goes up whole, the global model comes down whole."""
+
+    def __init__(self, initial_state: State, params: set[str], sparsity: float) -> None:
+        del initial_state, params, sparsity
+
+    def receive_global(self, tensors: State, meta: Mapping | None = None) -> State:
+        return tensors
+
+    def encode_update(self, trained: State) -> State:
+        return trained
+
+
+class RawServer:
+    """Plain SFL (FedAvg): global_{k+1} = FedAvg of the silos' trained backbones."""
+
+    def __init__(self, initial_state: State, params: set[str], sparsity: float) -> None:
+        del initial_state, params, sparsity
+
+    def broadcast_tensors(self, global_state: State) -> tuple[State, dict[str, str]]:
+        return global_state, {}
+
+    def aggregate(self, global_state: State, updates: Mapping[int, State],
+                  samples: Mapping[int, int]) -> dict[str, np.ndarray]:
+        return fedavg(updates, samples)
+
+
+@dataclass(frozen=True)
+class UpdateCodec:
+    """What SFL sends each way, picked by ``[train] codec``: the silo's and the server's halves
+    and the wire specs both check their frames against."""
+
+    name: str
+    silo: type
+    server: type
+    wire_specs: Callable[[nn.Module], dict[str, tuple[str, tuple[int, ...]]]]
+
+
+def _raw_specs(module: nn.Module) -> dict[str, tuple[str, tuple[int, ...]]]:
+    from silo.learner import tensor_specs
+
+    return tensor_specs(module)
+
+
+UPDATE_CODECS: dict[str, UpdateCodec] = {
+    "raw": UpdateCodec("raw", RawSilo, RawServer, _raw_specs),
+    "stc": UpdateCodec("stc", StarSilo, StarServer, stc_wire_specs),  # STAR
+}
+
+
+def update_codec(name: str) -> UpdateCodec:
+    try:
+        return UPDATE_CODECS[name]
+    except KeyError:
+        raise ValueError(f"[train] codec: {name!r} is not one of {sorted(UPDATE_CODECS)}") from None

@@ -1,8 +1,9 @@
 """Local training of one silo: the model(s), the objective, the optimiser, the data sampler.
 
 A :class:`LocalLearner` knows nothing of processes or transports. It trains ``u`` local
-steps per round with one of three objectives and exposes the backbone as named numpy
-arrays (parameters and BN running statistics) for exchange and aggregation.
+steps per round with the objective its run names (silo/objectives.py) and exposes the
+backbone as named numpy arrays (parameters and BN running statistics) for exchange and
+aggregation.
 
 Determinism: every learner owns its torch RNG state (dropout) and its numpy sampler, so
 the same seed gives bit-identical weights whether silos share a process or not.
@@ -21,11 +22,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from silo.cdl import BetaSchedule, cdl_losses, regression_loss
 from runtime.settings import RunConfig, TrainConfig
 from silo.models import build_model
-
-OBJECTIVES = ("plain", "fedprox", "cdl")
+from silo.objectives import Objective, objective_class
 
 
 class SplitLike(Protocol):
@@ -133,21 +132,18 @@ class LocalLearner:
         self.config = config
         self.train_cfg: TrainConfig = config.train
         self.algo = algo or config.algo
-        if self.algo not in OBJECTIVES:
-            raise ValueError(f"unknown objective {self.algo!r}; choose one of {list(OBJECTIVES)}")
+        objective = objective_class(self.algo)
         self.silo_id = silo_id
         self.split = train_split
         self.samples = len(train_split.labels)
         self.backbone = init_model(config.model, image_size, config.seed)
-        self.sub_network = copy.deepcopy(self.backbone) if self.algo == "cdl" else None
+        self.sub_network = copy.deepcopy(self.backbone) if objective.siamese else None
         self.backbone_opt = self._adam(self.backbone)
         self.sub_opt = self._adam(self.sub_network) if self.sub_network is not None else None
         self.sampler = BatchSampler(self.samples, self.train_cfg.batch_size, (config.seed, silo_id, 17))
         gen = torch.Generator().manual_seed(int(np.random.SeedSequence([config.seed, silo_id, 29]).generate_state(1)[0]))
         self._rng_state = gen.get_state()
-        self.beta = BetaSchedule(self.train_cfg.beta, self.train_cfg.beta_schedule, self.train_cfg.beta_final,
-                                 config.rounds, self.train_cfg.beta_rate)
-        self._anchor: list[torch.Tensor] | None = None
+        self.objective: Objective = objective(self)
         self.steps_done = 0
 
     def _adam(self, module: nn.Module) -> torch.optim.Optimizer:
@@ -170,15 +166,10 @@ class LocalLearner:
             raise ValueError(f"silo {self.silo_id}: non-finite steering label in batch {idx.tolist()[:8]}")
         return images, torch.from_numpy(labels)
 
-    def begin_round(self) -> None:
-        """Fix FedProx's anchor to the weights the round starts from (after mixing or download)."""
-        if self.algo == "fedprox":
-            self._anchor = [p.detach().clone() for p in self.backbone.parameters()]
-
     def train_round(self, round_k: int, steps: int | None = None) -> dict[str, float]:
         """Run ``u`` local steps of the objective; returns mean losses over the steps."""
         steps = self.train_cfg.local_steps if steps is None else steps
-        self.begin_round()
+        self.objective.begin_round(self, round_k)
         totals: dict[str, float] = {}
         self.backbone.train()
         if self.sub_network is not None:
@@ -186,36 +177,10 @@ class LocalLearner:
         with self._own_rng():
             for _ in range(steps):
                 images, labels = self._batch()
-                for key, value in self._step(images, labels, round_k).items():
+                for key, value in self.objective.step(self, images, labels, round_k).items():
                     totals[key] = totals.get(key, 0.0) + value
         self.steps_done += steps
         return {key: value / max(1, steps) for key, value in totals.items()}
-
-    def _step(self, images: torch.Tensor, labels: torch.Tensor, round_k: int) -> dict[str, float]:
-        cfg = self.train_cfg
-        self.backbone_opt.zero_grad(set_to_none=True)
-        out_b = self.backbone(images)
-        if self.algo == "cdl":
-            assert self.sub_network is not None and self.sub_opt is not None
-            cdl_on = round_k > 0
-            self.sub_opt.zero_grad(set_to_none=True)
-            # Round 0: CDL is off and the sub-network stays an exact copy (no forward, no BN update).
-            out_s = self.sub_network(images) if cdl_on else out_b
-            terms = cdl_losses(out_b, out_s, labels, self.beta.at(round_k), cdl_on=cdl_on,
-                               regression=cfg.regression_loss)
-            terms.total.backward()
-            self.backbone_opt.step()
-            if cdl_on:
-                self.sub_opt.step()
-            return {"loss": float(terms.backbone_loss.detach()), "regression": float(terms.regression.detach()),
-                    "divergence": float(terms.divergence), "sub_loss": float(terms.sub_network_loss.detach())}
-        loss = regression_loss(out_b, labels, cfg.regression_loss)
-        regression = float(loss.detach())
-        if self.algo == "fedprox" and self._anchor is not None and cfg.fedprox_mu > 0:
-            loss = loss + proximal_term(self.backbone, self._anchor, cfg.fedprox_mu)
-        loss.backward()
-        self.backbone_opt.step()
-        return {"loss": float(loss.detach()), "regression": regression}
 
     # -- checkpoints ---------------------------------------------------------------------
     def checkpoint_state(self) -> tuple[dict[str, torch.Tensor], dict]:
@@ -274,16 +239,10 @@ class LocalLearner:
         return total
 
 
-def proximal_term(module: nn.Module, anchor: list[torch.Tensor], mu: float) -> torch.Tensor:
-    """FedProx (Li et al., MLSys 2020, Eq. 2): mu/2 * ||w - w_t||^2 over the parameters."""
-    terms = [torch.sum((p - a) ** 2) for p, a in zip(module.parameters(), anchor, strict=True)]
-    return 0.5 * mu * torch.stack(terms).sum()
-
-
 def run_parameter_count(model: nn.Module, algo: str) -> int:
-    """Trainable parameters one silo holds: the backbone, twice for CDL's Siamese pair."""
+    """Trainable parameters one silo holds: the backbone, twice for a Siamese pair (CDL)."""
     per_network = sum(p.numel() for p in model.parameters())
-    return per_network * (2 if algo == "cdl" else 1)
+    return per_network * (2 if objective_class(algo).siamese else 1)
 
 
 def exchanged_float_count(model: nn.Module) -> int:

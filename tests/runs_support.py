@@ -12,7 +12,7 @@ ROUNDS = 3
 
 
 def fedcdl(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "coordinator.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "cli", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -49,14 +49,13 @@ def wait_for(predicate, timeout: float, what: str) -> None:
 
 def tiny_config(topology: str, data: Path, mode: str = "dfl", rounds: int = 6, **bus_changes):
     """A small Zenoh run's config (built the way `fedcdl run` builds it)."""
-    import dataclasses
+    from launch.runner import resolve
+    from runtime.settings import RunConfig
 
-    from coordinator.runner import RunRequest, build_config
-
-    config = build_config(RunRequest(mode=mode, algo="cdl", topology=str(topology), overlay="ring", rounds=rounds,
-                                     seed=5, bus="zenoh", data=data, batch_size=8, deadline=20.0,
-                                     checkpoint_every=1))
-    return dataclasses.replace(config, bus=dataclasses.replace(config.bus, **bus_changes)).validate()
+    given = dict(mode=mode, algo="cdl", topology=str(topology), overlay="ring", rounds=rounds, seed=5,
+                 data=str(data), batch_size=8, deadline_s=20.0, checkpoint_every=1, **{"bus.kind": "zenoh"})
+    given.update({f"bus.{key}": value for key, value in bus_changes.items()})
+    return resolve(RunConfig().with_overrides(**given))
 
 
 class Processes:
@@ -68,7 +67,7 @@ class Processes:
 
     def start(self, name: str, *args: str) -> subprocess.Popen:
         log = open(self.run_dir / "logs" / f"{name}.{len(self.procs)}.log", "wb")
-        proc = subprocess.Popen([sys.executable, "-m", "coordinator.cli", *args, "--run-dir", str(self.run_dir)],
+        proc = subprocess.Popen([sys.executable, "-m", "cli", *args, "--run-dir", str(self.run_dir)],
                                 stdout=log, stderr=subprocess.STDOUT)
         self.procs[name] = proc
         return proc

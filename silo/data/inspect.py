@@ -10,7 +10,6 @@ sampling-noise floor; the ratio score / floor says how far from IID the partitio
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,9 +93,9 @@ def non_iid_score(distributions: list[tuple[np.ndarray, np.ndarray]]) -> dict[st
 
 
 def _png(figure) -> bytes:
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    return buffer.getvalue()
+    from runtime.plots import png_bytes
+
+    return png_bytes(figure)
 
 
 def write_sample_frames(dataset: Dataset, path: Path, per_silo: int = 6, max_silos: int = 12, seed: int = 0) -> Path:

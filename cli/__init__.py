@@ -1,0 +1,1 @@
+"""The `fedcdl` command line: imports everything, imported by nothing."""

@@ -1,0 +1,52 @@
+"""The `fedcdl` console script: one typer app, one module per command; heavy imports inside commands."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import typer
+
+from cli import compose, data, demo, export, report, roles, router, run, table, topology
+
+app = typer.Typer(help="fedcdl: federated autonomous driving with Contrastive Divergence Loss over Zenoh.",
+                  no_args_is_help=True, pretty_exceptions_show_locals=False, add_completion=False)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"fedcdl {version('fedcdl')}")
+        except PackageNotFoundError:  # run from a checkout that was never installed
+            typer.echo("fedcdl (not installed)")
+        raise typer.Exit()
+
+
+@app.callback()
+def main_options(version: Optional[bool] = typer.Option(None, "--version", callback=_version, is_eager=True,
+                                                        help="print the version and exit")) -> None:
+    """fedcdl: federated autonomous driving with Contrastive Divergence Loss over Zenoh."""
+
+
+app.command("run")(run.run)
+app.command("demo")(demo.demo)
+app.command("table")(table.table)
+app.command("report")(report.report)
+app.add_typer(data.app, name="data")
+app.add_typer(topology.app, name="topology")
+app.command("compose")(compose.compose)
+app.command("prepare")(compose.prepare)
+app.command("export")(export.export)
+app.command("predict")(export.predict)
+app.command("router", help="Run a Zenoh router-mode session (for client-mode runs).")(router.router)
+app.command("silo")(roles.silo)
+app.command("coordinator")(roles.coordinator)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

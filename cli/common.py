@@ -1,0 +1,171 @@
+"""What the commands share: errors as one line, run settings from flags, progress, the summary table."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import tomllib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+console = Console()
+errors = Console(stderr=True, soft_wrap=True)  # an error is one line, however long
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Print ``error: message`` on stderr and return the Exit to raise."""
+    errors.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
+    return typer.Exit(code)
+
+
+def os_error_line(err: OSError) -> str:
+    """One line naming what failed and where: ``/out/x: read-only file system``."""
+    where = err.filename if err.filename is not None else ""
+    if err.filename2 is not None:
+        where = f"{where} -> {err.filename2}"
+    reason = err.strerror or (errno.errorcode.get(err.errno, "") if err.errno else "") or str(err)
+    return f"{where}: {reason.lower()}" if where else reason
+
+
+@contextlib.contextmanager
+def one_line_errors(code: int = 2) -> Iterator[None]:
+    """Bad input and disk trouble end the command with one line, never a traceback."""
+    from runtime.settings import ConfigError
+
+    try:
+        yield
+    except typer.Exit:
+        raise
+    except OSError as err:  # read-only or full disk, permission, missing file
+        raise fail(os_error_line(err), code) from None
+    except (ConfigError, ValueError, RuntimeError) as err:
+        raise fail(str(err), code) from None
+
+
+# -- run settings from flags ---------------------------------------------------------------------
+# Every flag of `run`, `demo` and `prepare` that is a run setting defaults to None, "not given":
+# the settings are the config file's (or the defaults of runtime/settings.py) with only the
+# flags actually given applied. This table names the setting each flag sets.
+SETTING_OF_FLAG = {
+    "mode": "mode", "algo": "algo", "model": "model", "topology": "topology", "overlay": "overlay",
+    "rounds": "rounds", "local_steps": "local_steps", "seed": "seed", "bus": "bus.kind", "data": "data",
+    "batch_size": "batch_size", "lr": "lr", "beta": "beta", "beta_schedule": "beta_schedule", "mu": "fedprox_mu",
+    "eval_every": "eval_every", "eval_frames": "eval_frames", "deadline": "deadline_s", "codec": "codec",
+    "zenoh_mode": "zenoh_mode", "router": "routers", "emulate_wan": "emulate_wan",
+    "matcha_budget": "matcha_budget", "checkpoint_every": "checkpoint_every",
+}
+
+
+def default_of(key: str) -> Any:
+    from runtime.settings import RunConfig
+
+    return RunConfig().get(SETTING_OF_FLAG.get(key, key))
+
+
+def setting_help(key: str, text: str) -> str:
+    """Help text that shows the setting's one true default (runtime/settings.py)."""
+    value = default_of(key)
+    return f"{text} [default: {value if value != () else 'none'}]"
+
+
+def given_settings(flags: dict[str, Any], sets: list[str] | None = None) -> dict[str, Any]:
+    """The run settings of the flags that were given (not None), plus ``--set KEY=VALUE`` ones."""
+    given = {}
+    for flag, value in flags.items():
+        if value is None or flag not in SETTING_OF_FLAG:
+            continue
+        if isinstance(value, Path):
+            value = str(value.resolve())
+        if isinstance(value, list):
+            if not value:
+                continue
+            value = tuple(value)
+        given[SETTING_OF_FLAG[flag]] = value
+    for item in sets or []:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. --set train.weight_decay=0.0")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text  # a bare word is a string: --set bus.mac=blake3
+        given[key.strip()] = value
+    return given
+
+
+def run_settings(config_file: Path | None, given: dict[str, Any], *, image_size: int | None = None,
+                 run_id: str | None = None):
+    """The file's settings (or the defaults) with only ``given`` applied, then completed with
+    what the run derives (silos, run id, default dataset) and checked."""
+    from launch.runner import resolve
+    from runtime.settings import RunConfig
+
+    base = RunConfig.load(config_file) if config_file is not None else RunConfig()
+    where = f"{config_file} + flags" if config_file is not None else "flags"
+    config = base.with_overrides(where=where, **given)
+    return resolve(config, run_id=run_id, image_size=image_size, keep_silos=config_file is not None,
+                   announce=lambda line: console.print(f"[cyan]{line}[/]"))
+
+
+# -- progress and the summary ---------------------------------------------------------------------
+class RoundProgress:
+    """A rich progress bar showing round, RMSE (the curve's frames) and cycle time."""
+
+    def __init__(self, total: int, label: str) -> None:
+        self.progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                 TextColumn("{task.fields[status]}"), TimeElapsedColumn(), console=console,
+                                 transient=False)
+        self.task = self.progress.add_task(label, total=total, status="")
+        self.rmse: float | None = None
+
+    def __enter__(self) -> "RoundProgress":
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.progress.stop()
+
+    def __call__(self, round_k: int, record: Any) -> None:
+        status = []
+        if record is not None:
+            rmse = getattr(record, "rmse", None)
+            rmse = getattr(record, "curve_rmse", None) if rmse is None else rmse
+            if rmse is not None:
+                self.rmse = rmse
+        if self.rmse is not None:
+            status.append(f"RMSE {self.rmse:.4f}")
+        cycle = getattr(record, "cycle_time_ms", None) if record is not None else None
+        if cycle is not None and cycle == cycle:
+            status.append(f"cycle {cycle:.0f} ms")
+        self.progress.update(self.task, completed=round_k + 1, status="  ".join(status))
+
+
+def _fmt(value: Any, digits: int = 4) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def print_summary(summary: dict[str, Any], root: Path) -> None:
+    """The results table of a run, and where its run directory is."""
+    table = Table(title=f"{summary['mode'].upper()} {summary['algo']} {summary['model']} on {summary['topology']}"
+                        f" ({summary['silos']} silos, {summary['rounds']} rounds, bus {summary['bus']})")
+    for column in ("method", "RMSE", "MAE", "params", "cycle ms (measured)", "cycle ms (simulated)"):
+        table.add_column(column, justify="right" if column != "method" else "left")
+    measured = (summary.get("cycle_time_ms_measured") or {}).get("mean")
+    table.add_row(f"{summary['mode'].upper()}-{summary['algo']}", _fmt(summary.get("rmse")),
+                  _fmt(summary.get("mae")), f"{summary.get('params') or 0:,}", _fmt(measured, 1),
+                  _fmt(summary.get("cycle_time_ms_simulated"), 1))
+    for name, scores in (summary.get("baselines") or {}).items():
+        table.add_row(name.capitalize(), _fmt(scores.get("rmse")), _fmt(scores.get("mae")), "0", "-", "-")
+    console.print(table)
+    console.print(f"run directory: [bold]{root}[/]  (summary.json, records/, plots/)")

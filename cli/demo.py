@@ -1,0 +1,71 @@
+"""`fedcdl demo`: Gaia (11 silos) CDL-DFL on the ring over Zenoh, sized to teach in minutes.
+
+The demo's settings are the run defaults with the few below changed (so `fedcdl run` with
+the same flags is the same run). ``--paper`` takes the paper's 200x200 frames and budget
+instead: the same processes, far longer.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from cli.common import console, one_line_errors, run_settings
+from cli.run import execute_and_report
+
+# 64 px frames make a local step ~10x cheaper than 200 px on this CPU, so 11 silo processes on
+# two cores can take enough steps in a few minutes to learn visibly (see the README's demo).
+DEMO = {"mode": "dfl", "algo": "cdl", "model": "dronet", "topology": "gaia", "overlay": "ring",
+        "bus.kind": "zenoh", "rounds": 120, "local_steps": 2, "eval_every": 10, "seed": 0}
+DEMO_IMAGE_SIZE = 64
+PAPER = {**DEMO, "rounds": 40, "local_steps": 1, "eval_every": 5}
+PAPER_IMAGE_SIZE = 200
+
+
+def demo(
+    rounds: Optional[int] = typer.Option(None, min=1, help=f"communication rounds [default: {DEMO['rounds']}]"),
+    out: Optional[Path] = typer.Option(None, help="run directory [default: runs/<run id>]"),
+    bus: Optional[str] = typer.Option(None, help="zenoh (12 OS processes) | memory [default: zenoh]"),
+    emulate_wan: bool = typer.Option(False, help="hold messages until their delay-model arrival time"),
+    paper: bool = typer.Option(False, help=f"the paper's {PAPER_IMAGE_SIZE}x{PAPER_IMAGE_SIZE} frames, u = 1, "
+                                           f"{PAPER['rounds']} rounds (much slower)"),
+    force: bool = typer.Option(False, help="--out holds a run: move it aside (named) instead of refusing"),
+) -> None:
+    """Gaia (11 silos) CDL-DFL on the ring over Zenoh, on the built-in synthetic non-IID set."""
+    given = dict(PAPER if paper else DEMO)
+    if rounds is not None:
+        given["rounds"] = rounds
+    if bus is not None:
+        given["bus.kind"] = bus
+    if emulate_wan:
+        given["emulate_wan"] = True
+    with one_line_errors():
+        settings = run_settings(None, given, image_size=PAPER_IMAGE_SIZE if paper else DEMO_IMAGE_SIZE)
+        code = execute_and_report(settings, out, force)
+        summary_path = (out or Path("runs") / settings.run_id) / "summary.json"
+        if summary_path.exists():
+            print_cycle_lines(summary_path)
+    raise typer.Exit(code)
+
+
+def print_cycle_lines(summary_path: Path) -> None:
+    """Measured cycle time and where it went, beside the delay model's simulated one."""
+    import json
+
+    summary = json.loads(summary_path.read_text())
+    measured = (summary.get("cycle_time_ms_measured") or {}).get("mean")
+    parts = summary.get("cycle_time_breakdown_ms") or {}
+    simulated = summary.get("cycle_time_ms_simulated")
+    constant = (summary.get("baselines") or {}).get("constant", {}).get("rmse")
+    if measured is not None:
+        console.print(f"cycle time, measured: {measured:,.1f} ms a round (mean over rounds) = per silo "
+                      f"compute {parts.get('compute_ms') or 0:,.1f} ms + communication "
+                      f"{parts.get('communication_ms') or 0:,.1f} ms + waiting {parts.get('waiting_ms') or 0:,.1f} ms")
+    if simulated is not None:
+        console.print(f"cycle time, simulated (delay model, Gaia ring, measured compute and message size): "
+                      f"{simulated:,.1f} ms")
+    if summary.get("rmse") is not None and constant:
+        console.print(f"RMSE {summary['rmse']:.4f} = {summary['rmse'] / constant:.0%} of the Constant baseline "
+                      f"({constant:.4f}) on the same {summary.get('test_frames')} test frames")

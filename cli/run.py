@@ -1,0 +1,89 @@
+"""`fedcdl run`: train one configuration and write its run directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from cli.common import (RoundProgress, console, given_settings, one_line_errors, print_summary, run_settings,
+                        setting_help)
+
+
+def run(
+    mode: Optional[str] = typer.Option(None, help=setting_help("mode", "cll | sfl | dfl")),
+    algo: Optional[str] = typer.Option(None, help=setting_help("algo", "local objective: plain | fedprox | cdl")),
+    model: Optional[str] = typer.Option(None, help=setting_help("model", "backbone: dronet | fadnet | ...")),
+    topology: Optional[str] = typer.Option(None, help=setting_help("topology", "underlay: gaia, amazon_us (nws), "
+                                                                               "exodus, ... or a .gml path")),
+    overlay: Optional[str] = typer.Option(None, help=setting_help("overlay", "DFL overlay: ring | mst | mbst | "
+                                                                             "matcha | matcha_plus | complete")),
+    rounds: Optional[int] = typer.Option(None, min=1, help=setting_help("rounds", "communication rounds")),
+    local_steps: Optional[int] = typer.Option(None, min=1, help=setting_help("local_steps", "u: local steps a round")),
+    seed: Optional[int] = typer.Option(None, min=0, help=setting_help("seed", "seed of init and sampling")),
+    bus: Optional[str] = typer.Option(None, help=setting_help("bus", "zenoh (one OS process per silo) | memory")),
+    data: Optional[Path] = typer.Option(None, help="dataset cache (fedcdl data ...) [default: the built-in "
+                                                   "synthetic set for the topology]"),
+    batch_size: Optional[int] = typer.Option(None, min=1, help=setting_help("batch_size", "batch size")),
+    lr: Optional[float] = typer.Option(None, help=setting_help("lr", "Adam learning rate")),
+    beta: Optional[float] = typer.Option(None, help=setting_help("beta", "CDL weight beta in [0, 1]")),
+    beta_schedule: Optional[str] = typer.Option(None, help=setting_help("beta_schedule", "constant | linear | exp")),
+    mu: Optional[float] = typer.Option(None, help=setting_help("mu", "FedProx proximal mu")),
+    eval_every: Optional[int] = typer.Option(None, min=1, help=setting_help("eval_every", "evaluate every N rounds")),
+    eval_frames: Optional[int] = typer.Option(None, min=0, help=setting_help(
+        "eval_frames", "test frames every curve point is scored on (0: all; the last round also scores all)")),
+    deadline: Optional[float] = typer.Option(None, help=setting_help("deadline", "longest wait for a round's "
+                                                                                 "messages, s")),
+    codec: Optional[str] = typer.Option(None, help=setting_help("codec", "SFL updates: raw | stc (STAR)")),
+    zenoh_mode: Optional[str] = typer.Option(None, help=setting_help("zenoh_mode", "peer | client (via --router)")),
+    router: Optional[list[str]] = typer.Option(None, help="router endpoint(s) for client mode, e.g. "
+                                                          "tcp/127.0.0.1:7447 (repeatable)"),
+    emulate_wan: Optional[bool] = typer.Option(None, "--emulate-wan/--no-emulate-wan", help=setting_help(
+        "emulate_wan", "hold every message until its delay-model arrival time")),
+    matcha_budget: Optional[float] = typer.Option(None, help=setting_help("matcha_budget", "MATCHA budget")),
+    checkpoint_every: Optional[int] = typer.Option(None, min=0, help=setting_help(
+        "checkpoint_every", "silos checkpoint every K rounds (0: never)")),
+    set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE (e.g. "
+                                                                 "train.weight_decay=0, bus.mac=blake3); repeatable"),
+    config: Optional[Path] = typer.Option(None, help="start from this config.toml: its values are kept, only the "
+                                                     "flags given here change them"),
+    image_size: Optional[int] = typer.Option(None, min=16, help="frame size of the default synthetic set "
+                                                                "[default: 200]"),
+    out: Optional[Path] = typer.Option(None, help="run directory [default: runs/<run id>]"),
+    force: bool = typer.Option(False, help="--out holds a run: move it aside (named) instead of refusing"),
+    resume: Optional[Path] = typer.Option(None, help="continue the stopped Zenoh run in this run directory"),
+) -> None:
+    """Train one configuration and write its run directory."""
+    flags = {k: v for k, v in locals().items() if k not in ("set_", "config", "image_size", "out", "force", "resume")}
+    with one_line_errors():
+        if resume is not None:
+            raise typer.Exit(_resume(resume))
+        settings = run_settings(config, given_settings(flags, set_), image_size=image_size)
+        raise typer.Exit(execute_and_report(settings, out, force))
+
+
+def execute_and_report(settings, out: Path | None, force: bool = False) -> int:
+    """Run ``settings`` with a progress bar and print the results table; the exit status."""
+    from launch.runner import claim_run_dir, execute
+
+    layout = claim_run_dir(out or Path("runs") / settings.run_id, force, say=console.print)
+    where = "" if settings.mode == "cll" or settings.bus.kind == "memory" else \
+        f" over Zenoh ({settings.silos + 1} processes)"
+    label = f"{settings.mode.upper()} {settings.algo} {settings.topology}{where}"
+    with RoundProgress(settings.rounds, label) as progress:
+        code, summary = execute(settings, layout, progress, say=console.print)
+    if summary:
+        print_summary(summary, layout.root)
+    return code
+
+
+def _resume(path: Path) -> int:
+    from launch.runner import resume
+    from runtime.rundir import RunDir
+
+    layout = RunDir(path)
+    code, summary = resume(layout, say=console.print)
+    if summary:
+        print_summary(summary, layout.root)
+    return code

@@ -1,0 +1,90 @@
+"""`fedcdl table FILE.toml --scale S`: run every row of an experiment file and write the table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+
+def table(
+    file: Path = typer.Argument(..., help="experiment file, e.g. experiments/table2.toml"),
+    scale: str = typer.Option("smoke", help="smoke (minutes on a laptop) | small | paper (the paper's settings)"),
+    data: Optional[Path] = typer.Option(None, help="dataset cache for the non-IID rows (default: built-in synthetic)"),
+    data_iid: Optional[Path] = typer.Option(None, help="dataset cache for the IID rows (default: built-in synthetic)"),
+    seeds: str = typer.Option("0", help="comma-separated seeds, e.g. 0,1,2"),
+    out: Path = typer.Option(Path("results"), help="results folder: run dirs under <out>/<table>/<scale>/"),
+    only: str = typer.Option("", help="comma-separated row names to run (default: every row)"),
+    report_only: bool = typer.Option(False, "--report-only", help="rebuild the table from finished rows, run nothing"),
+) -> None:
+    """Run every row of an experiment file (finished rows are kept) and write <out>/<table>-<scale>.md/.csv/.png."""
+    import dataclasses
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from launch.data import default_cache_dir
+    from launch.tables import SCALES, TableError, load_table, parse_seeds, run_table, write_table
+
+    console = Console()
+    try:
+        if scale not in SCALES:
+            raise TableError(f"--scale {scale!r}: use one of {list(SCALES)}")
+        spec = full = load_table(file)
+        seed_list = parse_seeds(seeds)
+        if only:
+            wanted = {name.strip() for name in only.split(",") if name.strip()}
+            unknown = wanted - {row.name for row in spec.rows}
+            if unknown:
+                raise TableError(f"--only: no row(s) {sorted(unknown)} in {file}")
+            spec = dataclasses.replace(spec, rows=tuple(r for r in spec.rows if r.name in wanted or r.is_baseline))
+        spec.scale(spec.rows[0], scale)  # fails early when the file has no such scale
+    except (TableError, ValueError) as err:
+        Console(stderr=True).print(f"[bold red]error:[/] {err}")
+        raise typer.Exit(2)
+
+    if not report_only:
+        progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("{task.fields[status]}"), TimeElapsedColumn(), console=console)
+        total = sum(1 for r in spec.rows if not r.is_baseline) * len(seed_list)
+        overall = progress.add_task(f"{spec.name} ({scale})", total=total, status="")
+        current: dict[str, Any] = {"task": None}
+
+        def on_start(run, index, count):
+            label = f"  {run.row.name} s{run.seed} [{run.config.mode}/{run.config.bus.kind if run.config.mode != 'cll' else 'local'}]"
+            current["task"] = progress.add_task(label, total=run.config.rounds, status="")
+
+        def on_round(round_k, record):
+            if current["task"] is None:
+                return
+            rmse = getattr(record, "rmse", None)
+            progress.update(current["task"], completed=round_k + 1,
+                            status="" if rmse is None else f"RMSE {rmse:.4f}")
+
+        def on_done(run, summary, wall_s):
+            if summary is None:
+                progress.console.print(f"  [dim]{run.row.name} s{run.seed}: finished earlier, kept[/]")
+            else:
+                if current["task"] is not None:
+                    progress.update(current["task"], completed=run.config.rounds,
+                                    status=f"RMSE {summary.get('rmse') or float('nan'):.4f}  {wall_s:.0f} s")
+                    progress.stop_task(current["task"])
+                current["task"] = None
+            progress.advance(overall)
+
+        def on_busy(run, holder):
+            progress.console.print(f"  [yellow]{run.row.name} s{run.seed}: being run by {holder}, left to it[/]")
+            progress.advance(overall)
+
+        try:
+            with progress:
+                run_table(spec, scale, seed_list, out, default_cache_dir(), data, data_iid,
+                          on_start=on_start, on_round=on_round, on_done=on_done, on_busy=on_busy)
+        except (TableError, ValueError, RuntimeError, FileNotFoundError) as err:
+            Console(stderr=True).print(f"[bold red]error:[/] {err}")
+            write_table(full, scale, seed_list, out)
+            raise typer.Exit(1)
+    paths = write_table(full, scale, seed_list, out)
+    console.print(Path(paths["md"]).read_text())
+    console.print("wrote " + ", ".join(str(p) for p in paths.values()))

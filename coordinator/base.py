@@ -1,0 +1,276 @@
+"""What the coordinator's roles share: the record, the evaluation, the cycle-time clock.
+
+Evaluation (every ``eval_every`` rounds and the last): the model is scored on a fixed,
+evenly strided subset of at most ``eval_frames`` test frames, the same frames every time,
+so every point of a convergence curve means the same thing; the last round is also scored
+on the whole test set (``rmse`` / ``mae``), which is the run's result and is drawn as its
+own marker. With ``eval_frames = 0`` (or a test set that small) both are the whole set.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from proto import keys
+from proto.bus import Bus
+from proto.channel import Channel
+from proto.inbox import Inbox
+from proto.liveness import Liveness, alive_silos
+from runtime.settings import RunConfig
+from silo.evaluate import evaluate_state, predict, scores
+from silo.learner import ArraySplit, init_model, state_arrays
+
+MAX_VAL_FRAMES_PER_SILO = 256  # per-silo view: first N held-out frames of each silo (bounds eval cost)
+
+
+@dataclass
+class CoordinatorRecord:
+    """The coordinator's row for one round."""
+
+    round: int
+    cycle_time_ms: float = float("nan")
+    t_wait: float = 0.0
+    t_aggregate: float = 0.0
+    t_eval: float = 0.0
+    heard: list[int] = field(default_factory=list)
+    missed: dict[str, str] = field(default_factory=dict)
+    rmse: float | None = None                      # whole test set (the last round, or every eval with eval_frames 0)
+    mae: float | None = None
+    curve_rmse: float | None = None                # the fixed evaluation subset: the convergence curve's point
+    curve_mae: float | None = None
+    curve_frames: int | None = None
+    per_silo_rmse: list[float] | None = None      # global model on each silo's own held-out frames
+    per_silo_rmse_std: float | None = None
+    per_silo_rmse_range: float | None = None       # max - min over silos
+    global_hash: str = ""
+    rejected: dict[str, int] = field(default_factory=dict)
+    bytes_rx: int = 0
+    bytes_tx: int = 0
+
+    def as_row(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def score_per_silo(model: Any, val_splits: list[Any], record: CoordinatorRecord) -> None:
+    """RMSE of ``model`` (already loaded) on each silo's held-out frames, and its spread.
+
+    The paper's claim that CDL is less biased towards any one silo is a claim about this
+    spread: std and max - min over silos of the per-silo RMSE. Empty splits score NaN and
+    are left out of the spread.
+    """
+    if not val_splits:
+        return
+    per_silo = []
+    for split in val_splits:
+        n = min(len(split.labels), MAX_VAL_FRAMES_PER_SILO)
+        if n == 0:
+            per_silo.append(float("nan"))
+            continue
+        per_silo.append(scores(predict(model, split.images[:n]), split.labels[:n]).rmse)
+    finite = [v for v in per_silo if np.isfinite(v)]
+    record.per_silo_rmse = per_silo
+    if finite:
+        record.per_silo_rmse_std = float(np.std(finite))
+        record.per_silo_rmse_range = float(max(finite) - min(finite))
+
+
+def curve_subset(test_split: Any, eval_frames: int) -> Any:
+    """The frames every curve point is scored on: at most ``eval_frames``, evenly strided."""
+    total = len(test_split.labels)
+    if eval_frames <= 0 or total <= eval_frames:
+        return test_split
+    index = np.linspace(0, total - 1, eval_frames).round().astype(np.int64)
+    return ArraySplit(np.asarray(test_split.images[index]), np.asarray(test_split.labels[index]))
+
+
+class Evaluator:
+    """Scores states on the curve subset and, when asked, the whole test set and each silo's frames."""
+
+    def __init__(self, config: RunConfig, image_size: int, test_split: Any, val_splits: list[Any]) -> None:
+        self.config = config
+        self.model = init_model(config.model, image_size, config.seed)
+        self.test_split = test_split
+        self.subset = curve_subset(test_split, config.eval_frames)
+        self.val_splits = val_splits
+
+    def is_eval_round(self, round_k: int) -> bool:
+        return round_k % self.config.eval_every == 0 or round_k == self.config.rounds - 1
+
+    def score(self, state: dict[str, np.ndarray], record: CoordinatorRecord, clock: Callable[[], float]) -> None:
+        start = clock()
+        curve = evaluate_state(self.model, state, self.subset)
+        record.curve_rmse, record.curve_mae, record.curve_frames = curve.rmse, curve.mae, curve.count
+        if self.subset is self.test_split:
+            record.rmse, record.mae = curve.rmse, curve.mae
+        elif record.round >= self.config.rounds - 1:
+            full = evaluate_state(self.model, state, self.test_split)
+            record.rmse, record.mae = full.rmse, full.mae
+        score_per_silo(self.model, self.val_splits, record)
+        record.t_eval = clock() - start
+
+
+class Coordinator:
+    """Shared state of the SFL server and the DFL observer: the channel, inboxes, evaluation,
+    the cycle-time clock. ``overlay``: the run's overlay under the delay model (SFL's star),
+    for --emulate-wan."""
+
+    def __init__(self, config: RunConfig, bus: Bus, image_size: int, secret: bytes, test_split: Any,
+                 on_record: Callable[[CoordinatorRecord], None] | None = None,
+                 clock: Callable[[], float] = time.perf_counter, overlay: Any = None,
+                 val_splits: list[Any] | None = None, checkpoints: Any = None) -> None:
+        self.config = config
+        self.checkpoints = checkpoints  # folder of the role's checkpoints (SFL server); None: none
+        self.overlay = overlay
+        self.bus = bus
+        self.secret = secret
+        self.on_record = on_record
+        self.clock = clock
+        self.num_silos = config.silos
+        self.evaluator = Evaluator(config, image_size, test_split, val_splits or [])
+        self.model = self.evaluator.model
+        self.global_state = state_arrays(self.model)
+        transit = self._transit_ms if config.bus.emulate_wan and overlay is not None else None
+        self.channel = Channel(bus, secret, config.run_id, keys.COORDINATOR, transit_ms=transit, clock=clock)
+        self.weights_inbox: Inbox | None = None
+        self.metrics_inbox: Inbox | None = None
+        self.liveness: Liveness | None = None
+        self.records: list[CoordinatorRecord] = []
+        self.silo_rows: dict[int, dict[int, dict]] = {}
+        self._last_done_ns: int | None = None
+        self._start_round = 0
+
+    def all_silos(self) -> set[str]:
+        return {keys.silo_name(i) for i in range(self.num_silos)}
+
+    def is_eval_round(self, round_k: int) -> bool:
+        return self.evaluator.is_eval_round(round_k)
+
+    # -- hooks of the roles ------------------------------------------------------------------
+    def _weights_inbox(self) -> Inbox:
+        raise NotImplementedError
+
+    def _transit_ms(self, sender: str) -> float:
+        return 0.0
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def join(self) -> None:
+        run = self.config.run_id
+        self.weights_inbox = self._weights_inbox()
+        self.metrics_inbox = self.channel.inbox(keys.metrics_all(run), "metrics", expected_shapes={},
+                                                window_rounds=max(2, self.num_silos, self.config.rounds + 1))
+        self.bus.declare_alive(keys.alive(run, "coordinator", "0"))
+        self.bus.alive(keys.alive_all(run))  # start tracking every token of the run now
+        self.liveness = Liveness(self.bus, run, self.num_silos)
+
+    def wait_for_silos(self, timeout_s: float) -> set[str]:
+        """Block until every silo is up or timeout; returns those that are.
+
+        Up: it holds its liveliness token (it has subscribed), or we already heard from it;
+        the latter covers a lost token event, and a silo of a small run on a loaded machine
+        that finished and left while we were still starting."""
+        run = self.config.run_id
+        end = time.monotonic() + timeout_s
+        while True:
+            alive = alive_silos(self.bus, run)
+            heard = (set(self.metrics_inbox.newest) | set(self.weights_inbox.newest)) & self.all_silos()
+            up = alive | heard
+            remaining = end - time.monotonic()
+            if up >= self.all_silos() or remaining <= 0:
+                self.liveness()  # those up now count as seen: if they vanish later, they are dead
+                return up
+            tokens = {keys.alive(run, "silo", str(keys.silo_id_of(s))) for s in self.all_silos() - up}
+            self.bus.wait_for_alive(tokens, min(3.0, remaining))
+
+    def advance_to(self, round_k: int) -> None:
+        """A resumed run starts at ``round_k``: drop what is buffered for earlier rounds."""
+        self._start_round = round_k
+        self.weights_inbox.advance(round_k)
+        self.metrics_inbox.advance(round_k)
+
+    def start_clock(self) -> None:
+        """Round 0's cycle is timed from here (every silo has joined)."""
+        self._last_done_ns = time.time_ns()
+
+    # -- the driver's hooks -------------------------------------------------------------------
+    def catch_up(self, round_k: int) -> int:
+        return round_k
+
+    def open_round(self, round_k: int) -> None:
+        """The coordinator opens every round (SFL: the broadcast); the observer has nothing to say."""
+
+    def after_round(self, round_k: int) -> None:
+        """Per-round bookkeeping after the round closed (SFL: the server's checkpoint)."""
+
+    def finish(self, rounds: int) -> None:
+        """After the last round (SFL: the final global model)."""
+
+    # -- shared steps of a round ----------------------------------------------------------------
+    def _alive(self) -> set[str]:
+        return self.liveness()
+
+    def _collect_metrics(self, round_k: int, record: CoordinatorRecord, deadline_s: float) -> None:
+        """Gather every silo's round-k row; the cycle ends when the last silo finished round k.
+
+        Cycle time = (latest silo end of round k) - (latest silo end of round k-1), from the
+        silos' own end stamps, so the observer's evaluation time does not distort it.
+        """
+        got = self.metrics_inbox.wait(round_k, self.all_silos(), deadline_s, alive=self._alive)
+        ends = []
+        for sender, message in got.items():
+            self.silo_rows.setdefault(keys.silo_id_of(sender), {})[round_k] = dict(message.meta)
+            end_ns = message.meta.get("end_ns")
+            if isinstance(end_ns, int) and end_ns > 0:
+                ends.append(end_ns)
+        done_ns = max(ends) if ends else time.time_ns()
+        if self._last_done_ns is not None:
+            record.cycle_time_ms = (done_ns - self._last_done_ns) / 1e6
+        self._last_done_ns = done_ns
+        self.metrics_inbox.advance(round_k + 1)
+
+    def _score(self, state: dict[str, np.ndarray], record: CoordinatorRecord) -> None:
+        self.evaluator.score(state, record, self.clock)
+
+    def _finish(self, record: CoordinatorRecord) -> CoordinatorRecord:
+        record.rejected = dict(self.weights_inbox.rejected + self.metrics_inbox.rejected)
+        self.records.append(record)
+        if self.on_record is not None:
+            self.on_record(record)
+        return record
+
+
+def val_splits_of(dataset: Any, silos: int) -> list[Any]:
+    """Each silo's own held-out frames (the per-silo view); [] for a dataset without them."""
+    if not hasattr(dataset, "val"):
+        return []
+    return [dataset.val(i) for i in range(min(silos, getattr(dataset, "num_silos", silos)))]
+
+
+def baselines(dataset: Any) -> dict[str, dict[str, float]]:
+    """Random and Constant on the test set, from the union of the silos' training labels."""
+    from silo.evaluate import constant_baseline, random_baseline
+
+    train = dataset.union_train().labels
+    test = dataset.test().labels
+    return {"random": random_baseline(train, test).as_dict(), "constant": constant_baseline(train, test).as_dict()}
+
+
+def write_run_facts(layout: Any, config: RunConfig, model: Any, dataset: Any, wall_s: float,
+                    backbone_hashes: dict[str, str], global_state: dict[str, np.ndarray]) -> None:
+    """The final global model and records/run.json (what the report reads besides the records)."""
+    from runtime.report import write_run_meta
+    from runtime.storage import save_arrays
+    from silo.aggregate import state_hash
+    from silo.learner import exchanged_float_count, run_parameter_count
+
+    save_arrays(layout.global_backbone, global_state,
+                {"model": config.model, "image_size": str(dataset.image_size), "run": config.run_id})
+    write_run_meta(layout, {
+        "params": run_parameter_count(model, config.algo), "exchanged_floats": exchanged_float_count(model),
+        "wall_s": wall_s, "image_size": dataset.image_size, "test_frames": len(dataset.test().labels),
+        "baselines": baselines(dataset), "backbone_hashes": backbone_hashes, "global_hash": state_hash(global_state),
+    })

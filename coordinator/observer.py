@@ -1,0 +1,48 @@
+"""The DFL observer: times every cycle and evaluates the average backbone on evaluation rounds.
+
+In DFL nobody aggregates centrally; the "global model" the paper reports is the average
+of every silo's backbone, computed here every ``eval_every`` rounds from the silos' own
+round-k messages (only evaluation rounds are buffered, so the observer may lag).
+"""
+
+from __future__ import annotations
+
+from coordinator.base import Coordinator, CoordinatorRecord
+from proto import keys
+from proto.inbox import Inbox
+from silo.aggregate import average, state_hash
+from silo.learner import tensor_specs
+
+
+class DflObserver(Coordinator):
+    """Decentralized FL: watches, never sends weights."""
+
+    def _weights_inbox(self) -> Inbox:
+        return self.channel.inbox(keys.weights_all(self.config.run_id), "weights",
+                                  expected_shapes=tensor_specs(self.model),
+                                  window_rounds=self.config.rounds + 1, admit_round=self.is_eval_round)
+
+    def close_round(self, round_k: int, deadline_s: float | None = None) -> CoordinatorRecord:
+        return self.observe(round_k, deadline_s)
+
+    def observe(self, round_k: int, deadline_s: float | None = None) -> CoordinatorRecord:
+        record = CoordinatorRecord(round_k)
+        deadline = self.config.bus.deadline_s if deadline_s is None else deadline_s
+        start = self.clock()
+        if self.is_eval_round(round_k):
+            self.weights_inbox.advance(round_k)
+            got = self.weights_inbox.wait(round_k, self.all_silos(), deadline, alive=self._alive)
+            record.bytes_rx = sum(m.nbytes for m in got.values())
+            record.heard = sorted(keys.silo_id_of(s) for s in got)
+            states = {keys.silo_id_of(s): m.tensors for s, m in got.items()}
+            record.t_wait = self.clock() - start
+            if states:
+                start = self.clock()
+                mean_state = average(states)
+                record.t_aggregate = self.clock() - start
+                record.global_hash = state_hash(mean_state)
+                self.global_state = mean_state
+                self._score(mean_state, record)
+            self.weights_inbox.advance(round_k + 1)
+        self._collect_metrics(round_k, record, deadline)
+        return self._finish(record)

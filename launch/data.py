@@ -1,0 +1,51 @@
+"""The data a run starts from when it names none: the built-in synthetic sets, built once.
+
+Generated sets live in the cache folder (``$FEDCDL_CACHE``, default ``~/.cache/fedcdl``),
+named by every parameter that shapes them, so `fedcdl run`, `fedcdl demo`, `fedcdl prepare`
+and `fedcdl table` share one copy of each and never mistake one set for another.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+DATA_SEED = 0  # the synthetic set is the same for every run seed; seeds vary initialisation and sampling
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("FEDCDL_CACHE", Path.home() / ".cache" / "fedcdl"))
+
+
+def topology_silos(topology: str) -> int:
+    from topologies import load_underlay
+
+    return load_underlay(topology).num_silos
+
+
+def synthetic_name(preset: str, silos: int, image_size: int, iid: bool = False, seed: int = DATA_SEED,
+                   **overrides: Any) -> str:
+    extra = "".join(f"-{key}{overrides[key]}" for key in sorted(overrides))
+    return f"synthetic-{preset}-{silos}silos-{image_size}px-{'iid' if iid else 'noniid'}{extra}-seed{seed}"
+
+
+def synthetic_dataset(preset: str, silos: int, image_size: int | None = None, iid: bool = False,
+                      seed: int = DATA_SEED, cache_dir: Path | None = None, build: bool = True,
+                      announce: Callable[[str], None] | None = None, **overrides: Any) -> Path:
+    """The built-in synthetic driving set of ``preset`` for ``silos`` silos, generated into the
+    cache on first use (``build=False``: only its path). ``overrides``: per_silo, test_size, ..."""
+    from silo.data import SYNTH_PRESETS, synthesize
+
+    if preset not in SYNTH_PRESETS:
+        raise ValueError(f"unknown synthetic preset {preset!r}; known: {', '.join(SYNTH_PRESETS)}")
+    kwargs = dict(SYNTH_PRESETS[preset])
+    image_size = kwargs["image_size"] if image_size is None else image_size
+    kwargs.update(overrides, silos=silos, image_size=image_size, seed=seed, iid=iid)
+    path = (cache_dir or default_cache_dir()) / synthetic_name(preset, silos, image_size, iid, seed, **overrides)
+    if build and not (path / "manifest.json").exists():
+        if announce is not None:
+            announce(f"generating the built-in synthetic driving set -> {path}")
+        synthesize(path, preset=preset, **kwargs)
+    return path

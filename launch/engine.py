@@ -1,0 +1,107 @@
+"""In-process runs: every silo and the coordinator on one in-memory bus, in lockstep.
+
+The roles are the very objects a Zenoh run puts in separate processes (silo.roles,
+coordinator.roles) and the loop is the same round driver (runtime.driver); only the bus
+and the scheduling differ, so a seeded run gives the same weights here and over Zenoh.
+CLL trains one model on the union of the silos' data (coordinator.central).
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from collections.abc import Callable
+from typing import Any
+
+from coordinator.base import CoordinatorRecord, val_splits_of, write_run_facts
+from coordinator.central import CentralLearner
+from coordinator.roles import coordinator_role
+from proto.memory_bus import MemoryHub
+from runtime.driver import drive
+from runtime.records import JsonlWriter
+from runtime.report import finalize
+from runtime.rundir import RunDir
+from runtime.session import build_run_overlay
+from runtime.settings import RunConfig
+from silo.learner import configure_torch, exchanged_float_count, init_model
+from silo.roles import silo_role
+
+Progress = Callable[[int, CoordinatorRecord | None], None]
+
+
+def open_run_data(config: RunConfig) -> Any:
+    """The run's dataset, checked against the topology's silo count."""
+    from silo.data import open_dataset
+
+    if not config.data:
+        raise ValueError("[run] data: no dataset given (use --data DIR or let `fedcdl run` build the default)")
+    dataset = open_dataset(config.data)
+    if config.mode != "cll" and dataset.num_silos != config.silos:
+        raise ValueError(f"{config.data}: dataset has {dataset.num_silos} silos, "
+                         f"topology {config.topology} has {config.silos}")
+    return dataset
+
+
+def run_memory(config: RunConfig, run_dir: RunDir, progress: Progress | None = None,
+               dataset: Any = None) -> dict[str, Any]:
+    """A whole SFL or DFL run on the in-memory bus; writes the run directory, returns the summary.
+
+    ``dataset`` (anything with ``train(i)``, ``test()``, ``union_train()``, ``image_size``)
+    overrides ``config.data``; tests pass small in-memory sets this way.
+    """
+    configure_torch()
+    started = time.perf_counter()
+    dataset = dataset if dataset is not None else open_run_data(config)
+    image_size = dataset.image_size
+    secret = secrets.token_bytes(32)
+    hub = MemoryHub()
+    writers = {i: JsonlWriter(run_dir.silo_records(i), truncate=True) for i in range(config.silos)}
+    coord_writer = JsonlWriter(run_dir.coordinator_records, truncate=True)
+    try:
+        overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, image_size, config.seed)))
+        silos = []
+        for i in range(config.silos):
+            silo = silo_role(config.mode)(config, i, dataset.train(i), image_size, secret, overlay,
+                                          on_record=lambda rec, w=writers[i]: w.write(rec.as_row()))
+            silo.connect(hub.endpoint())
+            silos.append(silo)
+        coordinator = coordinator_role(config.mode)(
+            config, hub.endpoint(), image_size, secret, dataset.test(),
+            on_record=lambda rec: coord_writer.write(rec.as_row()),
+            overlay=overlay if config.mode == "sfl" else None, val_splits=val_splits_of(dataset, config.silos))
+        coordinator.join()
+        for silo in silos:
+            silo.join()
+        coordinator.start_clock()
+        drive(silos, coordinator, config.rounds, progress=progress)
+        hashes = {}
+        for silo in silos:
+            silo.save_backbone(run_dir.backbone(silo.silo_id))
+            hashes[str(silo.silo_id)] = silo.final_hash()
+        write_run_facts(run_dir, config, coordinator.model, dataset, time.perf_counter() - started, hashes,
+                        coordinator.global_state)
+    finally:
+        for writer in writers.values():
+            writer.close()
+        coord_writer.close()
+    return finalize(run_dir)
+
+
+def run_cll(config: RunConfig, run_dir: RunDir, progress: Progress | None = None,
+            dataset: Any = None) -> dict[str, Any]:
+    """Centralized local learning (coordinator.central), driven like every other run."""
+    from silo.aggregate import state_hash
+
+    configure_torch()
+    started = time.perf_counter()
+    dataset = dataset if dataset is not None else open_run_data(config)
+    val_splits = val_splits_of(dataset, getattr(dataset, "num_silos", config.silos))
+    with JsonlWriter(run_dir.coordinator_records, truncate=True) as coord_writer, \
+            JsonlWriter(run_dir.silo_records(0), truncate=True) as silo_writer:
+        central = CentralLearner(config, dataset, val_splits, on_record=lambda rec: coord_writer.write(rec.as_row()),
+                                 on_step_row=silo_writer.write)
+        drive([], central, config.rounds, progress=progress)
+    state = central.global_state
+    write_run_facts(run_dir, config, central.learner.backbone, dataset, time.perf_counter() - started,
+                    {"0": state_hash(state)}, state)
+    return finalize(run_dir)

@@ -1,0 +1,175 @@
+"""Start many silo processes of one run cheaply: import once, then fork one child per silo.
+
+    python -m launch.forkserver --run-dir D --ids 0-78 [--resume]
+
+Each silo is still its own OS process running :func:`silo.process.main` (the code path of
+``fedcdl silo --run-dir D --id I``) with its own Zenoh session, opened after the fork. What
+the fork saves is the start-up: importing torch, zenoh, numpy and the topologies package
+costs about 2 s of CPU per interpreter, so 79 fresh interpreters on 2 cores spend over a
+minute importing before any silo trains, and each keeps a private copy of what the imports
+built. Forked children share those pages copy-on-write, and the overlay (Dijkstra,
+Christofides, consensus matrices) is built once here instead of once per silo.
+
+Protocol with the launcher (one line each, on stdout): ``pid <name> <pid>`` when a child
+is started, ``exit <name> <status>`` when it has been reaped (status as in
+``subprocess``: negative for a signal). SIGTERM is forwarded to every live child. Each
+child's stdout and stderr go to ``RUN_DIR/logs/<name><suffix>.log`` and it gets SIGTERM if
+this server dies (PR_SET_PDEATHSIG).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+GRACE_S = 5.0
+
+
+def parse_ids(text: str) -> list[int]:
+    ids: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            ids.extend(range(int(lo), int(hi) + 1))
+        elif part:
+            ids.append(int(part))
+    return ids
+
+
+def warm_up(run_dir: Path) -> None:
+    """Import what every silo needs and build the run's overlay once, before forking."""
+    import numpy  # noqa: F401
+    import torch  # noqa: F401
+    # imported lazily by torch.use_deterministic_algorithms and by every optimizer's
+    # constructor: 1.1 s of CPU and private pages in each child unless imported here, once
+    import torch._dynamo  # noqa: F401
+    import torch._inductor.config  # noqa: F401
+    import zenoh  # noqa: F401
+
+    from proto.zenoh_bus import ZenohBus  # noqa: F401
+    from runtime.rundir import RunDir
+    from runtime.session import build_run_overlay
+    from runtime.settings import RunConfig
+    from silo import process, roles  # noqa: F401
+    from silo.data import open_dataset
+    from silo.learner import exchanged_float_count, init_model
+
+    layout = RunDir(run_dir)
+    config = RunConfig.load(layout.config)
+    dataset = open_dataset(config.data)
+    overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0)))
+    if overlay is not None:
+        process.PREBUILT_OVERLAYS[str(layout.root)] = overlay
+
+
+def _child(run_dir: Path, silo_id: int, resume: bool, log_path: Path) -> None:
+    """In the forked child: own log, die with the server, run the silo, never return."""
+    code = 1
+    try:
+        with contextlib.suppress(Exception):
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
+        devnull = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(devnull, 0)
+        os.close(devnull)
+        sys.stdout = os.fdopen(1, "w", buffering=1)
+        sys.stderr = os.fdopen(2, "w", buffering=1)
+        from silo.process import main
+
+        code = main(run_dir, silo_id, resume)
+    except BaseException:  # noqa: BLE001 - a child must never return into the server loop
+        import traceback
+
+        traceback.print_exc()
+    finally:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+        os._exit(code if isinstance(code, int) else 1)
+
+
+def _status(raw: int) -> int:
+    return -os.WTERMSIG(raw) if os.WIFSIGNALED(raw) else os.WEXITSTATUS(raw)
+
+
+def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger_s: float = 0.0) -> int:
+    began = time.monotonic()
+    warm_up(run_dir)
+    print(f"warm-up {time.monotonic() - began:.2f} s", file=sys.stderr, flush=True)
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    children: dict[int, str] = {}
+    stopping: list[int] = []
+
+    def on_term(signum, _frame):
+        stopping.append(signum)
+        for pid in list(children):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGTERM)
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
+    out = sys.stdout
+    import gc
+
+    gc.collect()
+    gc.freeze()  # the children's collector never touches (so never copies) what the imports built
+    for silo_id in ids:
+        if stopping:
+            break
+        name = f"silo-{silo_id}"
+        out.flush()
+        pid = os.fork()
+        if pid == 0:
+            _child(run_dir, silo_id, resume, logs / f"{name}{suffix}.log")
+        children[pid] = name
+        print(f"pid {name} {pid}", file=out, flush=True)
+        if stagger_s:
+            time.sleep(stagger_s)
+    deadline = None
+    while children:
+        if stopping and deadline is None:
+            deadline = time.monotonic() + GRACE_S
+        try:
+            pid, raw = os.waitpid(-1, os.WNOHANG if deadline else 0)
+        except ChildProcessError:
+            break
+        except InterruptedError:
+            continue
+        if pid == 0:
+            if deadline and time.monotonic() > deadline:
+                for left in list(children):
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(left, signal.SIGKILL)
+                deadline = time.monotonic() + GRACE_S
+            time.sleep(0.05)
+            continue
+        name = children.pop(pid, None)
+        if name is not None:
+            print(f"exit {name} {_status(raw)}", file=out, flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run-dir", type=Path, required=True)
+    parser.add_argument("--ids", required=True, help="silo ids, e.g. 0-78 or 0,2,5")
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--log-suffix", default="")
+    args = parser.parse_args(argv)
+    return serve(args.run_dir, parse_ids(args.ids), args.resume, args.log_suffix)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

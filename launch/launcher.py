@@ -1,0 +1,317 @@
+"""Launch a Zenoh run locally: the coordinator and N silos as separate OS processes.
+
+Each child is a fresh interpreter running the very command an operator (or a compose
+service) runs: ``fedcdl coordinator --run-dir D`` and ``fedcdl silo --run-dir D --id I``.
+Children die with the launcher (PR_SET_PDEATHSIG on Linux, and SIGTERM on Ctrl-C /
+SIGTERM); a child that fails ends the run with a non-zero status naming it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+from runtime.records import read_jsonl
+from runtime.rundir import RunDir
+from runtime.session import EXIT_STARTUP_FAILED
+from runtime.settings import RunConfig
+from runtime.storage import atomic_write_json
+
+GRACE_S = 5.0
+
+
+def _die_with_parent() -> None:
+    """preexec_fn: ask the kernel to SIGTERM this child when the launcher dies (Linux)."""
+    with contextlib.suppress(Exception):
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+FEDCDL = [sys.executable, "-m", "cli"]  # the `fedcdl` console script, in this interpreter
+
+
+def child_command(role: str, run_dir: Path, silo_id: int | None = None, resume: bool = False) -> list[str]:
+    cmd = [*FEDCDL, role, "--run-dir", str(run_dir)]
+    if silo_id is not None:
+        cmd += ["--id", str(silo_id)]
+    if resume:
+        cmd.append("--resume")
+    return cmd
+
+
+def plan_resume(run_dir: RunDir, config: RunConfig) -> int:
+    """Fix the round a whole run restarts after: the newest round every silo has a checkpoint of.
+
+    Writes resume.json so every process loads the same round and the run continues as if it
+    had never stopped; returns that round (-1: start from scratch).
+    """
+    from runtime.checkpoint import latest_round
+
+    rounds = [latest_round(run_dir.checkpoints(f"silo-{i}")) for i in range(config.silos)]
+    if config.mode == "sfl":
+        rounds.append(latest_round(run_dir.checkpoints("coordinator")))
+    last = min((-1 if r is None else r) for r in rounds)
+    atomic_write_json(run_dir.resume_plan, {"last_completed_round": last, "planned_at": time.time()})
+    return last
+
+
+def big_run(config: RunConfig, cores: int | None = None) -> bool:
+    """Many more silos than cores (Exodus on a laptop): cap concurrent compute, fork the silos."""
+    cores = cores or os.cpu_count() or 1
+    return config.silos > max(16, 4 * cores)
+
+
+def fork_silos_wanted(config: RunConfig) -> bool:
+    """FEDCDL_LAUNCH=fork|exec forces the choice; otherwise fork for big runs only."""
+    choice = os.environ.get("FEDCDL_LAUNCH", "auto")
+    if choice not in ("auto", "fork", "exec"):
+        raise ValueError(f"FEDCDL_LAUNCH={choice!r}: use auto, fork or exec")
+    return choice == "fork" or (choice == "auto" and big_run(config))
+
+
+class ForkedChild:
+    """A silo forked by ``launch.forkserver``: the Popen subset the launcher uses, by pid.
+
+    Its exit status arrives as an ``exit`` line from the fork server (it is the server's
+    child, not ours); if the server goes away first, every child without one is reported
+    as killed (they get SIGTERM with it)."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        end = None if timeout is None else time.monotonic() + timeout
+        while self.returncode is None:
+            if end is not None and time.monotonic() >= end:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout or 0.0)
+            time.sleep(0.02)
+        return self.returncode
+
+    def send_signal(self, signum: int) -> None:
+        if self.returncode is None:
+            os.kill(self.pid, signum)
+
+    def kill(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            self.send_signal(signal.SIGKILL)
+
+
+class Children:
+    """The processes of one run, by name (``coordinator``, ``silo-<i>``)."""
+
+    def __init__(self) -> None:
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs: list[Any] = []
+
+    def start(self, name: str, cmd: list[str], log_path: Path, env: dict[str, str]) -> subprocess.Popen:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = open(log_path, "wb")
+        self._logs.append(log)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=env, preexec_fn=_die_with_parent)
+        self.procs[name] = proc
+        return proc
+
+    def start_forked(self, ids: list[int], run_dir: Path, log_path: Path, env: dict[str, str],
+                     resume: bool = False, suffix: str = "", timeout_s: float = 600.0) -> None:
+        """Start silos ``ids`` through one ``launch.forkserver`` process; returns once all are forked."""
+        import threading
+
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = open(log_path, "wb")
+        self._logs.append(log)
+        cmd = [sys.executable, "-m", "launch.forkserver", "--run-dir", str(run_dir),
+               "--ids", ",".join(map(str, ids)), "--log-suffix", suffix] + (["--resume"] if resume else [])
+        server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL,
+                                  env=env, preexec_fn=_die_with_parent)
+        self.procs["forkserver"] = server
+        started = threading.Event()
+        forked: dict[str, ForkedChild] = {}
+
+        def read() -> None:
+            assert server.stdout is not None
+            for line in server.stdout:
+                parts = line.decode(errors="replace").split()
+                if len(parts) == 3 and parts[0] == "pid":
+                    forked[parts[1]] = self.procs[parts[1]] = ForkedChild(int(parts[2]))
+                    if len(forked) == len(ids):
+                        started.set()
+                elif len(parts) == 3 and parts[0] == "exit" and parts[1] in forked:
+                    forked[parts[1]].returncode = int(parts[2])
+            server.wait()
+            for child in forked.values():
+                if child.returncode is None:
+                    child.returncode = -signal.SIGTERM
+            started.set()
+
+        threading.Thread(target=read, name="forkserver-reader", daemon=True).start()
+        if not started.wait(timeout_s) or len(forked) != len(ids):
+            raise RuntimeError(f"the fork server started {len(forked)} of {len(ids)} silos (log {log_path})")
+
+    def pids(self) -> dict[str, int]:
+        return {name: proc.pid for name, proc in self.procs.items()}
+
+    def failed(self) -> list[tuple[str, int]]:
+        return [(name, proc.returncode) for name, proc in self.procs.items()
+                if proc.returncode is not None and proc.returncode != 0]
+
+    def running(self) -> list[str]:
+        return [name for name, proc in self.procs.items() if proc.poll() is None]
+
+    def stop_all(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.send_signal(signal.SIGTERM)
+        end = time.monotonic() + GRACE_S
+        for proc in self.procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=max(0.0, end - time.monotonic()))
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.kill()
+                proc.wait()
+        for log in self._logs:
+            log.close()
+
+
+def prepare(run_dir: RunDir, config: RunConfig) -> RunConfig:
+    """Pick the ports, write config.toml and the secret: everything a child needs to start."""
+    bus = config.bus
+    if bus.zenoh_mode == "peer" and bus.base_port == 0:
+        from proto.zenoh_bus import free_port_range
+
+        bus = dataclasses.replace(bus, base_port=free_port_range(config.silos + 1, bus.host))
+    config = dataclasses.replace(config, bus=dataclasses.replace(bus, kind="zenoh")).validate()
+    if big_run(config):
+        # many silos per core: N steps at a time, and no 64 MB Zenoh shared-memory pool in each of
+        # 80 processes (5 GB of /dev/shm for 1.26 MB messages over loopback)
+        if not config.max_concurrent_compute:
+            config = dataclasses.replace(config, max_concurrent_compute=os.cpu_count() or 1)
+        config = dataclasses.replace(config, bus=dataclasses.replace(config.bus, shared_memory=False))
+    run_dir.create()
+    config.save(run_dir.config)
+    run_dir.write_secret()
+    return config
+
+
+Say = Callable[[str], None]
+"""Where the launcher's lines for the operator go (rich markup; the CLI prints them)."""
+
+
+def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], None] | None = None,
+           say: Say = print, poll_s: float = 0.2, resume: bool = False) -> tuple[int, dict[str, Any]]:
+    """Run every process of a Zenoh run to completion; returns (exit status, summary).
+
+    ``progress(k, record)`` is called for each coordinator record as it lands on disk.
+    A silo that dies does not stop the run (its peers stop waiting for it); the coordinator
+    dying does. Either way the exit status is non-zero and names who failed.
+    """
+    if resume:
+        last = plan_resume(run_dir, config)
+        say(f"resuming {run_dir.root} after round {last}")
+    else:
+        config = prepare(run_dir, config)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    if big_run(config):
+        # glibc: blocks >= 1 MB (activations, messages) are mmapped, so freeing them returns the
+        # memory at once instead of leaving every one of 80 processes at its peak; few arenas.
+        env.setdefault("MALLOC_MMAP_THRESHOLD_", str(2**20))
+        env.setdefault("MALLOC_ARENA_MAX", "2")
+    children = Children()
+    interrupted: list[int] = []
+
+    def on_signal(signum, _frame):
+        interrupted.append(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
+    try:
+        suffix = f".resume-{int(time.time())}" if resume else ""
+        children.start("coordinator", child_command("coordinator", run_dir.root, resume=resume),
+                       run_dir.logs / f"coordinator{suffix}.log", env)
+        if fork_silos_wanted(config):
+            children.start_forked(list(range(config.silos)), run_dir.root, run_dir.logs / f"forkserver{suffix}.log",
+                                  env, resume=resume, suffix=suffix)
+        else:
+            for i in range(config.silos):
+                children.start(f"silo-{i}", child_command("silo", run_dir.root, i, resume=resume),
+                               run_dir.logs / f"silo-{i}{suffix}.log", env)
+        atomic_write_json(run_dir.pids, {"launcher": os.getpid(), **children.pids()})
+        reported: set[str] = set()
+        seen = 0
+        while True:
+            if interrupted:
+                say(f"[yellow]signal {interrupted[0]}: stopping every process of the run[/]")
+                code = 128 + interrupted[0]
+                break
+            fatal = False
+            for name, rc in children.failed():
+                if name not in reported:
+                    reported.add(name)
+                    log_path = run_dir.logs / f"{name}{suffix}.log"
+                    # a silo that never joined is waited for by its peers: the run cannot go on
+                    stops = name == "coordinator" or rc == EXIT_STARTUP_FAILED
+                    fatal = fatal or stops
+                    what = "failed to start" if rc == EXIT_STARTUP_FAILED else "failed"
+                    say(f"[bold red]{name} {what}[/] (exit {rc}, log {log_path})"
+                        + (": stopping the run" if stops else ""))
+                    for line in _log_tail(log_path):
+                        say(f"  {name}| " + line.replace("[", "\\["))
+            if fatal:
+                code = 1
+                break
+            if progress is not None and run_dir.coordinator_records.exists():
+                rows = read_jsonl(run_dir.coordinator_records)
+                for row in rows[seen:]:
+                    progress(row["round"], SimpleNamespace(**row))
+                seen = len(rows)
+            if not children.running():
+                break
+            time.sleep(poll_s)
+    finally:
+        children.stop_all()
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        # the plan was for the processes started above; a silo restarted by hand later
+        # (fedcdl silo --resume) must load its own newest checkpoint, not this round
+        run_dir.resume_plan.unlink(missing_ok=True)
+    failed = dict(children.failed())
+    atomic_write_json(run_dir.records / "failures.json", failed)
+    if code != 0 or not run_dir.summary.exists():
+        return code or 1, {}
+    from runtime.report import finalize
+
+    summary = finalize(run_dir)  # again, now that the launcher knows who failed
+    if failed:
+        say(f"[bold red]failed processes:[/] {', '.join(f'{n} (exit {rc})' for n, rc in failed.items())}")
+        return 1, summary
+    return 0, summary
+
+
+def _log_tail(path: Path, lines: int = 6) -> list[str]:
+    """The last lines of a child's log, so a failure is readable without opening it."""
+    try:
+        with open(path, "rb") as log:
+            log.seek(0, os.SEEK_END)
+            log.seek(max(0, log.tell() - 8192))
+            text = log.read().decode(errors="replace")
+    except OSError:
+        return []
+    return [line for line in text.splitlines() if line.strip()][-lines:]

@@ -1,0 +1,541 @@
+"""The paper's tables as experiment files: rows of real runs, a scale, seeds, and the written table.
+
+An experiment file (``experiments/*.toml``)::
+
+    [table]      name, title, note, and run settings every row shares (topology, algo, ...)
+    [scale.<s>]  the data set (data_preset, image_size, per_silo, test_size) and run settings
+                 (rounds, batch_size, lr, local_steps, eval_every, deadline_s, bus, ...)
+    [[row]]      name, method, scheme, data (noniid | iid), baseline (random | constant: no
+                 run, read from the summaries), paper_params, reported = {rmse = [...],
+                 mae = [...], cycle_ms = ...} (the paper's numbers: Udacity+, Gazebo, Carla),
+                 and the row's run settings (mode, algo, model, overlay, codec, mu, beta, ...)
+    [row.<s>]    per-scale settings of that row (e.g. fewer VGG-16 rounds)
+
+Run settings are any key of the run configuration (runtime/settings.py; ``mu`` and ``bus``
+are accepted for ``fedprox_mu`` and ``bus.kind``); a row's configuration is the defaults
+with, in order, the table's, the scale's, the row's and the row's per-scale settings
+applied (``RunConfig.with_overrides``): nothing here has defaults of its own.
+
+Each (row, seed) is one run directory ``<out>/<table>/<scale>/<row>-s<seed>/``; one with a
+summary.json is finished and is kept and skipped when the table is run again. The table
+itself (``<out>/<table>-<scale>.md`` / ``.csv`` / ``-convergence.png`` / ``-per_silo.png``)
+is rebuilt from those summaries alone.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import logging
+import math
+import os
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from launch.data import DATA_SEED, synthetic_dataset
+from runtime.plots import save_png
+from runtime.rundir import RunDir
+from runtime.settings import ConfigError, RunConfig, read_toml
+
+log = logging.getLogger(__name__)
+
+SCALES = ("smoke", "small", "paper")
+DATA_VARIANTS = ("noniid", "iid")
+BASELINES = ("random", "constant")
+DATA_KEYS = {"data_preset": str, "image_size": int, "per_silo": int, "test_size": int}
+ROW_KEYS = {"name", "method", "scheme", "data", "baseline", "paper_params", "reported"}
+TABLE_KEYS = {"name", "title", "note"}
+SETTING_ALIASES = {"mu": "fedprox_mu", "bus": "bus.kind"}
+
+
+class TableError(ValueError):
+    """An experiment file is malformed; the message names the file, the row and the key."""
+
+
+def _run_settings(values: dict[str, Any], where: str) -> dict[str, Any]:
+    """The run-setting keys of a TOML table, checked against the run configuration."""
+    settings = {SETTING_ALIASES.get(key, key): value for key, value in values.items()}
+    try:
+        RunConfig().with_overrides(where=where, **settings)
+    except ConfigError as err:
+        raise TableError(str(err)) from None
+    return settings
+
+
+def _data_settings(values: dict[str, Any], where: str) -> dict[str, Any]:
+    out = {}
+    for key, value in values.items():
+        kind = DATA_KEYS[key]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise TableError(f"{where} {key}: expected {kind.__name__}, got {value!r}")
+        out[key] = value
+    return out
+
+
+def _split(values: Any, where: str, own: set[str]) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """(own keys, data-set keys, run settings) of one TOML table."""
+    if not isinstance(values, dict):
+        raise TableError(f"{where}: expected a table")
+    own_values = {k: v for k, v in values.items() if k in own}
+    data = _data_settings({k: v for k, v in values.items() if k in DATA_KEYS}, where)
+    settings = _run_settings({k: v for k, v in values.items() if k not in own and k not in DATA_KEYS}, where)
+    return own_values, data, settings
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str
+    method: str
+    scheme: str = "-"
+    data: str = "noniid"
+    baseline: str = ""
+    paper_params: int | None = None
+    reported: dict[str, Any] = field(default_factory=dict)  # the paper's numbers: rmse/mae per dataset, cycle_ms
+    settings: dict[str, Any] = field(default_factory=dict)  # the row's run settings
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)  # per scale: data keys and settings
+
+    @property
+    def is_baseline(self) -> bool:
+        return bool(self.baseline)
+
+
+@dataclass(frozen=True)
+class Table:
+    name: str
+    title: str
+    path: Path
+    rows: tuple[Row, ...]
+    scales: dict[str, dict[str, Any]]
+    note: str = ""
+    settings: dict[str, Any] = field(default_factory=dict)  # run settings every row shares
+
+    def scale(self, row: Row, scale: str) -> dict[str, Any]:
+        """The scale's keys (data set and run settings) with the row's for that scale applied."""
+        if scale not in self.scales:
+            raise TableError(f"{self.path}: no [scale.{scale}] section (has {sorted(self.scales)})")
+        settings = dict(self.scales[scale])
+        settings.update(row.overrides.get(scale, {}))
+        return settings
+
+    def base(self, row: Row) -> RunConfig:
+        """The row's configuration before any scale: defaults, the table's settings, the row's."""
+        return RunConfig().with_overrides(where=f"{self.path} row {row.name}", **{**self.settings, **row.settings})
+
+
+def load_table(path: str | Path) -> Table:
+    path = Path(path)
+    try:
+        data = read_toml(path, "experiment file")
+    except ConfigError as err:
+        raise TableError(str(err)) from None
+    head, head_data, table_settings = _split(data.get("table", {}), f"{path} [table]", TABLE_KEYS)
+    if head_data:
+        raise TableError(f"{path} [table]: data set keys {sorted(head_data)} belong in [scale.<s>]")
+    name = head.get("name", path.stem)
+    scales = {}
+    for s, values in data.get("scale", {}).items():
+        if s not in SCALES:
+            raise TableError(f"{path} [scale.{s}]: unknown scale; use {list(SCALES)}")
+        _, scale_data, scale_settings = _split(values, f"{path} [scale.{s}]", set())
+        scales[s] = {**scale_data, **scale_settings}
+    rows = []
+    for index, raw in enumerate(data.get("row", [])):
+        where = f"{path} row {index} ({raw.get('name', '?')})"
+        if "name" not in raw or "method" not in raw:
+            raise TableError(f"{where}: every row needs a name and a method")
+        if not isinstance(raw["name"], str) or not re.fullmatch(r"[A-Za-z0-9_.-]+", raw["name"]):
+            raise TableError(f"{where} name: use letters, digits, '_', '.', '-'")
+        overrides = {}
+        for s in SCALES:
+            if s in raw:
+                _, o_data, o_settings = _split(raw[s], f"{where} [{s}]", set())
+                overrides[s] = {**o_data, **o_settings}
+        own, row_data, row_settings = _split({k: v for k, v in raw.items() if k not in SCALES}, where, ROW_KEYS)
+        if row_data:
+            raise TableError(f"{where}: data set keys {sorted(row_data)} go in the row's per-scale tables")
+        row = Row(**own, settings=row_settings, overrides=overrides)
+        if row.data not in DATA_VARIANTS:
+            raise TableError(f"{where} data: {row.data!r} is not one of {list(DATA_VARIANTS)}")
+        if row.baseline and row.baseline not in BASELINES:
+            raise TableError(f"{where} baseline: {row.baseline!r} is not one of {list(BASELINES)}")
+        rows.append(row)
+    names = [r.name for r in rows]
+    if len(set(names)) != len(names):
+        raise TableError(f"{path}: row names must be unique")
+    return Table(name=name, title=head.get("title", name), path=path, rows=tuple(rows), scales=scales,
+                 note=head.get("note", ""), settings=table_settings)
+
+
+# --------------------------------------------------------------------------- row -> RunConfig
+
+def run_id_for(table: Table, row: Row, scale: str, seed: int) -> str:
+    return f"{table.name}-{scale}-{row.name}-s{seed}"
+
+
+def row_config(table: Table, row: Row, scale: str, seed: int, data: str | Path) -> RunConfig:
+    """The RunConfig of one row at one scale and seed, validated (the error names the row)."""
+    from launch.data import topology_silos
+    from silo.roles import check_methods
+
+    if row.is_baseline:
+        raise TableError(f"row {row.name}: a {row.baseline} baseline has no run")
+    where = f"{table.path} row {row.name} (scale {scale})"
+    settings = {k: v for k, v in table.scale(row, scale).items() if k not in DATA_KEYS}
+    try:
+        config = RunConfig().with_overrides(where=where, **{**table.settings, **row.settings, **settings})
+        config = config.with_overrides(where=where, run_id=run_id_for(table, row, scale, seed), seed=seed,
+                                       data=str(data), silos=topology_silos(config.topology))
+        check_methods(config)
+    except ConfigError as err:
+        raise TableError(str(err)) from None
+    return config
+
+
+def ensure_dataset(table: Table, row: Row, scale: str, cache_dir: Path, data: Path | None = None,
+                   data_iid: Path | None = None, build: bool = True) -> Path:
+    """The row's dataset: the one given (--data / --data-iid), else the synthetic set, built
+    once (``build=False``: only its path)."""
+    from launch.data import topology_silos
+
+    given = data_iid if row.data == "iid" else data
+    if given is not None:
+        return Path(given).resolve()
+    settings = table.scale(row, scale)
+    extra = {key: settings[key] for key in ("per_silo", "test_size") if key in settings}
+    return synthetic_dataset(settings.get("data_preset", "tiny"), topology_silos(table.base(row).topology),
+                             settings.get("image_size"), iid=row.data == "iid", seed=DATA_SEED,
+                             cache_dir=cache_dir, build=build, **extra)
+
+
+# --------------------------------------------------------------------------- running
+
+@dataclass
+class RowRun:
+    row: Row
+    seed: int
+    run_dir: Path
+    config: RunConfig | None = None
+
+    @property
+    def done(self) -> bool:
+        return (self.run_dir / "summary.json").exists()
+
+    @property
+    def lock_path(self) -> Path:
+        """Held by the process running this (row, seed); beside the run directory, which a
+        re-run deletes."""
+        return self.run_dir.with_name(f".{self.run_dir.name}.lock")
+
+
+def plan(table: Table, scale: str, seeds: list[int], out: Path) -> list[RowRun]:
+    root = out / table.name / scale
+    return [RowRun(row, seed, root / f"{row.name}-s{seed}") for row in table.rows if not row.is_baseline
+            for seed in seeds]
+
+
+def execute_run(config: RunConfig, run_dir: Path, progress: Callable[[int, Any], None] | None = None) -> dict:
+    """One run, over the bus its config names; a run that fails raises RuntimeError."""
+    import shutil
+
+    from launch.runner import execute
+
+    if run_dir.exists():  # an unfinished earlier attempt: start it over
+        shutil.rmtree(run_dir)
+    layout = RunDir(run_dir)
+    code, summary = execute(config, layout, progress, say=log.info)
+    if code != 0:
+        raise RuntimeError(f"{config.run_id}: run failed (exit {code}); logs in {layout.logs}")
+    return summary
+
+
+def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: Path,
+              data: Path | None = None, data_iid: Path | None = None,
+              on_start: Callable[[RowRun, int, int], None] | None = None,
+              on_round: Callable[[int, Any], None] | None = None,
+              on_done: Callable[[RowRun, dict | None, float], None] | None = None,
+              on_busy: Callable[[RowRun, str], None] | None = None) -> list[RowRun]:
+    """Run every unfinished (row, seed); finished ones (summary.json present) are kept.
+
+    Each (row, seed) is run under a lock file beside its run directory: a (row, seed) that
+    another process is running is left to it (``on_busy``), never started over under it, so
+    several ``fedcdl table`` processes on one file share out its rows."""
+    from runtime.slots import release_lock, try_lock
+
+    runs = plan(table, scale, seeds, out)
+    for index, run in enumerate(runs):
+        run.lock_path.parent.mkdir(parents=True, exist_ok=True)
+        lock = try_lock(run.lock_path, note=f"pid {os.getpid()}")
+        if lock is None:
+            holder = run.lock_path.read_text(errors="replace").strip() or "another process"
+            log.warning("%s s%d: being run by %s, left to it", run.row.name, run.seed, holder)
+            if on_busy is not None:
+                on_busy(run, holder)
+            continue
+        try:
+            if run.done:
+                wanted = row_config(table, run.row, scale, run.seed,
+                                    ensure_dataset(table, run.row, scale, cache_dir, data, data_iid, build=False))
+                stale = stale_reason(run.run_dir, wanted)
+                if stale is None:
+                    if on_done is not None:
+                        on_done(run, None, 0.0)
+                    continue
+                aside = run.run_dir.with_name(f"{run.run_dir.name}.stale-{time.strftime('%Y%m%d-%H%M%S')}")
+                run.run_dir.rename(aside)  # kept, not deleted: it was a real run, just not this one
+                log.warning("%s: finished under other settings (%s), moved to %s and run again",
+                            run.row.name, stale, aside)
+            path = ensure_dataset(table, run.row, scale, cache_dir, data, data_iid)
+            run.config = row_config(table, run.row, scale, run.seed, path)
+            if on_start is not None:
+                on_start(run, index, len(runs))
+            started = time.perf_counter()
+            summary = execute_run(run.config, run.run_dir, on_round)
+            if on_done is not None:
+                on_done(run, summary, time.perf_counter() - started)
+        finally:
+            release_lock(lock)
+    return runs
+
+
+def stale_reason(run_dir: Path, wanted: RunConfig) -> str | None:
+    """Why a finished run directory is not the run ``wanted`` describes (None: it is).
+
+    The experiment file may have changed since (rounds, batch, model, ...); the bus section
+    and the run id are the launcher's and the dataset is compared by name (it encodes its
+    settings), so a moved cache or a re-picked port does not count."""
+    try:
+        saved = RunConfig.load(run_dir / "config.toml")
+    except (OSError, ConfigError, ValueError) as err:
+        return f"config.toml unreadable: {err}"
+    a, b = dataclasses.asdict(saved), dataclasses.asdict(wanted)
+    for side in (a, b):
+        side.pop("bus", None)
+        side.pop("run_id", None)
+        side.pop("max_concurrent_compute", None)  # a machine knob the launcher sets, not the experiment
+        side["data"] = Path(str(side.get("data", ""))).name
+    changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    return None if not changed else "changed: " + ", ".join(changed)
+
+
+# --------------------------------------------------------------------------- the written table
+
+def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
+    clean = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    if not clean:
+        return None, None
+    return float(np.mean(clean)), float(np.std(clean))
+
+
+def _pm(mean: float | None, std: float | None, n: int, digits: int = 4) -> str:
+    """mean ± std over seeds; a single seed (or a baseline) shows no spread."""
+    if mean is None:
+        return "-"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}" if std is not None and n > 1 else f"{mean:.{digits}f}"
+
+
+def _num(value: float | None, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:,.{digits}f}"
+
+
+def paper_params_of(table: Table, row: Row) -> int | None:
+    if row.paper_params is not None:
+        return row.paper_params
+    if row.is_baseline:
+        return None
+    from silo.models import PAPER_PARAMS
+
+    from silo.objectives import objective_class
+
+    config = table.base(row)
+    base = PAPER_PARAMS.get(config.model)
+    return None if base is None else base * (2 if objective_class(config.algo).siamese else 1)
+
+
+def summaries_of(table: Table, scale: str, seeds: list[int], out: Path) -> dict[str, list[dict]]:
+    found: dict[str, list[dict]] = {}
+    for run in plan(table, scale, seeds, out):
+        if run.done:
+            found.setdefault(run.row.name, []).append(json.loads((run.run_dir / "summary.json").read_text()))
+    return found
+
+
+def table_rows(table: Table, scale: str, seeds: list[int], out: Path) -> list[dict[str, Any]]:
+    """One dict per row: the numbers the .md and .csv show (mean ± std over the seeds found)."""
+    found = summaries_of(table, scale, seeds, out)
+    any_summary = {variant: next((s for row in table.rows for s in found.get(row.name, [])
+                                  if row.data == variant), None) for variant in DATA_VARIANTS}
+    rows = []
+    for row in table.rows:
+        entry: dict[str, Any] = {"name": row.name, "method": row.method, "scheme": row.scheme,
+                                 "params_ours": None, "params_paper": paper_params_of(table, row), "seeds": 0,
+                                 "rmse_mean": None, "rmse_std": None, "mae_mean": None, "mae_std": None,
+                                 "per_silo_rmse_std": None, "per_silo_rmse_range": None,
+                                 "cycle_ms_measured": None, "cycle_ms_simulated": None, "bus": "-",
+                                 "bytes_per_round": None, "wall_s": None,
+                                 "paper_rmse": (row.reported.get("rmse") or [None])[0],
+                                 "paper_mae": (row.reported.get("mae") or [None])[0],
+                                 "paper_cycle_ms": row.reported.get("cycle_ms")}
+        if row.is_baseline:
+            source = any_summary.get(row.data) or any_summary["noniid"]
+            scores = (source or {}).get("baselines", {}).get(row.baseline)
+            if scores:
+                entry.update(rmse_mean=scores["rmse"], rmse_std=0.0, mae_mean=scores["mae"], mae_std=0.0,
+                             seeds=len(seeds), bus="-")
+            rows.append(entry)
+            continue
+        summaries = found.get(row.name, [])
+        entry["seeds"] = len(summaries)
+        if summaries:
+            entry["params_ours"] = summaries[0].get("params")
+            entry["rmse_mean"], entry["rmse_std"] = _mean_std([s.get("rmse") for s in summaries])
+            entry["mae_mean"], entry["mae_std"] = _mean_std([s.get("mae") for s in summaries])
+            entry["per_silo_rmse_std"], _ = _mean_std([s.get("per_silo_rmse_std") for s in summaries])
+            entry["per_silo_rmse_range"], _ = _mean_std([s.get("per_silo_rmse_range") for s in summaries])
+            entry["cycle_ms_measured"], _ = _mean_std([(s.get("cycle_time_ms_measured") or {}).get("mean")
+                                                       for s in summaries])
+            entry["cycle_ms_simulated"], _ = _mean_std([s.get("cycle_time_ms_simulated") for s in summaries])
+            entry["bytes_per_round"], _ = _mean_std([(s.get("bytes_per_round") or {}).get("silo_tx")
+                                                     for s in summaries])
+            entry["wall_s"], _ = _mean_std([s.get("wall_s") for s in summaries])
+            cll = table.base(row).mode == "cll"
+            entry["bus"] = summaries[0].get("bus", "-") if not cll else "-"
+            if cll:  # no communication: a CLL "cycle" is one training step (the paper shows none)
+                entry["cycle_ms_measured"] = None
+        rows.append(entry)
+    return rows
+
+
+CSV_COLUMNS = ["method", "scheme", "params_ours", "params_paper", "seeds", "rmse_mean", "rmse_std", "mae_mean",
+               "mae_std", "per_silo_rmse_std", "per_silo_rmse_range", "cycle_ms_measured", "bus",
+               "cycle_ms_simulated", "bytes_per_round", "wall_s", "paper_rmse", "paper_mae", "paper_cycle_ms"]
+
+
+def write_table(table: Table, scale: str, seeds: list[int], out: Path) -> dict[str, Path]:
+    """Write ``<out>/<table>-<scale>.md``, ``.csv`` and the convergence / per-silo PNGs."""
+    from runtime.storage import atomic_write_text
+
+    rows = table_rows(table, scale, seeds, out)
+    stem = out / f"{table.name}-{scale}"
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=["name", *CSV_COLUMNS], extrasaction="ignore")
+    writer.writeheader()
+    for entry in rows:
+        writer.writerow({k: ("" if v is None else v) for k, v in entry.items()})
+    paths = {"csv": atomic_write_text(stem.with_suffix(".csv"), buffer.getvalue())}
+    lines = [f"# {table.title} — scale `{scale}`", "",
+             f"Seeds {', '.join(map(str, seeds))}; mean ± std over seeds. RMSE/MAE of the global model on the "
+             "test set; per-silo spread = std (max-min) over silos of the global model's RMSE on each silo's "
+             "held-out frames. Measured cycle time: memory-bus runs step every silo in one process, one after "
+             "the other (so it is the sum of the silos' work), Zenoh runs are one process per silo. Simulated: the "
+             "delay model of DESIGN.md on the run's topology with the measured compute time. Paper columns: "
+             "CDL paper Table II, Udacity+ (Gaia).", ""]
+    if table.note:
+        lines += [table.note, ""]
+    lines += ["| method | scheme | params (ours) | params (paper) | RMSE | MAE | per-silo RMSE std (max-min) | "
+              "cycle ms measured (bus) | cycle ms simulated | bytes/round (silo tx) | paper RMSE | paper MAE | "
+              "paper cycle ms |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for e in rows:
+        spread = "-" if e["per_silo_rmse_std"] is None else \
+            f"{e['per_silo_rmse_std']:.4f} ({e['per_silo_rmse_range']:.4f})"
+        measured = "-" if e["cycle_ms_measured"] is None else f"{e['cycle_ms_measured']:,.1f} ({e['bus']})"
+        n = 1 if e["params_ours"] is None else e["seeds"]
+        seeds_note = "" if e["seeds"] in (0, len(seeds)) or e["params_ours"] is None else f" [{e['seeds']} seeds]"
+        lines.append("| " + " | ".join([
+            e["method"] + seeds_note, e["scheme"],
+            "-" if e["params_ours"] is None else f"{e['params_ours']:,}",
+            "-" if e["params_paper"] is None else f"{e['params_paper']:,}",
+            _pm(e["rmse_mean"], e["rmse_std"], n), _pm(e["mae_mean"], e["mae_std"], n), spread, measured,
+            _num(e["cycle_ms_simulated"]), _num(e["bytes_per_round"], 0),
+            _num(e["paper_rmse"], 3), _num(e["paper_mae"], 3), _num(e["paper_cycle_ms"]),
+        ]) + " |")
+    missing = [e["method"] for e in rows if e["rmse_mean"] is None]
+    if missing:
+        lines += ["", f"Not run yet: {', '.join(missing)}."]
+    paths["md"] = atomic_write_text(stem.with_suffix(".md"), "\n".join(lines) + "\n")
+    paths.update(write_table_plots(table, scale, seeds, out))
+    return paths
+
+
+def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> dict[str, Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    found = summaries_of(table, scale, seeds, out)
+    paths: dict[str, Path] = {}
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    drawn, every_value = 0, []
+    for row in table.rows:
+        curves = [s.get("rmse_curve") or [] for s in found.get(row.name, [])]
+        curves = [c for c in curves if c]
+        if not curves:
+            continue
+        rounds = [r for r, _ in curves[0]]
+        values = np.asarray([[v for _, v in c] for c in curves if len(c) == len(rounds)], dtype=np.float64)
+        mean = values.mean(axis=0)
+        every_value.extend(mean.tolist())
+        # x: SGD steps over all silos (a CLL round is silos x u steps too), so rows with other
+        # round budgets (FedProx's u = 5, the big CLL models) sit on one axis
+        first = found[row.name][0]
+        per_round = int(first.get("local_steps") or 1) * int(first.get("silos") or 1)
+        steps = [(r + 1) * per_round for r in rounds]
+        line, = ax.plot(steps, mean, marker=".", linestyle="-" if drawn < 10 else "--",
+                        label=f"{row.method} ({row.scheme})")
+        if len(values) > 1:
+            ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.15)
+        finals = [s.get("rmse") for s in found[row.name] if s.get("rmse") is not None]
+        if finals and first.get("curve_frames") not in (None, first.get("test_frames")):
+            ax.plot([steps[-1]], [float(np.mean(finals))], marker="*", markersize=10, linestyle="none",
+                    color=line.get_color())
+            every_value.append(float(np.mean(finals)))
+        drawn += 1
+    if drawn:
+        # an untrained model's first evaluation can be far off: keep the y range on the curves' bulk
+        low, high = float(np.min(every_value)), float(np.percentile(every_value, 90))
+        ax.set_ylim(max(0.0, low * 0.9), max(high * 1.25, low * 1.1))
+        ax.set_xlabel("SGD steps, all silos together (rounds x u x silos)")
+        ax.set_ylabel("RMSE on a fixed test subset (* whole test set, final)")
+        ax.set_title(f"{table.title} — {scale}: convergence (mean over seeds, band = min..max)", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+        paths["convergence"] = save_png(fig, out / f"{table.name}-{scale}-convergence.png")
+    plt.close(fig)
+    labels, data = [], []
+    for row in table.rows:
+        per_silo = [v for s in found.get(row.name, []) for v in (s.get("per_silo_rmse") or [])
+                    if v is not None and math.isfinite(v)]
+        if per_silo:
+            labels.append(f"{row.method}\n{row.scheme}")
+            data.append(per_silo)
+    if data:
+        fig, ax = plt.subplots(figsize=(max(6, 0.8 * len(data)), 4))
+        ax.boxplot(data)
+        ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=7, rotation=45, ha="right")
+        ax.set_ylabel("global model RMSE on each silo's held-out frames")
+        ax.set_title(f"{table.title} — {scale}: per-silo view (all seeds)", fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+        paths["per_silo"] = save_png(fig, out / f"{table.name}-{scale}-per_silo.png")
+        plt.close(fig)
+    return paths
+
+
+
+
+def parse_seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise TableError(f"--seeds {text!r}: expected comma-separated integers like 0,1,2") from None
+    if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise TableError(f"--seeds {text!r}: expected distinct non-negative integers")
+    return seeds

@@ -1,0 +1,144 @@
+"""One process's end of a run's message streams, around any :class:`proto.bus.Bus`.
+
+What every role needs from the wire, in one place and outside the algorithms: signing and
+encoding (:func:`proto.wire.encode`), counting bytes and time, keeping the last frame of
+each key so it can be sent again to a peer that comes back, the receiving inboxes
+(:class:`proto.inbox.Inbox`), and, with ``--emulate-wan``, holding what arrived until its
+delay-model arrival time.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from proto import keys
+from proto.bus import Bus
+from proto.inbox import Inbox
+from proto.wire import Message, WireError, encode, peek_header
+
+WAN_HOLD_TOLERANCE_S = 0.5
+"""How much longer than its link's model delay a message may be held (clock skew between
+hosts); a sender clock further ahead than that is not believed."""
+
+
+@dataclass
+class Sent:
+    """What one :meth:`Channel.send` cost."""
+
+    nbytes: int
+    t_encode: float
+    t_publish: float
+
+
+@dataclass
+class Gathered:
+    """What one :meth:`Channel.gather` returned: the messages by sender, and its cost."""
+
+    messages: dict[str, Message] = field(default_factory=dict)
+    t_wait: float = 0.0       # waiting for the messages, WAN hold included
+    t_hold: float = 0.0       # of which: the emulated WAN's hold
+    nbytes: int = 0           # frame bytes of the messages returned
+
+
+class Channel:
+    """Send signed messages as ``sender`` and gather the run's messages by round.
+
+    ``transit_ms(sender_name)``: the delay-model transit time of the link from that sender
+    to us; given only when the run emulates the WAN.
+    """
+
+    def __init__(self, bus: Bus, secret: bytes, run_id: str, sender: str,
+                 transit_ms: Callable[[str], float] | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.bus = bus
+        self.secret = secret
+        self.run_id = run_id
+        self.sender = sender
+        self.transit_ms = transit_ms
+        self.clock = clock
+        self._last: dict[str, bytes] = {}
+
+    # ------------------------------------------------------------------ send side
+    def send(self, key: str, kind: str, round_k: int, tensors: dict[str, np.ndarray], *, samples: int = 0,
+             codec: str = "raw", meta: dict[str, Any] | None = None, clock_ns: int | None = None) -> Sent:
+        """Encode, sign and publish one message; it is kept as ``key``'s last frame."""
+        start = self.clock()
+        message = Message(kind=kind, run=self.run_id, round=round_k, sender=self.sender,
+                          clock_ns=time.time_ns() if clock_ns is None else clock_ns, samples=samples,
+                          tensors=tensors, codec=codec, meta=dict(meta or {}))
+        data = encode(message, self.secret)
+        t_encode = self.clock() - start
+        start = self.clock()
+        self._last[key] = data
+        self.bus.publish(key, data)
+        return Sent(len(data), t_encode, self.clock() - start)
+
+    def republish(self, keys_: Iterable[str] | None = None) -> None:
+        """Send the last frame of each key again (all keys by default): a peer that was away
+        never got them, and Zenoh does not replay."""
+        for key in list(self._last) if keys_ is None else keys_:
+            data = self._last.get(key)
+            if data is not None:
+                self.bus.publish(key, data)
+
+    # ------------------------------------------------------------------ receive side
+    def inbox(self, key_expr: str, kind: str, *, admit_round: Callable[[int], bool] | None = None,
+              **inbox_args: Any) -> Inbox:
+        """Subscribe ``key_expr`` into a new :class:`Inbox` for messages of ``kind``.
+
+        ``admit_round``: frames claiming a round it refuses are dropped before verification
+        (the observer keeps evaluation rounds only); the claim is checked again when decoded."""
+        inbox = Inbox(self.secret, self.run_id, kind=kind, **inbox_args)
+        if admit_round is None:
+            self.bus.subscribe(key_expr, inbox.on_message)
+            return inbox
+
+        def admit(key: str, payload: bytes) -> None:
+            try:
+                claimed = peek_header(payload).get("round")
+            except WireError:
+                claimed = None
+            if isinstance(claimed, int) and not admit_round(claimed):
+                return
+            inbox.on_message(key, payload)
+
+        self.bus.subscribe(key_expr, admit)
+        return inbox
+
+    def gather(self, inbox: Inbox, round_k: int, senders: set[str], deadline_s: float,
+               alive: Callable[[], set[str]] | None = None) -> Gathered:
+        """Round-``round_k`` messages of ``senders`` (until the deadline, or until every missing
+        sender is gone), then the emulated WAN's hold."""
+        start = self.clock()
+        messages = inbox.wait(round_k, senders, deadline_s, alive=alive)
+        hold = self.hold_wan(messages.values())
+        return Gathered(messages, self.clock() - start, hold, sum(m.nbytes for m in messages.values()))
+
+    def hold_wan(self, messages: Iterable[Message]) -> float:
+        """With WAN emulation, sleep until the last message's delay-model arrival time.
+
+        A message sent at sender clock t over a link of transit delay d arrives at t + d; on
+        one machine the bytes are already here, so the receiver waits out the difference,
+        never more than d + WAN_HOLD_TOLERANCE_S whatever the sender's clock says. Returns
+        the seconds held (0 when emulation is off)."""
+        if self.transit_ms is None:
+            return 0.0
+        now = time.time()
+        hold = 0.0
+        for message in messages:
+            transit_s = self.transit_ms(message.sender) / 1e3
+            arrival_s = message.clock_ns / 1e9 + transit_s
+            hold = max(hold, min(arrival_s - now, transit_s + WAN_HOLD_TOLERANCE_S))
+        if hold > 0:
+            time.sleep(hold)
+        return max(0.0, hold)
+
+
+def sender_index(sender: str) -> int:
+    """Silo id of a sender name, -1 for the coordinator (the delay model's server node)."""
+    return -1 if sender == keys.COORDINATOR else keys.silo_id_of(sender)

@@ -1,0 +1,67 @@
+"""What a run's processes need to meet on the bus: Zenoh settings, the overlay, start-up limits.
+
+One place for the facts every process of a run agrees on: who listens where and connects
+to whom, which overlay (consensus matrices or star) the run uses under the delay model,
+how long start-up may take, and the exit status of a process that never joined.
+"""
+
+from __future__ import annotations
+
+import signal
+from typing import Any
+
+from runtime.settings import RunConfig
+
+STARTUP_TIMEOUT_S = 600.0
+EXIT_STARTUP_FAILED = 3  # died before joining: its peers would wait for it, so the launcher stops the run
+
+
+def zenoh_config_for(config: RunConfig, role: str, silo_id: int | None = None, sources: list[int] | None = None):
+    """The Zenoh session settings of one process of a run.
+
+    Peer mode: the coordinator listens on ``base_port``, silo i on ``base_port + 1 + i``;
+    silo i connects to the coordinator and to each in-neighbour (peers do not relay, so the
+    in-neighbour's messages must reach us on a direct link). Client mode: connect to the routers.
+    """
+    from proto.zenoh_bus import ZenohConfig
+
+    bus = config.bus
+    common = {"shared_memory": bus.shared_memory, "lease_ms": bus.lease_ms,
+              "connect_timeout_ms": int(STARTUP_TIMEOUT_S * 1000)}
+    if bus.zenoh_mode == "client":
+        return ZenohConfig(mode="client", connect=tuple(bus.routers), **common)
+    if role == "coordinator":
+        return ZenohConfig(mode="peer", listen=(bus.coordinator_endpoint(),), **common)
+    assert silo_id is not None
+    connect = [bus.coordinator_endpoint()] + [bus.silo_endpoint(j) for j in sorted(sources or [])]
+    return ZenohConfig(mode="peer", listen=(bus.silo_endpoint(silo_id),), connect=tuple(connect), **common)
+
+
+def build_run_overlay(config: RunConfig, exchanged_floats: int | None = None) -> Any:
+    """The overlay of a run: its consensus matrices (DFL) or the star (SFL), under the delay
+    model with the run's real message size; None for CLL."""
+    if config.mode == "cll":
+        return None
+    from topologies import DelayModel, build_overlay
+
+    name = "star" if config.mode == "sfl" else config.overlay
+    kwargs: dict[str, Any] = {"seed": config.seed, "matcha_budget": config.matcha_budget}
+    if exchanged_floats:
+        kwargs["delay"] = DelayModel(model_bits=32.0 * exchanged_floats)
+    return build_overlay(config.topology, name, **kwargs)
+
+
+def exit_on_sigterm() -> None:
+    """Turn SIGTERM into SystemExit, so every ``finally`` (closing the Zenoh session) runs."""
+    def stop(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
+
+
+def use_configured_mac(config: RunConfig) -> None:
+    """Sign with the run's MAC (receivers verify either; see proto/wire.py)."""
+    if config.bus.mac != "hmac-sha256":
+        from proto.wire import set_default_mac
+
+        set_default_mac(config.bus.mac)

@@ -1,0 +1,211 @@
+"""What every silo role shares: the learner, the channel, records, checkpoints, final weights.
+
+A silo's life (DESIGN.md round protocol, STYLE.md's lifecycle): start -> join (subscribe,
+then liveliness) -> rounds (open: train and publish; close: gather and mix, or finish) ->
+checkpoint -> leave. :mod:`runtime.driver` drives the rounds, one role per process over
+Zenoh, or every role of a run in lockstep on the in-memory bus; the roles only ever talk
+to a :class:`proto.bus.Bus` through a :class:`proto.channel.Channel`. The DFL role is
+:class:`silo.dfl.DflSilo`, the SFL role :class:`silo.sfl.SflSilo`; :data:`silo.roles.SILO_ROLES` picks one by mode.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from proto import keys
+from proto.bus import Bus
+from proto.channel import Channel
+from proto.liveness import Liveness
+from runtime.settings import RunConfig
+from silo.aggregate import state_hash
+from silo.learner import LocalLearner, SplitLike
+
+Clock = Callable[[], float]
+log = logging.getLogger("fedcdl.silo")
+
+
+@dataclass
+class RoundRecord:
+    """One silo's row for one round (the columns of DESIGN.md's records)."""
+
+    silo: int
+    round: int
+    t_train: float = 0.0
+    t_encode: float = 0.0
+    t_publish: float = 0.0
+    t_wait: float = 0.0
+    t_mix: float = 0.0
+    bytes_tx: int = 0
+    bytes_rx: int = 0
+    heard: list[int] = field(default_factory=list)
+    missed: dict[str, str] = field(default_factory=dict)   # silo id -> reason (dead | timeout | ahead)
+    rejected: dict[str, int] = field(default_factory=dict)
+    loss: float = float("nan")
+    regression: float = float("nan")
+    divergence: float = float("nan")
+    backbone_hash: str = ""
+    end_ns: int = 0
+    t_queue: float = 0.0  # waiting for a compute slot ([run] max_concurrent_compute), not in t_train
+
+    def as_row(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def take_losses(self, losses: dict[str, float]) -> None:
+        self.loss = losses.get("loss", float("nan"))
+        self.regression = losses.get("regression", float("nan"))
+        self.divergence = losses.get("divergence", float("nan"))
+
+
+class SiloRole:
+    """One silo of a run; subclasses say how a round opens and closes."""
+
+    def __init__(self, config: RunConfig, silo_id: int, train_split: SplitLike, image_size: int,
+                 secret: bytes, overlay: Any = None, on_record: Callable[[RoundRecord], None] | None = None,
+                 clock: Clock = time.perf_counter, checkpoints: Path | None = None) -> None:
+        self.config = config
+        self.silo_id = silo_id
+        self.name = keys.silo_name(silo_id)
+        self.secret = secret
+        self.overlay = overlay
+        self.on_record = on_record
+        self.clock = clock
+        self.checkpoints = checkpoints  # folder of this silo's checkpoints; None: never checkpoint
+        self.learner = LocalLearner(config, train_split, image_size, silo_id)
+        self.compute_slots: Any = None  # runtime.slots.ComputeSlots when the run caps concurrent compute
+        self.bus: Bus | None = None
+        self.channel: Channel | None = None
+        self.liveness: Liveness | None = None
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def connect(self, bus: Bus) -> None:
+        """Attach the bus (opened after the learner is built: start-up order, see silo.process)."""
+        self.bus = bus
+        transit = self._transit_ms if self.config.bus.emulate_wan else None
+        self.channel = Channel(bus, self.secret, self.config.run_id, self.name, transit_ms=transit, clock=self.clock)
+
+    def join(self) -> None:
+        """Subscribe first, then declare liveliness: a peer that sees our token can publish to us."""
+        assert self.bus is not None, "connect() a bus before join()"
+        run = self.config.run_id
+        self.liveness = Liveness(self.bus, run, self.config.silos, on_return=self._peers_returned)
+        self._subscribe()
+        self.bus.declare_alive(keys.alive(run, "silo", str(self.silo_id)))
+        self.bus.alive(keys.alive_all(run))  # start tracking every token of the run now, not mid-round
+
+    def sources(self) -> list[int]:
+        """Silos whose messages we receive directly (peer mode connects to each)."""
+        return []
+
+    def expected_peers(self) -> set[str]:
+        """Silos that must be up before round 0 (the coordinator always is waited for)."""
+        return set()
+
+    def allow_slow_start(self, seconds: float) -> None:
+        """The first round may wait this long for its inputs (the run is still starting)."""
+
+    def after_round(self, round_k: int) -> None:
+        """Checkpoint every ``checkpoint_every`` rounds and after the last one."""
+        every = self.config.checkpoint_every
+        if self.checkpoints is not None and every and ((round_k + 1) % every == 0
+                                                       or round_k == self.config.rounds - 1):
+            self.save_checkpoint(self.checkpoints, round_k)
+
+    def leave(self, last_round: int, timeout_s: float | None = None) -> set[str]:
+        """Before closing the session: wait for whoever still needs our last message; returns
+        who never confirmed."""
+        return set()
+
+    # -- hooks of the roles --------------------------------------------------------------------
+    def _subscribe(self) -> None:
+        raise NotImplementedError
+
+    def _transit_ms(self, sender: str) -> float:
+        raise NotImplementedError
+
+    def _peers_returned(self, names: set[str]) -> None:
+        """A peer's token came back; by default nothing is owed to it."""
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def save_checkpoint(self, folder: Path, round_k: int) -> Path:
+        """Checkpoint after completing round ``round_k`` (weights, optimiser, RNG, sampler)."""
+        from runtime.checkpoint import save_checkpoint
+
+        tensors, meta = self.learner.checkpoint_state()
+        meta.update({"silo": self.silo_id, "run_id": self.config.run_id, "mode": self.config.mode})
+        return save_checkpoint(folder, round_k, tensors, meta)
+
+    def restore(self, folder: Path, at_most_round: int | None = None) -> int:
+        """Load the newest usable checkpoint; returns the round to run next (0 if none)."""
+        from runtime.checkpoint import load_latest
+
+        checkpoint = load_latest(folder, at_most_round)
+        if checkpoint is None:
+            log.warning("%s: no usable checkpoint in %s, starting from round 0", self.name, folder)
+            return 0
+        if checkpoint.meta.get("silo") != self.silo_id:
+            raise ValueError(f"{checkpoint.path}: checkpoint of silo {checkpoint.meta.get('silo')}, not {self.silo_id}")
+        self.learner.restore_state(checkpoint.tensors, checkpoint.meta)
+        log.info("%s: resumed from %s", self.name, checkpoint.path)
+        return checkpoint.round + 1
+
+    # -- shared steps of a round -----------------------------------------------------------------
+    def _train(self, round_k: int, record: RoundRecord) -> None:
+        """u local steps, inside a compute slot when the run caps concurrency (t_queue: the wait)."""
+        slots = self.compute_slots
+        if slots is None:
+            start = self.clock()
+            losses = self.learner.train_round(round_k)
+            record.t_train = self.clock() - start
+        else:
+            with slots.hold():
+                record.t_queue = slots.waited_s
+                start = self.clock()
+                losses = self.learner.train_round(round_k)
+                record.t_train = self.clock() - start
+        record.take_losses(losses)
+
+    def _publish_weights(self, round_k: int, record: RoundRecord,
+                         encode: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None,
+                         codec: str = "raw") -> None:
+        """Publish this round's backbone (through the update codec's ``encode`` where given)."""
+        assert self.channel is not None
+        start = self.clock()
+        tensors = self.learner.backbone_arrays()
+        if encode is not None:
+            tensors = encode(tensors)
+        prepare_s = self.clock() - start
+        sent = self.channel.send(keys.weights(self.config.run_id, self.name), "weights", round_k, tensors,
+                                 samples=self.learner.samples, codec=codec)
+        record.t_encode = prepare_s + sent.t_encode
+        record.t_publish = sent.t_publish
+        record.bytes_tx += sent.nbytes
+
+    def _finish_round(self, record: RoundRecord) -> RoundRecord:
+        """Hash the backbone, publish the round's metrics (the observer's clock) and record it."""
+        assert self.channel is not None
+        record.backbone_hash = state_hash(self.learner.backbone_arrays())
+        record.end_ns = time.time_ns()
+        meta = {k: v for k, v in record.as_row().items() if k not in ("heard", "missed", "rejected")}
+        meta["heard"] = record.heard
+        meta["missed"] = [f"{silo}:{reason}" for silo, reason in record.missed.items()]
+        self.channel.send(keys.metrics(self.config.run_id, self.name), "metrics", record.round, {},
+                          samples=self.learner.samples, meta=meta, clock_ns=record.end_ns)
+        if self.on_record is not None:
+            self.on_record(record)
+        return record
+
+    # -- final weights ---------------------------------------------------------------------------
+    def final_hash(self) -> str:
+        return state_hash(self.learner.backbone_arrays())
+
+    def save_backbone(self, path: str | Path) -> Path:
+        from runtime.storage import save_arrays
+
+        return save_arrays(path, self.learner.backbone_arrays(), {"silo": str(self.silo_id), "model": self.config.model})

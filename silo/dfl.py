@@ -1,0 +1,144 @@
+"""The DFL silo role (DESIGN.md round protocol).
+
+Round k: u local steps; publish the backbone (parameters and BN buffers); wait for the
+round-k backbones of every in-neighbour of A(k) until the deadline (peers whose liveliness
+token is gone are not waited for, nor peers already past round k); theta_i <- sum_j A_ij
+theta_j with the mass of missing neighbours given back to i; record timings.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from proto import keys
+from proto.inbox import Inbox
+from silo.aggregate import mix
+from silo.learner import tensor_specs
+from silo.base import RoundRecord, SiloRole
+
+log = logging.getLogger("fedcdl.silo")
+
+
+class DflSilo(SiloRole):
+    """A silo that mixes with its in-neighbours by the consensus matrices of its overlay."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        if self.overlay is None:
+            raise ValueError("a DFL silo needs an overlay (consensus matrices)")
+        self.weights_inbox: Inbox | None = None
+        self.peer_metrics: Inbox | None = None
+        self._pending: RoundRecord | None = None
+
+    # -- who we talk to --------------------------------------------------------------------
+    def sources(self) -> list[int]:
+        """Every silo this one may ever receive from (the union of in-neighbours over rounds)."""
+        support = np.asarray(self.overlay.expected_matrix())[self.silo_id]
+        return [j for j in range(len(support)) if j != self.silo_id and support[j] > 0]
+
+    def _out_neighbours(self) -> set[str]:
+        """Silos that ever mix our backbone (A_ji > 0 in some round)."""
+        column = np.asarray(self.overlay.expected_matrix())[:, self.silo_id]
+        return {keys.silo_name(j) for j in range(len(column)) if j != self.silo_id and column[j] > 0}
+
+    def expected_peers(self) -> set[str]:
+        """Every in- and out-neighbour of any round must be up before round 0.
+
+        Out-neighbours must have subscribed before we publish (Zenoh does not replay), and an
+        in-neighbour that has not joined yet would look dead and not be waited for."""
+        support = np.asarray(self.overlay.expected_matrix())
+        i = self.silo_id
+        return {keys.silo_name(j) for j in range(len(support)) if j != i and (support[i, j] > 0 or support[j, i] > 0)}
+
+    def _transit_ms(self, sender: str) -> float:
+        return float(self.overlay.transit_ms(keys.silo_id_of(sender), self.silo_id))
+
+    def _subscribe(self) -> None:
+        run, specs = self.config.run_id, tensor_specs(self.learner.backbone)
+        self.weights_inbox = Inbox(self.secret, run, kind="weights", expected_shapes=specs,
+                                   window_rounds=max(2, self.config.silos))  # a ring neighbour may run ahead
+        self.peer_metrics = Inbox(self.secret, run, kind="metrics", expected_shapes={},
+                                  window_rounds=self.config.rounds + 1)  # out-neighbours' progress, for leave()
+        for j in self.sources():
+            self.bus.subscribe(keys.weights(run, keys.silo_name(j)), self.weights_inbox.on_message)
+        for name in self._out_neighbours():
+            self.bus.subscribe(keys.metrics(run, name), self.peer_metrics.on_message)
+
+    def _peers_returned(self, names: set[str]) -> None:
+        """A neighbour's token came back (it was stopped, or its link broke): what we published
+        while it was away never reached it, so send our latest weights and metrics again. With
+        them it can prove its lost round and catch up instead of timing out while we wait on it."""
+        if not names & self.expected_peers():
+            return
+        log.info("%s: %s back, republishing our latest weights and metrics", self.name, sorted(names))
+        self.channel.republish()
+
+    # -- a round ---------------------------------------------------------------------------
+    def catch_up(self, round_k: int) -> int:
+        """The round to run next: ``round_k``, or later if our in-neighbours are already further on.
+
+        A silo that was away (restarted, or stopped and continued) sees verified messages of
+        later rounds and jumps to their round instead of timing out round after round. Messages
+        from one publisher arrive in order, so a source seen in a later round whose round-k
+        message is not here has had it lost (we were away): only then jump."""
+        have = self.weights_inbox.messages(round_k)
+        newest = self.weights_inbox.newest
+        lost = [keys.silo_name(j) for j in self.sources()
+                if keys.silo_name(j) not in have and newest.get(keys.silo_name(j), -1) > round_k]
+        target = max([round_k] + [newest[s] for s in lost])
+        if target != round_k:
+            log.warning("%s: peers are at round %d, jumping from round %d", self.name, target, round_k)
+            self.weights_inbox.advance(target)
+        return target
+
+    def open_round(self, round_k: int) -> None:
+        """u local steps on the current backbone, then publish it for the round-k gather."""
+        record = RoundRecord(self.silo_id, round_k)
+        self.weights_inbox.advance(round_k)
+        self._train(round_k, record)
+        self._publish_weights(round_k, record)
+        self._pending = record
+
+    def close_round(self, round_k: int, deadline_s: float | None = None) -> RoundRecord:
+        """Gather round-k backbones of the in-neighbours of A(k) and mix with row i of A(k)."""
+        record = self._pending if self._pending is not None and self._pending.round == round_k \
+            else RoundRecord(self.silo_id, round_k)
+        self._pending = None
+        row = np.asarray(self.overlay.consensus_matrix(round_k))[self.silo_id]
+        wanted = {keys.silo_name(j) for j in range(len(row)) if j != self.silo_id and row[j] > 0}
+        deadline = self.config.bus.deadline_s if deadline_s is None else deadline_s
+        self.liveness()  # notice a neighbour that came back even in rounds where nobody is missing
+        gathered = self.channel.gather(self.weights_inbox, round_k, wanted, deadline, alive=self.liveness)
+        arrived = gathered.messages
+        record.t_wait = gathered.t_wait
+        start = self.clock()
+        received = {keys.silo_id_of(sender): msg.tensors for sender, msg in arrived.items()}
+        record.bytes_rx = gathered.nbytes
+        self.learner.load_backbone(mix(self.silo_id, row, self.learner.backbone_arrays(), received))
+        record.t_mix = self.clock() - start
+        alive = self.liveness() if wanted - set(arrived) else set()
+        record.heard = sorted(received)
+        record.missed = {str(keys.silo_id_of(s)): self._why_missing(s, round_k, alive)
+                         for s in sorted(wanted - set(arrived))}
+        record.rejected = dict(self.weights_inbox.rejected)
+        self.weights_inbox.advance(round_k + 1)
+        return self._finish_round(record)
+
+    def _why_missing(self, sender: str, round_k: int, alive: set[str]) -> str:
+        if self.weights_inbox.newest.get(sender, -1) > round_k:
+            return "ahead"
+        return "timeout" if sender in alive else "dead"
+
+    def finish(self, rounds: int) -> None:
+        """Nothing to fetch: a DFL silo ends on its own mixed backbone."""
+
+    def leave(self, last_round: int, timeout_s: float | None = None) -> set[str]:
+        """Wait until every live out-neighbour has finished ``last_round`` (its round metrics
+        arrived): our last backbone is then no longer needed. Closing right after the last
+        publish could drop it in flight. Returns who never finished."""
+        timeout = self.config.bus.deadline_s if timeout_s is None else timeout_s
+        wanted = self._out_neighbours()
+        got = self.peer_metrics.wait(last_round, wanted, timeout, alive=self.liveness)
+        return wanted - set(got)

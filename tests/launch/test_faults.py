@@ -1,0 +1,259 @@
+"""Fault injection with real processes over real Zenoh: crashes, hangs, a server restart, a rogue.
+
+Every test starts the run's processes itself (as an operator or `fedcdl run` would), injects
+one fault, and checks the run's records and final weights.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from launch.launcher import prepare
+from runtime.rundir import RunDir
+from runtime.settings import RunConfig
+from proto import keys
+from proto.wire import Message, encode
+from runs_support import Processes, fedcdl, records, tiny_config, wait_for
+
+
+def _memory_hashes(config, tmp_path: Path) -> dict:
+    """The same run on the in-memory bus: the clean reference."""
+    import dataclasses
+
+    from launch.engine import run_memory
+
+    clean = dataclasses.replace(config, bus=dataclasses.replace(config.bus, kind="memory"))
+    run_dir = RunDir(tmp_path / "clean").create()
+    clean.save(run_dir.config)
+    return run_memory(clean, run_dir)["backbone_hashes"]
+
+
+def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(gaia_tiny, tmp_path):
+    rounds = 6
+    victim = random.Random(os.getpid()).randrange(11)
+    kill_round = random.Random(os.getpid() + 1).randrange(1, rounds - 2)
+    out = tmp_path / "run"
+    args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", "gaia", "--overlay", "ring", "--rounds",
+            str(rounds), "--batch-size", "8", "--data", str(gaia_tiny), "--bus", "zenoh", "--deadline", "20",
+            "--out", str(out)]
+    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
+        pid = json.loads((out / "pids.json").read_text())[f"silo-{victim}"]
+        wait_for(lambda: len(records(out, f"silo-{victim}")) >= kill_round, 180, f"round {kill_round}")
+        os.kill(pid, signal.SIGKILL)
+        output, _ = launcher.communicate(timeout=240)
+    finally:
+        launcher.kill()
+    assert launcher.returncode != 0 and f"silo-{victim}" in output  # the launcher names who failed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failed"] == {f"silo-{victim}": -9}
+    assert str(victim) in summary["missed_rounds_by_silo"]
+    for i in range(11):
+        if i == victim:
+            continue
+        rows = records(out, f"silo-{i}")
+        assert [r["round"] for r in rows] == list(range(rounds)), f"silo {i} did not finish every round"
+        assert max(r["t_wait"] for r in rows) <= 20 + 1.0
+        for row in rows:
+            assert row["missed"].get(str(victim)) in (None, "dead")
+    assert sorted(summary["backbone_hashes"]) == sorted(str(i) for i in range(11) if i != victim)
+
+
+def test_a_silo_that_cannot_start_stops_the_run_at_once_and_names_itself(triangle, tmp_path):
+    """Silo 1's port is taken: its peers would wait 10 minutes for it; the launcher stops the run."""
+    import socket
+
+    from launch.launcher import launch
+    from proto.zenoh_bus import free_port_range
+
+    gml, data = triangle
+    base = free_port_range(4)
+    config = tiny_config(gml, data, rounds=4, base_port=base)
+    squatter = socket.socket()
+    squatter.bind(("127.0.0.1", base + 2))  # silo 1 listens on base + 1 + 1
+    squatter.listen()
+    try:
+        start = time.monotonic()
+        code, summary = launch(RunDir(tmp_path / "run"), config)
+        elapsed = time.monotonic() - start
+    finally:
+        squatter.close()
+    assert code == 1 and summary == {}
+    assert elapsed < 90, f"the run took {elapsed:.0f} s to notice"
+    failures = json.loads((tmp_path / "run" / "records" / "failures.json").read_text())
+    assert failures["silo-1"] == 3
+    log = (tmp_path / "run" / "logs" / "silo-1.log").read_text()
+    assert "failed to start" in log and "Address already in use" in log
+
+
+@contextlib.contextmanager
+def _triangle_run_three_rounds_in(triangle, tmp_path):
+    """A 40-round triangle DFL run (1 s lease) as separate processes, three rounds in; every
+    process is killed on the way out (SIGKILL ends a stopped one too)."""
+    gml, data = triangle
+    run_dir = RunDir(tmp_path / "run")
+    prepare(run_dir, tiny_config(gml, data, rounds=40, lease_ms=1000))
+    procs = Processes(run_dir.root)
+    try:
+        procs.start_run(3)
+        wait_for(lambda: len(records(run_dir.root, "silo-1")) >= 3, 180, "three rounds")
+        yield run_dir, procs
+    finally:
+        procs.kill_all()
+
+
+def test_a_stopped_silo_is_dropped_through_the_lease_and_rejoins_after_sigcont(triangle, tmp_path):
+    with _triangle_run_three_rounds_in(triangle, tmp_path) as (run_dir, procs):
+        procs.procs["silo-1"].send_signal(signal.SIGSTOP)
+        stopped_at = len(records(run_dir.root, "silo-2"))
+        # the others go on without it: its out-neighbour marks it missing (dead once the lease expires)
+        wait_for(lambda: any(r["missed"] for r in records(run_dir.root, "silo-2")[stopped_at:])
+                 or any(r["missed"] for r in records(run_dir.root, "silo-0")[stopped_at:]), 60, "silo 1 missed")
+        wait_for(lambda: len(records(run_dir.root, "silo-2")) >= stopped_at + 3, 60, "rounds without silo 1")
+        procs.procs["silo-1"].send_signal(signal.SIGCONT)
+        resumed_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
+        codes = procs.wait_all(240)
+    assert codes == {"coordinator": 0, "silo-0": 0, "silo-1": 0, "silo-2": 0}
+    heard_again = [r["round"] for rows in (records(run_dir.root, "silo-0"), records(run_dir.root, "silo-2"))
+                   for r in rows if r["round"] > resumed_at and 1 in r["heard"]]
+    assert heard_again and min(heard_again) <= resumed_at + 2, "silo 1 did not rejoin within two rounds"
+    assert records(run_dir.root, "silo-1")[-1]["round"] == 39
+
+
+def test_a_killed_silo_restarted_with_resume_rejoins_within_two_rounds(triangle, tmp_path):
+    with _triangle_run_three_rounds_in(triangle, tmp_path) as (run_dir, procs):
+        procs.procs["silo-1"].kill()
+        procs.procs["silo-1"].wait(timeout=10)
+        killed_at = len(records(run_dir.root, "silo-2"))
+        wait_for(lambda: len(records(run_dir.root, "silo-2")) >= killed_at + 3, 60, "rounds without silo 1")
+        new_log = run_dir.root / "logs" / f"silo-1.{len(procs.procs)}.log"  # Processes' naming
+        procs.start("silo-1", "silo", "--id", "1", "--resume")
+        wait_for(lambda: new_log.exists() and "joined run" in new_log.read_text(), 120, "silo 1 to rejoin")
+        back_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
+        codes = procs.wait_all(240)
+    assert codes == {"coordinator": 0, "silo-0": 0, "silo-1": 0, "silo-2": 0}
+    rows = records(run_dir.root, "silo-1")
+    assert rows[-1]["round"] == 39 and len({r["round"] for r in rows}) == len(rows), "a round recorded twice"
+    heard_again = [r["round"] for r in records(run_dir.root, "silo-2") if r["round"] > killed_at and 1 in r["heard"]]
+    assert heard_again and min(heard_again) <= back_at + 2, "silo 1 did not rejoin within two rounds"
+
+
+def test_run_resume_continues_a_stopped_run_with_no_round_lost(triangle, tmp_path):
+    gml, data = triangle
+    out = tmp_path / "run"
+    args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", str(gml), "--overlay", "ring", "--rounds", "12",
+            "--seed", "4", "--batch-size", "8", "--data", str(data), "--bus", "zenoh", "--deadline", "30",
+            "--checkpoint-every", "1", "--out", str(out)]
+    first = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: len(records(out, "coordinator")) >= 4, 180, "four rounds")
+        first.send_signal(signal.SIGTERM)  # an operator's Ctrl-C: every process of the run stops
+        first.wait(timeout=60)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    assert first.returncode != 0 and not (out / "summary.json").exists()
+    stopped_after = len(records(out, "coordinator"))
+    assert stopped_after < 12
+    resumed = fedcdl("run", "--resume", str(out), timeout=240)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert [r["round"] for r in records(out, "coordinator")] == list(range(12))  # every round once
+    for i in range(3):
+        assert [r["round"] for r in records(out, f"silo-{i}")] == list(range(12)), f"silo {i}"
+    summary = json.loads((out / "summary.json").read_text())
+    config = RunConfig.load(out / "config.toml")
+    assert summary["backbone_hashes"] == _memory_hashes(config, tmp_path)  # as if never stopped
+
+
+def test_kill_9_of_the_sfl_server_and_a_resumed_restart_lose_no_round(triangle, tmp_path):
+    gml, data = triangle
+    rounds = 8
+    config = tiny_config(gml, data, mode="sfl", rounds=rounds)
+    run_dir = RunDir(tmp_path / "run")
+    prepare(run_dir, config)
+    procs = Processes(run_dir.root)
+    try:
+        procs.start_run(3)
+        first = procs.procs["coordinator"]
+        wait_for(lambda: len(records(run_dir.root, "coordinator")) >= 3, 180, "three server rounds")
+        first.kill()
+        first.wait(timeout=10)
+        procs.start("coordinator", "coordinator", "--resume")
+        codes = procs.wait_all(240)
+    finally:
+        procs.kill_all()
+    assert codes == {"coordinator": 0, "silo-0": 0, "silo-1": 0, "silo-2": 0}
+    rows = records(run_dir.root, "coordinator")
+    assert [r["round"] for r in rows] == list(range(rounds))  # every round once, none lost
+    summary = json.loads(run_dir.summary.read_text())
+    assert summary["backbone_hashes"] == _memory_hashes(config, tmp_path)  # as if never interrupted
+
+
+def _rogue(config, secret: bytes, stop_after_s: float) -> None:
+    """Connect to every silo and publish forged, garbage, NaN and wrong-shape weights on their keys."""
+    from proto.zenoh_bus import ZenohBus, ZenohConfig
+    from silo.learner import init_model, state_arrays
+
+    good = state_arrays(init_model(config.model, 64, 0))
+    nan = {k: np.full_like(v, np.nan) for k, v in good.items()}
+    wrong = {k: np.zeros(v.size + 1, np.float32) for k, v in good.items()}
+    endpoints = tuple(config.bus.silo_endpoint(i) for i in range(config.silos))
+    bus = ZenohBus(ZenohConfig(mode="peer", connect=endpoints, connect_timeout_ms=30000))
+    try:
+        end = time.monotonic() + stop_after_s
+        while time.monotonic() < end:
+            for i in range(config.silos):
+                sender = keys.silo_name(i)
+                key = keys.weights(config.run_id, sender)
+                for round_k in range(config.rounds):
+                    def msg(tensors):
+                        return Message(kind="weights", run=config.run_id, round=round_k, sender=sender,
+                                       clock_ns=time.time_ns(), samples=10**6, tensors=tensors)
+                    bus.publish(key, encode(msg(good), b"not the run secret"))   # forged
+                    bus.publish(key, os.urandom(512))                           # garbage
+                    bus.publish(key, encode(msg(nan), secret))                  # non-finite (insider key)
+                    bus.publish(key, encode(msg(wrong), secret))                # wrong shape
+            time.sleep(0.2)
+    finally:
+        bus.close()
+
+
+def test_a_rogue_publisher_changes_nothing(triangle, tmp_path):
+    gml, data = triangle
+    config = tiny_config(gml, data, rounds=5)
+    run_dir = RunDir(tmp_path / "run")
+    prepare(run_dir, config)
+    procs = Processes(run_dir.root)
+    try:
+        procs.start_run(3)
+        rogue = subprocess.Popen([sys.executable, "-c", (
+            "import sys; sys.path.insert(0, 'tests'); from test_faults import _rogue; "
+            "from runtime.settings import RunConfig; from runtime.rundir import RunDir; "
+            f"d = RunDir(__import__('pathlib').Path({str(run_dir.root)!r})); "
+            "_rogue(RunConfig.load(d.config), d.read_secret(), 90)")])
+        codes = procs.wait_all(240)
+    finally:
+        rogue.kill()
+        rogue.wait(timeout=10)
+        procs.kill_all()
+    assert codes == {"coordinator": 0, "silo-0": 0, "silo-1": 0, "silo-2": 0}
+    summary = json.loads(run_dir.summary.read_text())
+    rejected = summary["rejected_messages"]
+    for reason in ("bad_signature", "malformed", "non_finite", "wrong_shape"):
+        assert rejected.get(reason, 0) > 0, (reason, rejected)
+    assert summary["backbone_hashes"] == _memory_hashes(config, tmp_path)

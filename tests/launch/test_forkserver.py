@@ -1,0 +1,50 @@
+"""Silos forked by silo.forkserver, with the compute cap on: same run, same weights."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import psutil
+
+from launch.launcher import big_run
+from runs_support import ROUNDS, run_args, summary_of
+from runtime.settings import RunConfig
+from launch.forkserver import parse_ids
+
+
+def test_parse_ids():
+    assert parse_ids("0-3,7,9-10") == [0, 1, 2, 3, 7, 9, 10]
+
+
+def test_big_runs_are_exodus_on_a_laptop_not_gaia():
+    assert big_run(RunConfig(silos=79), cores=2) and big_run(RunConfig(silos=79), cores=16)
+    assert not big_run(RunConfig(silos=11), cores=2) and not big_run(RunConfig(silos=79), cores=32)
+
+
+def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
+    base = tmp_path / "base.toml"
+    base.write_text("[run]\nmax_concurrent_compute = 1\n")
+    env = dict(os.environ, FEDCDL_LAUNCH="fork")
+    forked = subprocess.run([sys.executable, "-m", "cli",
+                             *run_args(gaia_tiny, tmp_path / "fork", "dfl", "zenoh", "--config", str(base))],
+                            capture_output=True, text=True, timeout=300, env=env)
+    assert forked.returncode == 0, forked.stdout + forked.stderr
+    memory = subprocess.run([sys.executable, "-m", "cli",
+                             *run_args(gaia_tiny, tmp_path / "memory", "dfl", "memory")],
+                            capture_output=True, text=True, timeout=300)
+    assert memory.returncode == 0, memory.stdout + memory.stderr
+    f, m = summary_of(tmp_path / "fork"), summary_of(tmp_path / "memory")
+    assert f["backbone_hashes"] == m["backbone_hashes"] and len(f["backbone_hashes"]) == 11
+    pids = json.loads((tmp_path / "fork" / "pids.json").read_text())
+    assert "forkserver" in pids and len({pids[f"silo-{i}"] for i in range(11)}) == 11
+    assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+                   for name, pid in pids.items() if name != "launcher")
+    assert (tmp_path / "fork" / "slots" / "compute-0.lock").exists()
+    assert not (tmp_path / "fork" / "slots" / "compute-1.lock").exists()  # the cap is 1
+    for i in range(11):
+        rows = [json.loads(x) for x in (tmp_path / "fork" / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
+        assert [r["round"] for r in rows] == list(range(ROUNDS))
+        assert all("t_queue" in r and r["t_queue"] >= 0 for r in rows)

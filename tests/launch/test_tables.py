@@ -1,0 +1,242 @@
+"""Experiment files and `fedcdl table`: every row is a real configuration; a mini table runs end to
+end, writes md/csv/png and skips finished rows when run again; MATCHA's A(k) in a real run."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import glob
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from launch.engine import run_memory
+from runtime.rundir import RunDir
+from launch.tables import (SCALES, TableError, load_table, parse_seeds, plan, row_config, run_table,
+                                table_rows, write_table)
+from runtime.settings import RunConfig, TrainConfig
+from silo.models import MODELS
+from topologies import load_underlay
+
+EXPERIMENTS = sorted(glob.glob(str(Path(__file__).resolve().parents[2] / "experiments" / "*.toml")))
+OVERLAYS = ("ring", "mst", "mbst", "matcha", "matcha_plus", "complete", "star")
+
+
+def test_the_four_experiment_files_exist():
+    assert {Path(p).stem for p in EXPERIMENTS} >= {"table2", "topologies", "backbones", "iid"}
+
+
+@pytest.mark.parametrize("path", EXPERIMENTS, ids=lambda p: Path(p).stem)
+def test_every_row_maps_to_a_valid_run_config_at_every_scale(path, tmp_path):
+    table = load_table(path)
+    assert set(table.scales) == set(SCALES)
+    for row in table.rows:
+        if row.is_baseline:
+            continue
+        assert row.model in MODELS and row.overlay in OVERLAYS
+        for scale in SCALES:
+            config = row_config(table, row, scale, seed=1, data=tmp_path)
+            assert config.mode == row.mode and config.algo == row.algo and config.model == row.model
+            assert config.silos == load_underlay(row.topology).num_silos
+            assert config.train.codec == row.codec and config.bus.kind in ("memory", "zenoh")
+            settings = table.scale(row, scale)
+            assert config.rounds == settings["rounds"] and config.train.batch_size == settings["batch_size"]
+            if row.algo == "fedprox":
+                assert config.train.fedprox_mu == row.mu > 0
+            if row.codec == "stc":
+                assert config.mode == "sfl"
+            # a config survives its own TOML round trip (what a Zenoh run's processes read)
+            config.save(tmp_path / "c.toml")
+            assert RunConfig.load(tmp_path / "c.toml") == config
+        if row.model == "inception_v3":
+            assert table.scale(row, "smoke")["image_size"] >= 64
+
+
+def test_table2_has_the_papers_rows_and_buses():
+    table = load_table(next(p for p in EXPERIMENTS if p.endswith("table2.toml")))
+    rows = {row.name: row for row in table.rows}
+    assert {r.baseline for r in rows.values() if r.is_baseline} == {"random", "constant"}
+    assert {r.model for r in rows.values() if r.mode == "cll"} == {"inception_v3", "mobilenet_v2", "vgg16", "dronet"}
+    sfl = {(r.algo, r.codec) for r in rows.values() if r.mode == "sfl"}
+    assert sfl == {("plain", "raw"), ("fedprox", "raw"), ("plain", "stc"), ("cdl", "raw")}
+    dfl = {(r.algo, r.model, r.overlay) for r in rows.values() if r.mode == "dfl" and not r.is_baseline}
+    assert dfl == {("plain", "dronet", "matcha"), ("plain", "dronet", "mbst"), ("plain", "fadnet", "ring"),
+                   ("cdl", "dronet", "ring")}
+    assert rows["sfl-fedavg"].bus == "zenoh" and rows["dfl-cdl"].bus == "zenoh"
+    assert rows["sfl-fedprox"].mu == pytest.approx(0.01)
+    smoke = {name: table.scale(row, "smoke") for name, row in rows.items()}
+    assert all(s["data_preset"] == "tiny" and s["image_size"] <= 96 for s in smoke.values())
+
+
+def test_bad_experiment_files_name_the_problem(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[scale.smoke]\nrounds = 2\n[[row]]\nname = "x"\nmethod = "X"\nalgo = "nope"\n')
+    table = load_table(bad)
+    with pytest.raises(TableError, match="row x.*algo"):
+        row_config(table, table.rows[0], "smoke", 0, tmp_path)
+    bad.write_text('[[row]]\nname = "x"\nmethod = "X"\ncolour = "red"\n')
+    with pytest.raises(TableError, match="colour"):
+        load_table(bad)
+    with pytest.raises(TableError):
+        parse_seeds("0,a")
+    assert parse_seeds("0,1,2") == [0, 1, 2]
+
+
+def test_matcha_matrices_vary_by_round_in_a_real_run(tmp_path, toy_dataset):
+    from runtime.session import build_run_overlay
+
+    ds = toy_dataset(silos=11, per_silo=16, size=32)
+    config = RunConfig(run_id="matcha", mode="dfl", algo="plain", topology="gaia", overlay="matcha", silos=11,
+                       rounds=6, seed=0, train=TrainConfig(batch_size=8)).validate()
+    run_dir = RunDir(tmp_path / "m").create()
+    config.save(run_dir.config)
+    run_memory(config, run_dir, dataset=ds)
+    overlay = build_run_overlay(config)
+    heard_by_round = []
+    for i, rows in run_dir.silo_rows(11).items():
+        for row in rows:
+            matrix = np.asarray(overlay.consensus_matrix(row["round"]))
+            expected = sorted(j for j in range(11) if j != i and matrix[i, j] > 0)
+            assert row["heard"] == expected, (i, row["round"])
+    for k in range(config.rounds):
+        heard_by_round.append(tuple(tuple(rows[k]["heard"]) for rows in run_dir.silo_rows(11).values()))
+    assert len(set(heard_by_round)) > 1  # the activated matchings change from round to round
+
+
+MINI = """
+[table]
+name = "mini"
+title = "mini table"
+topology = "gaia"
+
+[scale.smoke]
+data_preset = "tiny"
+image_size = 32
+per_silo = 12
+test_size = 22
+rounds = 2
+batch_size = 4
+eval_every = 1
+
+[scale.small]
+rounds = 3
+[scale.paper]
+rounds = 4
+
+[[row]]
+name = "constant"
+method = "Constant"
+baseline = "constant"
+reported = { rmse = [0.311, 0.092, 0.348] }
+
+[[row]]
+name = "cll-dronet"
+method = "DroNet"
+scheme = "CLL"
+mode = "cll"
+
+[[row]]
+name = "sfl-star"
+method = "STAR"
+scheme = "SFL"
+mode = "sfl"
+codec = "stc"
+
+[[row]]
+name = "dfl-cdl"
+method = "CDL"
+scheme = "DFL"
+mode = "dfl"
+algo = "cdl"
+reported = { rmse = [0.141, 0.062, 0.183], cycle_ms = 72.7 }
+"""
+
+
+def test_a_mini_table_runs_end_to_end_and_resumes(tmp_path):
+    path = tmp_path / "mini.toml"
+    path.write_text(MINI)
+    table = load_table(path)
+    out, cache = tmp_path / "results", tmp_path / "cache"
+    done: list[tuple[str, bool]] = []
+    run_table(table, "smoke", [0], out, cache, on_done=lambda run, summary, _: done.append((run.row.name,
+                                                                                           summary is None)))
+    assert done == [("cll-dronet", False), ("sfl-star", False), ("dfl-cdl", False)]
+    paths = write_table(table, "smoke", [0], out)
+    for kind in ("md", "csv", "convergence", "per_silo"):
+        assert paths[kind].exists() and paths[kind].stat().st_size > 100, kind
+    md = paths["md"].read_text()
+    for method in ("Constant", "DroNet", "STAR", "CDL"):
+        assert f"| {method}" in md
+    with open(paths["csv"]) as handle:
+        rows = {r["name"]: r for r in csv.DictReader(handle)}
+    assert set(rows) == {"constant", "cll-dronet", "sfl-star", "dfl-cdl"}
+    assert float(rows["constant"]["rmse_mean"]) > 0 and rows["constant"]["params_ours"] == ""
+    assert float(rows["dfl-cdl"]["per_silo_rmse_std"]) >= 0 and float(rows["dfl-cdl"]["cycle_ms_simulated"]) > 0
+    assert rows["dfl-cdl"]["params_paper"] == "629314" and rows["dfl-cdl"]["paper_rmse"] == "0.141"
+    assert float(rows["sfl-star"]["bytes_per_round"]) < 20_000  # STC on the wire
+    # a second run keeps every finished row and runs nothing
+    first = {run.row.name: (run.run_dir / "summary.json").stat().st_mtime_ns for run in plan(table, "smoke", [0], out)}
+    done.clear()
+    run_table(table, "smoke", [0], out, cache, on_done=lambda run, summary, _: done.append((run.row.name,
+                                                                                           summary is None)))
+    assert all(skipped for _, skipped in done) and len(done) == 3
+    again = {run.row.name: (run.run_dir / "summary.json").stat().st_mtime_ns for run in plan(table, "smoke", [0], out)}
+    assert again == first
+    # an unfinished row (no summary.json) is run again; the rest stay
+    (out / "mini" / "smoke" / "sfl-star-s0" / "summary.json").unlink()
+    done.clear()
+    run_table(table, "smoke", [0], out, cache, on_done=lambda run, summary, _: done.append((run.row.name,
+                                                                                           summary is None)))
+    assert done == [("cll-dronet", True), ("sfl-star", False), ("dfl-cdl", True)]
+    entries = {e["name"]: e for e in table_rows(table, "smoke", [0], out)}
+    summary = json.loads((out / "mini" / "smoke" / "dfl-cdl-s0" / "summary.json").read_text())
+    assert entries["dfl-cdl"]["rmse_mean"] == summary["rmse"] and entries["dfl-cdl"]["rmse_std"] == 0.0
+    # a row whose settings changed in the experiment file since it finished is run again;
+    # the old run directory is moved aside, not deleted
+    changed = load_table(_write(tmp_path / "mini2.toml", MINI.replace(
+        'name = "cll-dronet"\nmethod = "DroNet"\nscheme = "CLL"\nmode = "cll"',
+        'name = "cll-dronet"\nmethod = "DroNet"\nscheme = "CLL"\nmode = "cll"\nsmoke = { rounds = 3 }')))
+    changed = dataclasses.replace(changed, name="mini")
+    done.clear()
+    run_table(changed, "smoke", [0], out, cache, on_done=lambda run, summary, _: done.append((run.row.name,
+                                                                                             summary is None)))
+    assert done == [("cll-dronet", False), ("sfl-star", True), ("dfl-cdl", True)]
+    assert json.loads((out / "mini" / "smoke" / "cll-dronet-s0" / "summary.json").read_text())["rounds"] == 3
+    assert len(list((out / "mini" / "smoke").glob("cll-dronet-s0.stale-*"))) == 1
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
+    """Two `fedcdl table` processes on one file share its rows: a (row, seed) whose lock is
+    held elsewhere is neither run nor started over (its unfinished directory survives)."""
+    from runtime.slots import release_lock, try_lock
+
+    path = tmp_path / "mini.toml"
+    path.write_text(MINI)
+    table = load_table(path)
+    out, cache = tmp_path / "results", tmp_path / "cache"
+    runs = plan(table, "smoke", [0], out)
+    held = []
+    for run in runs:
+        run.run_dir.mkdir(parents=True)
+        (run.run_dir / "partial.txt").write_text("mid-run")
+        fd = try_lock(run.lock_path, note="pid 4242")
+        assert fd is not None
+        held.append(fd)
+    assert try_lock(runs[0].lock_path) is None  # held: a second open fails
+    busy, done = [], []
+    try:
+        run_table(table, "smoke", [0], out, cache, on_done=lambda run, summary, _: done.append(run.row.name),
+                  on_busy=lambda run, holder: busy.append((run.row.name, holder)))
+    finally:
+        for fd in held:
+            release_lock(fd)
+    assert done == [] and busy == [(run.row.name, "pid 4242") for run in runs]
+    assert all((run.run_dir / "partial.txt").read_text() == "mid-run" for run in runs)
+    assert not any((run.run_dir / "summary.json").exists() for run in runs)

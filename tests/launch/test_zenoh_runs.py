@@ -1,0 +1,135 @@
+"""Real runs: one OS process per silo plus the coordinator, over real Zenoh sessions on loopback.
+
+Each test launches `fedcdl run --bus zenoh` (12 processes for Gaia) on small images and
+checks the run against the in-memory engine with the same seed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from proto.zenoh_bus import free_tcp_port
+from runs_support import ROUNDS, fedcdl, run_args, summary_of, triangle_gml, wait_for
+
+
+
+def test_dfl_over_zenoh_matches_the_in_memory_run(gaia_tiny, tmp_path):
+    zenoh_run = fedcdl(*run_args(gaia_tiny, tmp_path / "zenoh", "dfl", "zenoh"))
+    assert zenoh_run.returncode == 0, zenoh_run.stdout + zenoh_run.stderr
+    memory_run = fedcdl(*run_args(gaia_tiny, tmp_path / "memory", "dfl", "memory"))
+    assert memory_run.returncode == 0, memory_run.stdout + memory_run.stderr
+    z, m = summary_of(tmp_path / "zenoh"), summary_of(tmp_path / "memory")
+    assert z["bus"] == "zenoh" and m["bus"] == "memory"
+    assert len(z["backbone_hashes"]) == 11
+    assert z["backbone_hashes"] == m["backbone_hashes"]
+    assert z["rmse"] == m["rmse"]
+    assert z["missed_rounds_by_silo"] == {}
+    # every silo process wrote a record per round, with real bytes on the wire
+    for i in range(11):
+        rows = [json.loads(line) for line in (tmp_path / "zenoh" / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
+        assert [r["round"] for r in rows] == list(range(ROUNDS))
+        assert all(r["bytes_tx"] > 100_000 and r["bytes_rx"] > 100_000 and len(r["heard"]) == 1 for r in rows)
+    pids = json.loads((tmp_path / "zenoh" / "pids.json").read_text())
+    assert len({pid for name, pid in pids.items() if name != "launcher"}) == 12
+    measured = z["cycle_time_ms_measured"]
+    assert measured["count"] == ROUNDS and measured["mean"] > 0
+    assert z["cycle_time_ms_simulated"] > 0
+    assert set(z["cycle_time_breakdown_ms"]) == {"compute_ms", "communication_ms", "waiting_ms"}
+
+
+def test_sfl_through_a_router_matches_the_in_memory_run(gaia_tiny, tmp_path):
+    port = free_tcp_port()
+    router = subprocess.Popen([sys.executable, "-m", "cli", "router", "--listen",
+                               f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        zenoh_run = fedcdl(*run_args(gaia_tiny, tmp_path / "zenoh", "sfl", "zenoh", "--zenoh-mode", "client",
+                                     "--router", f"tcp/127.0.0.1:{port}"))
+        assert zenoh_run.returncode == 0, zenoh_run.stdout + zenoh_run.stderr
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+    memory_run = fedcdl(*run_args(gaia_tiny, tmp_path / "memory", "sfl", "memory"))
+    assert memory_run.returncode == 0, memory_run.stdout + memory_run.stderr
+    z, m = summary_of(tmp_path / "zenoh"), summary_of(tmp_path / "memory")
+    assert z["backbone_hashes"] == m["backbone_hashes"]
+    assert len(set(z["backbone_hashes"].values())) == 1  # every silo ends on the server's model
+    assert z["global_hash"] == m["global_hash"]
+    coordinator_rows = (tmp_path / "zenoh" / "records" / "coordinator.jsonl").read_text().splitlines()
+    assert len(coordinator_rows) == ROUNDS and all(len(json.loads(r)["heard"]) == 11 for r in coordinator_rows)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL])
+def test_stopping_the_launcher_leaves_no_process_behind(triangle, tmp_path, signum):
+    gml, data = triangle
+    out = tmp_path / "run"
+    args = run_args(data, out, "dfl", "zenoh")
+    args[args.index("--rounds") + 1] = "500"
+    args[args.index("--topology") + 1] = str(gml)
+    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: list[int] = []
+    try:
+        wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
+        pids = json.loads((out / "pids.json").read_text())
+        children = [pid for name, pid in pids.items() if name != "launcher"]
+        assert pids["launcher"] == launcher.pid and len(children) == 4
+        wait_for(lambda: (out / "records" / "coordinator.jsonl").exists()
+                  and (out / "records" / "coordinator.jsonl").stat().st_size > 0, 120, "a first round")
+        os.kill(launcher.pid, signum)
+        launcher.wait(timeout=30)
+
+        def all_gone() -> bool:
+            return not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+                           for pid in children)
+
+        wait_for(all_gone, 30, "every child to exit")
+    finally:
+        for pid in [launcher.pid, *children]:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+
+def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, tmp_path):
+    """Links of 1.3-2.1 s (0.0085 ms/km): with --emulate-wan no silo may mix round k before
+    each in-neighbour's round-k message could have crossed its link; without the hold a tiny
+    triangle's round takes a fraction of that."""
+    from runtime.settings import RunConfig
+    from silo.learner import exchanged_float_count, init_model
+    from runtime.session import build_run_overlay
+
+    _, data = triangle
+    gml = tmp_path / "far.gml"
+    gml.write_text(triangle_gml(150_000.0, 200_000.0, 250_000.0))
+    out = tmp_path / "run"
+    args = run_args(data, out, "dfl", "zenoh", "--emulate-wan")
+    args[args.index("--topology") + 1] = str(gml)
+    result = fedcdl(*args)
+    assert result.returncode == 0, result.stdout + result.stderr
+    config = RunConfig.load(out / "config.toml")
+    assert config.bus.emulate_wan
+    overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, 64, 0)))
+    rows = {i: [json.loads(line) for line in (out / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
+            for i in range(3)}
+    checked = 0
+    for i in range(3):
+        for k in range(1, ROUNDS):
+            for j in rows[i][k]["heard"]:
+                transit_ns = overlay.transit_ms(j, i) * 1e6
+                assert transit_ns > 1.2e9
+                # j sent round k after it ended round k-1; i mixed it only once it had arrived
+                assert rows[i][k]["end_ns"] >= rows[j][k - 1]["end_ns"] + transit_ns, (i, j, k)
+                checked += 1
+    assert checked == 3 * (ROUNDS - 1)
+    summary = summary_of(out)
+    assert summary["cycle_time_ms_measured"]["p50"] > 1200 and summary["cycle_time_ms_simulated"] > 1200

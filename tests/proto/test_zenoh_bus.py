@@ -1,0 +1,227 @@
+"""ZenohBus with real processes over real Zenoh on loopback (spawn, free ports, bounded waits)."""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing as mp
+import os
+import queue
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from proto import keys
+from proto.inbox import Inbox
+from proto.wire import Message, encode, expected_shapes_of
+from proto.zenoh_bus import ZenohBus, ZenohConfig, free_tcp_port, loopback, run_router
+from wire_support import SECRET, resnet8_tensors
+
+RUN = "ztest"
+CTX = mp.get_context("spawn")
+pytestmark = pytest.mark.timeout(40)
+
+
+def _digest(tensors: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(tensors[name]).tobytes())
+    return h.hexdigest()
+
+
+def _silo(config: ZenohConfig, me: int, others: list[int], results) -> None:
+    """Child: subscribe, then token, wait for peers' tokens, publish round 0, gather, report."""
+    bus = ZenohBus(config)
+    try:
+        mine = resnet8_tensors(seed=me)
+        box = Inbox(SECRET, RUN, "weights", expected_shapes=expected_shapes_of(mine))
+        for other in others:
+            bus.subscribe(keys.weights(RUN, keys.silo_name(other)), box.on_message)
+        bus.declare_alive(keys.alive(RUN, "silo", keys.silo_name(me)))
+        missing = bus.wait_for_alive([keys.alive(RUN, "silo", keys.silo_name(o)) for o in others], 15)
+        frame = encode(Message("weights", RUN, 0, keys.silo_name(me), time.time_ns(), 100, mine), SECRET)
+        bus.publish(keys.weights(RUN, keys.silo_name(me)), frame)
+        got = box.wait(0, {keys.silo_name(o) for o in others}, deadline_s=15)
+        results.put((me, sorted(missing), {s: _digest(m.tensors) for s, m in got.items()},
+                     dict(box.rejected), len(frame)))
+        # stay up until every peer has had the chance to receive our frame
+        time.sleep(1.0)
+    finally:
+        bus.close()
+
+
+def _collect(results, n: int, procs, timeout_s: float = 30) -> dict:
+    out = {}
+    end = time.monotonic() + timeout_s
+    while len(out) < n and time.monotonic() < end:
+        try:
+            item = results.get(timeout=0.5)
+        except queue.Empty:
+            if any(p.exitcode not in (None, 0) for p in procs):
+                break
+            continue
+        out[item[0]] = item
+    return out
+
+
+def _stop(procs) -> None:
+    for p in procs:
+        p.join(timeout=5)
+    for p in procs:
+        if p.is_alive():
+            os.kill(p.pid, signal.SIGKILL)
+            p.join(timeout=5)
+
+
+def test_config_validation_and_keys():
+    with pytest.raises(ValueError):
+        ZenohConfig(mode="bridge")
+    with pytest.raises(ValueError):
+        ZenohConfig(mode="client")
+    conf = ZenohConfig(listen=("tcp/127.0.0.1:1",), lease_ms=1500).to_zenoh()
+    assert '"enabled":false' in conf.get_json("scouting/multicast").replace(" ", "")
+    assert conf.get_json("transport/link/tx/lease") == "1500"
+    assert 1024 < free_tcp_port() < 65536
+
+
+def test_two_peers_exchange_resnet8_both_ways():
+    ports = [free_tcp_port(), free_tcp_port()]
+    results = CTX.Queue()
+    procs = [CTX.Process(target=_silo, args=(ZenohConfig(listen=(loopback(ports[i]),),
+                                                         connect=(loopback(ports[1 - i]),)),
+                                             i, [1 - i], results)) for i in range(2)]
+    try:
+        for p in procs:
+            p.start()
+        out = _collect(results, 2, procs)
+    finally:
+        _stop(procs)
+    assert set(out) == {0, 1}, out
+    for me, missing, digests, rejected, frame_bytes in out.values():
+        other = 1 - me
+        assert missing == [] and rejected == {}
+        assert digests == {keys.silo_name(other): _digest(resnet8_tensors(seed=other))}
+        assert 1_258_000 < frame_bytes < 1_270_000
+
+
+def test_three_clients_through_a_router_process():
+    port = free_tcp_port()
+    router = CTX.Process(target=run_router, args=([loopback(port)],))
+    results = CTX.Queue()
+    silos = [CTX.Process(target=_silo, args=(ZenohConfig(mode="client", connect=(loopback(port),)),
+                                             i, [j for j in range(3) if j != i], results)) for i in range(3)]
+    try:
+        router.start()
+        for p in silos:
+            p.start()
+        out = _collect(results, 3, silos)
+    finally:
+        _stop(silos)
+        if router.is_alive():
+            os.kill(router.pid, signal.SIGTERM)  # run_router closes its session on SIGTERM
+        router.join(timeout=5)
+        if router.is_alive():
+            os.kill(router.pid, signal.SIGKILL)
+    assert set(out) == {0, 1, 2}, out
+    for me, missing, digests, rejected, _ in out.values():
+        assert missing == [] and rejected == {}
+        assert digests == {keys.silo_name(j): _digest(resnet8_tensors(seed=j)) for j in range(3) if j != me}
+    assert router.exitcode == 0
+
+
+def _token_holder(config: ZenohConfig, token: str, ready) -> None:
+    bus = ZenohBus(config)
+    try:
+        bus.declare_alive(token)
+        ready.set()
+        time.sleep(60)
+    finally:
+        bus.close()
+
+
+def test_killed_peer_token_vanishes_within_a_second():
+    port = free_tcp_port()
+    token = keys.alive(RUN, "silo", "silo-7")
+    ready = CTX.Event()
+    child = CTX.Process(target=_token_holder, args=(ZenohConfig(listen=(loopback(port),)), token, ready))
+    child.start()
+    bus = None
+    try:
+        assert ready.wait(15)
+        bus = ZenohBus(ZenohConfig(connect=(loopback(port),)))
+        assert bus.wait_for_alive([token], 10) == set()
+        assert bus.alive(keys.alive_all(RUN)) == {token}
+        os.kill(child.pid, signal.SIGKILL)
+        t0 = time.monotonic()
+        while token in bus.alive(keys.alive_all(RUN)) and time.monotonic() - t0 < 5:
+            time.sleep(0.005)
+        vanished_s = time.monotonic() - t0
+        assert vanished_s < 1.0, vanished_s
+    finally:
+        if bus is not None:
+            bus.close()
+        if child.is_alive():
+            os.kill(child.pid, signal.SIGKILL)
+        child.join(timeout=5)
+
+
+def _rogue(config: ZenohConfig, done) -> None:
+    bus = ZenohBus(config)
+    try:
+        honest = resnet8_tensors(seed=5)
+        key = keys.weights(RUN, "silo-1")
+        bus.wait_subscribers([key, keys.weights(RUN, "silo-2")], 10)
+
+        def msg(tensors, sender="silo-1", round_=0):
+            return Message("weights", RUN, round_, sender, 0, 1, tensors)
+
+        bad_shape = dict(honest, **{"fc.weight": np.zeros((1, 10), np.float32)})
+        nan = dict(honest, **{"fc.bias": np.array([np.nan], np.float32)})
+        bus.publish(key, encode(msg(honest), b"not the run secret"))  # forged
+        bus.publish(key, os.urandom(5000))  # garbage
+        bus.publish(key, encode(msg(nan), SECRET))  # non-finite
+        bus.publish(key, encode(msg(bad_shape), SECRET))  # wrong shape
+        bus.publish(keys.weights(RUN, "silo-2"), encode(msg(honest), SECRET))  # claims silo-1 on silo-2's key
+        bus.publish(key, encode(msg(honest, round_=9), SECRET))  # far future
+        bus.publish(key, bytes(encode(msg(honest), SECRET))[:-1])  # truncated
+        done.wait(15)
+    finally:
+        bus.close()
+
+
+def test_rogue_publisher_is_rejected_and_counted():
+    port = free_tcp_port()
+    done = CTX.Event()
+    bus = ZenohBus(ZenohConfig(listen=(loopback(port),)))
+    rogue = None
+    try:
+        box = Inbox(SECRET, RUN, "weights", expected_shapes=expected_shapes_of(resnet8_tensors()))
+        bus.subscribe(keys.weights_all(RUN), box.on_message)
+        rogue = CTX.Process(target=_rogue, args=(ZenohConfig(connect=(loopback(port),)), done))
+        rogue.start()
+        end = time.monotonic() + 20
+        while sum(box.rejected.values()) < 7 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert dict(box.rejected) == {"bad_signature": 1, "malformed": 2, "non_finite": 1,
+                                      "wrong_shape": 1, "wrong_sender": 1, "future_round": 1}
+        assert box.accepted == 0 and box.messages(0) == {}
+    finally:
+        done.set()
+        if rogue is not None:
+            rogue.join(timeout=10)
+            if rogue.is_alive():
+                os.kill(rogue.pid, signal.SIGKILL)
+        bus.close()
+
+
+def test_run_router_stops_on_event():
+    stop = threading.Event()
+    thread = threading.Thread(target=run_router, args=([loopback(free_tcp_port())], stop))
+    thread.start()
+    time.sleep(0.3)
+    stop.set()
+    thread.join(timeout=5)
+    assert not thread.is_alive()

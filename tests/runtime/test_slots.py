@@ -1,0 +1,97 @@
+"""The compute cap: lock files shared by real processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from runtime.settings import ConfigError, RunConfig
+from runtime.slots import ComputeSlots
+
+ROOT = Path(__file__).resolve().parents[2]
+
+WORKER = textwrap.dedent("""
+    import sys, time
+    sys.path.insert(0, {root!r})
+    from runtime.slots import ComputeSlots
+    folder, slots, me, log, hold_s = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], float(sys.argv[5])
+    cap = ComputeSlots(folder, slots, preferred=me)
+    for _ in range(2):
+        with cap.hold():
+            with open(log, "a") as f:
+                f.write(f"in {{me}} {{time.monotonic()}}\\n")
+            time.sleep(hold_s)
+            with open(log, "a") as f:
+                f.write(f"out {{me}} {{time.monotonic()}}\\n")
+""")
+
+
+def _script(tmp_path: Path) -> Path:
+    path = tmp_path / "worker.py"
+    path.write_text(WORKER.format(root=str(ROOT)))
+    return path
+
+
+def _max_overlap(log: Path) -> int:
+    events = []
+    for line in log.read_text().splitlines():
+        what, _, t = line.split()
+        events.append((float(t), 0 if what == "out" else 1))
+    held = peak = 0
+    for _, delta in sorted(events):
+        held += 1 if delta else -1
+        peak = max(peak, held)
+    return peak
+
+
+@pytest.mark.parametrize("slots", [1, 2])
+def test_processes_never_hold_more_than_the_cap(tmp_path: Path, slots: int) -> None:
+    script, log = _script(tmp_path), tmp_path / "events.log"
+    procs = [subprocess.Popen([sys.executable, str(script), str(tmp_path / "slots"), str(slots), str(i), str(log), "0.15"])
+             for i in range(5)]
+    assert all(p.wait(timeout=60) == 0 for p in procs)
+    lines = log.read_text().splitlines()
+    assert len(lines) == 5 * 2 * 2
+    assert _max_overlap(log) == slots  # the cap is reached and never exceeded
+
+
+def test_a_killed_holder_gives_its_slot_back(tmp_path: Path) -> None:
+    script, log = _script(tmp_path), tmp_path / "events.log"
+    holder = subprocess.Popen([sys.executable, str(script), str(tmp_path / "slots"), "1", "0", str(log), "60"])
+    deadline = time.monotonic() + 30
+    while not (log.exists() and log.read_text()):
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    cap = ComputeSlots(tmp_path / "slots", 1)
+    fd = os.open(cap.path(0), os.O_RDWR)
+    import fcntl
+
+    with pytest.raises(BlockingIOError):
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    holder.send_signal(signal.SIGKILL)
+    holder.wait(timeout=10)
+    start = time.monotonic()
+    with cap.hold():
+        assert time.monotonic() - start < 5
+    os.close(fd)
+
+
+def test_no_cap_is_a_no_op(tmp_path: Path) -> None:
+    cap = ComputeSlots(tmp_path / "none", 0)
+    with cap.hold():
+        pass
+    assert not (tmp_path / "none").exists() and cap.waited_s == 0.0
+
+
+def test_config_option() -> None:
+    assert RunConfig().max_concurrent_compute == 0
+    assert RunConfig.from_dict({"run": {"max_concurrent_compute": 2}}).max_concurrent_compute == 2
+    with pytest.raises(ConfigError, match="max_concurrent_compute"):
+        RunConfig.from_dict({"run": {"max_concurrent_compute": -1}})

@@ -1,0 +1,113 @@
+"""The tree's architecture, checked from the code's own imports (every import, lazy ones too).
+
+Roles import in one direction (DESIGN.md): proto, topologies <- runtime <- silo <-
+coordinator <- launch <- cli; proto and topologies import nothing of ours, cli is imported
+by nothing, and no files import each other in a circle. The checker is tested on a small
+tree with one arrow reversed, so a broken rule cannot pass unnoticed.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+LAYERS = {"proto": 0, "topologies": 0, "runtime": 1, "silo": 2, "coordinator": 3, "launch": 4, "cli": 5}
+
+
+def module_name(root: Path, path: Path) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def imports_of(root: Path) -> dict[str, set[str]]:
+    """module -> the modules of our packages it imports (resolved to files that exist)."""
+    modules = {module_name(root, p): p for pkg in LAYERS for p in (root / pkg).rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        targets: set[str] = set()
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            if isinstance(node, ast.Import):
+                wanted = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+                wanted = [base] + [f"{base}.{alias.name}" for alias in node.names]
+            else:
+                continue
+            for target in wanted:
+                while target and target not in modules:
+                    target = target.rpartition(".")[0]
+                if target and target != name and target.split(".")[0] in LAYERS:
+                    targets.add(target)
+        graph[name] = targets
+    return graph
+
+
+def layer_violations(graph: dict[str, set[str]]) -> list[str]:
+    bad = []
+    for source, targets in graph.items():
+        src_pkg = source.split(".")[0]
+        for target in targets:
+            dst_pkg = target.split(".")[0]
+            if dst_pkg != src_pkg and LAYERS[dst_pkg] >= LAYERS[src_pkg]:
+                bad.append(f"{source} -> {target}")
+    return sorted(bad)
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on_stack, found = {}, {}, [], set(), []
+    counter = [0]
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = counter[0]
+        counter[0] += 1
+        stack.append(node)
+        on_stack.add(node)
+        for nxt in graph.get(node, ()):
+            if nxt not in index:
+                visit(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in on_stack:
+                low[node] = min(low[node], index[nxt])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                top = stack.pop()
+                on_stack.discard(top)
+                component.append(top)
+                if top == node:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return found
+
+
+def test_imports_go_one_way_and_never_in_a_circle():
+    graph = imports_of(REPO)
+    assert len(graph) > 50 and "silo.dfl" in graph and "cli.app" in graph
+    assert layer_violations(graph) == []
+    assert cycles(graph) == []
+    assert not any(t.startswith("cli") for s, ts in graph.items() if not s.startswith("cli") for t in ts)
+
+
+def test_the_checker_fails_on_a_reversed_arrow_and_on_a_circle(tmp_path):
+    for pkg in ("proto", "silo", "runtime"):
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("")
+    (tmp_path / "proto" / "wire.py").write_text("from silo.node import Node  # reversed: proto -> silo\n")
+    (tmp_path / "silo" / "node.py").write_text("import proto.wire\n")
+    (tmp_path / "runtime" / "a.py").write_text("from runtime.b import f\n")
+    (tmp_path / "runtime" / "b.py").write_text("def f():\n    from runtime.a import g  # lazy, still a circle\n")
+    graph = imports_of(tmp_path)
+    assert layer_violations(graph) == ["proto.wire -> silo.node"]
+    assert ["proto.wire", "silo.node"] in cycles(graph) and ["runtime.a", "runtime.b"] in cycles(graph)
