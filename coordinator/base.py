@@ -19,10 +19,12 @@ import numpy as np
 from proto import keys
 from proto.bus import Bus
 from proto.channel import Channel
+from proto.control import Roster, listen, roster_key, send_roster
 from proto.inbox import Inbox
 from proto.liveness import Liveness, alive_silos
 from runtime.settings import RunConfig
 from silo.evaluate import evaluate_state, predict, scores
+from silo.base import emulated_wan
 from silo.learner import ArraySplit, init_model, state_arrays
 
 MAX_VAL_FRAMES_PER_SILO = 256  # per-silo view: first N held-out frames of each silo (bounds eval cost)
@@ -134,11 +136,14 @@ class Coordinator:
         self.evaluator = Evaluator(config, image_size, test_split, val_splits or [])
         self.model = self.evaluator.model
         self.global_state = state_arrays(self.model)
-        transit = self._transit_ms if config.bus.emulate_wan and overlay is not None else None
-        self.channel = Channel(bus, secret, config.run_id, keys.COORDINATOR, transit_ms=transit, clock=clock)
+        self.channel = Channel(bus, secret, config.run_id, keys.COORDINATOR, clock=clock,
+                               wan=emulated_wan(config, self._transit_ms) if overlay is not None else None)
         self.weights_inbox: Inbox | None = None
         self.metrics_inbox: Inbox | None = None
         self.liveness: Liveness | None = None
+        self.roster: Roster | None = None
+        self.out: dict[str, str] = {}  # silos out of the run: name -> absent | diverged
+        self.on_membership: Callable[[dict], None] | None = None  # called when who is in the run changes
         self.records: list[CoordinatorRecord] = []
         self.silo_rows: dict[int, dict[int, dict]] = {}
         self._last_done_ns: int | None = None
@@ -163,12 +168,14 @@ class Coordinator:
         self.weights_inbox = self._weights_inbox()
         self.metrics_inbox = self.channel.inbox(keys.metrics_all(run), "metrics", expected_shapes={},
                                                 window_rounds=max(2, self.num_silos, self.config.rounds + 1))
+        self.liveness = Liveness(self.bus, run, self.num_silos)
+        listen(self.channel, self.config.rounds, lambda roster: None, self._on_status)
         self.bus.declare_alive(keys.alive(run, "coordinator", "0"))
         self.bus.alive(keys.alive_all(run))  # start tracking every token of the run now
-        self.liveness = Liveness(self.bus, run, self.num_silos)
 
-    def wait_for_silos(self, timeout_s: float) -> set[str]:
-        """Block until every silo is up or timeout; returns those that are.
+    def wait_for_silos(self, timeout_s: float, exited: Callable[[], set[str]] = set) -> set[str]:
+        """Block until every silo is up, or every one not up has exited (``exited()``: the
+        launcher's word), or timeout; returns those that are up.
 
         Up: it holds its liveliness token (it has subscribed), or we already heard from it;
         the latter covers a lost token event, and a silo of a small run on a loaded machine
@@ -180,11 +187,45 @@ class Coordinator:
             heard = (set(self.metrics_inbox.newest) | set(self.weights_inbox.newest)) & self.all_silos()
             up = alive | heard
             remaining = end - time.monotonic()
-            if up >= self.all_silos() or remaining <= 0:
+            if up | exited() >= self.all_silos() or remaining <= 0:
                 self.liveness()  # those up now count as seen: if they vanish later, they are dead
                 return up
             tokens = {keys.alive(run, "silo", str(keys.silo_id_of(s))) for s in self.all_silos() - up}
-            self.bus.wait_for_alive(tokens, min(3.0, remaining))
+            self.bus.wait_for_alive(tokens, min(1.0, remaining))
+
+    def settle_roster(self, join_deadline_s: float, exited: Callable[[], set[str]] = set) -> Roster:
+        """End start-up: wait for the silos (at most the join deadline), then tell the run who
+        is absent, or call it off when fewer than ``[run] min_silos`` are up."""
+        started = time.monotonic()
+        up = self.wait_for_silos(join_deadline_s, exited)
+        needed = self.config.needed_silos()
+        absent = frozenset(self.all_silos() - up)
+        reason = ""
+        if len(up) < needed:
+            reason = (f"{len(up)} of {self.num_silos} silos up within the join deadline "
+                      f"({join_deadline_s:.0f} s), {needed} needed ([run] min_silos)")
+        self.roster = Roster(absent, abort=bool(reason), reason=reason)
+        self.liveness.declare_out(absent, "absent")
+        self.out.update({name: "absent" for name in absent})
+        send_roster(self.channel, self.roster)
+        self._membership_changed(join_s=time.monotonic() - started)
+        return self.roster
+
+    def membership(self) -> dict[str, Any]:
+        """Who took part: the silos out of the run and why (records/membership.json)."""
+        return {"absent": sorted(keys.silo_id_of(s) for s, why in self.out.items() if why == "absent"),
+                "out": {str(keys.silo_id_of(s)): why for s, why in sorted(self.out.items())},
+                "abort": self.roster.reason if self.roster is not None and self.roster.abort else ""}
+
+    def _membership_changed(self, **extra: Any) -> None:
+        if self.on_membership is not None:
+            self.on_membership({**self.membership(), **extra})
+
+    def _on_status(self, sender: str, state: str, round_k: int) -> None:
+        if sender in self.all_silos() and sender not in self.out:
+            self.out[sender] = state
+            self.liveness.declare_out({sender}, state)
+            self._membership_changed()
 
     def advance_to(self, round_k: int) -> None:
         """A resumed run starts at ``round_k``: drop what is buffered for earlier rounds."""
@@ -201,7 +242,10 @@ class Coordinator:
         return round_k
 
     def open_round(self, round_k: int) -> None:
-        """The coordinator opens every round (SFL: the broadcast); the observer has nothing to say."""
+        """The coordinator opens every round (SFL: and broadcasts); the roster goes out again,
+        so a silo that came up late learns it is out."""
+        if self.roster is not None:
+            self.channel.republish([roster_key(self.config.run_id)])
 
     def after_round(self, round_k: int) -> None:
         """Per-round bookkeeping after the round closed (SFL: the server's checkpoint)."""
@@ -219,7 +263,8 @@ class Coordinator:
         Cycle time = (latest silo end of round k) - (latest silo end of round k-1), from the
         silos' own end stamps, so the observer's evaluation time does not distort it.
         """
-        got = self.metrics_inbox.wait(round_k, self.all_silos(), deadline_s, alive=self._alive)
+        got = self.channel.gather(self.metrics_inbox, round_k, self.all_silos(), deadline_s, alive=self.liveness,
+                                  hold=False).messages
         ends = []
         for sender, message in got.items():
             self.silo_rows.setdefault(keys.silo_id_of(sender), {})[round_k] = dict(message.meta)

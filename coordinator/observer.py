@@ -31,7 +31,8 @@ class DflObserver(Coordinator):
         start = self.clock()
         if self.is_eval_round(round_k):
             self.weights_inbox.advance(round_k)
-            got = self.weights_inbox.wait(round_k, self.all_silos(), deadline, alive=self._alive)
+            got = self.channel.gather(self.weights_inbox, round_k, self.all_silos(), deadline, alive=self.liveness,
+                                      hold=False).messages
             record.bytes_rx = sum(m.nbytes for m in got.values())
             record.heard = sorted(keys.silo_id_of(s) for s in got)
             states = {keys.silo_id_of(s): m.tensors for s, m in got.items()}

@@ -8,6 +8,7 @@ rounds; then it waits for the silos to leave and writes the run's facts and summ
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -20,13 +21,21 @@ from runtime.driver import drive
 from runtime.records import JsonlWriter, truncate_records
 from runtime.report import finalize
 from runtime.rundir import RunDir
-from runtime.session import STARTUP_TIMEOUT_S, build_run_overlay, exit_on_sigterm, use_configured_mac, zenoh_config_for
+from runtime.session import (EXIT_BAD_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm, use_configured_mac,
+                             zenoh_config_for)
+from runtime.storage import atomic_write_json
 from runtime.settings import RunConfig
 from silo.aggregate import state_hash
+from silo.process import refuse_to_forget
 
 log = logging.getLogger("fedcdl.coordinator")
 
-LEAVE_TIMEOUT_S = 120.0
+LEAVE_MARGIN_S = 10.0  # past deadline + lease, the silos have left or are gone
+
+
+def exited_silos(layout: RunDir) -> set[str]:
+    """Silos the local launcher saw exit (records/failures.json): not coming, whatever the deadline."""
+    return {name for name in layout.failed_processes() if name.startswith("silo-")}
 
 
 def backbone_hashes(layout: RunDir, silos: int) -> dict[str, str]:
@@ -66,15 +75,22 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
                                                      checkpoints=layout.checkpoints("coordinator"))
         start_round = 0
         if resume and config.mode == "sfl":
-            start_round = coordinator.restore(layout.checkpoints("coordinator"), layout.resume_round_limit())
+            start_round = coordinator.restore(layout.checkpoints("coordinator"), layout.resume_round_limit(config.run_id))
+            refuse_to_forget(layout.coordinator_records, start_round, "the SFL server")
+        coordinator.on_membership = lambda facts: atomic_write_json(layout.membership, facts)
         coordinator.join()
         coordinator.advance_to(start_round)
-        alive = coordinator.wait_for_silos(STARTUP_TIMEOUT_S)
-        if config.mode == "sfl" and len(alive) < config.silos and not resume:
-            raise TimeoutError(f"only {len(alive)} of {config.silos} silos joined within {STARTUP_TIMEOUT_S:.0f} s")
-        log.info("%d silos are up in run %s", len(alive), config.run_id)
+        roster = coordinator.settle_roster(config.bus.join_deadline(config.silos), lambda: exited_silos(layout))
+        if roster.abort:
+            log.error("run called off: %s", roster.reason)
+            write_run_facts(layout, config, coordinator.model, dataset, time.perf_counter() - started,
+                            backbone_hashes(layout, config.silos), coordinator.global_state)
+            finalize(layout)
+            return EXIT_TOO_FEW
+        log.info("%d silos are up in run %s%s", config.silos - len(roster.absent), config.run_id,
+                 f"; absent: {sorted(roster.absent)}" if roster.absent else "")
         if resume and config.mode == "dfl":
-            planned = layout.resume_round_limit()  # the whole run restarts after this round
+            planned = layout.resume_round_limit(config.run_id)  # the whole run restarts after this round
             start_round = planned + 1 if planned is not None else \
                 observer_resume_round(coordinator, config.bus.deadline_s)
             coordinator.advance_to(start_round)
@@ -88,10 +104,14 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
               progress=lambda k, record: log.info("round %d: rmse %s cycle %.1f ms", k,
                                                   record.rmse if record.rmse is not None else record.curve_rmse,
                                                   record.cycle_time_ms))
-        await_silos_leaving(bus, config.run_id, LEAVE_TIMEOUT_S)
+        await_silos_leaving(bus, config.run_id, config.bus.deadline_s + config.bus.lease_ms / 1e3 + LEAVE_MARGIN_S)
         write_run_facts(layout, config, coordinator.model, dataset, time.perf_counter() - started,
                         backbone_hashes(layout, config.silos), coordinator.global_state)
-        finalize(layout)
+        summary = finalize(layout)
+        if not all(isinstance(v, float) and math.isfinite(v) for v in (summary.get("rmse"), summary.get("mae"))):
+            log.error("the final evaluation is not finite (RMSE %s, MAE %s): the run failed",
+                      summary.get("rmse"), summary.get("mae"))
+            return EXIT_BAD_RESULT
         return 0
     finally:
         if writer is not None:

@@ -18,6 +18,7 @@ from proto import keys
 from proto.inbox import Inbox
 from proto.wire import Message
 from silo.aggregate import state_hash
+from silo.base import robustness_of
 from silo.compression import parameter_names, update_codec
 
 log = logging.getLogger("fedcdl.coordinator")
@@ -33,13 +34,13 @@ class SflServer(Coordinator):
         self.codec_spec = update_codec(self.config.train.codec)
         # created from global model 0, the seed-initialised one every silo holds
         self.codec = self.codec_spec.server(self.global_state, parameter_names(self.model),
-                                            self.config.train.stc_sparsity)
+                                            self.config.train.stc_sparsity, robustness_of(self.config))
         self._sent_bytes = 0
 
     def _weights_inbox(self) -> Inbox:
-        return self.channel.inbox(keys.weights_all(self.config.run_id), "weights",
+        return self.channel.inbox(keys.weights_all(self.config.run_id), "weights", lossy=True,
                                   expected_shapes=self.codec_spec.wire_specs(self.model),
-                                  window_rounds=max(2, self.num_silos))
+                                  window_rounds=max(2, self.num_silos), horizon_rounds=self.config.rounds + 1)
 
     def _transit_ms(self, sender: str) -> float:
         server, silo = self.overlay.server, keys.silo_id_of(sender)
@@ -47,6 +48,7 @@ class SflServer(Coordinator):
 
     # -- the driver's hooks -------------------------------------------------------------------
     def open_round(self, round_k: int) -> None:
+        super().open_round(round_k)
         self._sent_bytes = self.broadcast(round_k)
 
     def close_round(self, round_k: int, deadline_s: float | None = None) -> CoordinatorRecord:
@@ -76,13 +78,15 @@ class SflServer(Coordinator):
         """
         import time
 
-        needed = max(1, int(np.ceil(self.config.bus.min_fraction * self.num_silos)))
+        members = self.all_silos() - set(self.out)
+        needed = max(1, int(np.ceil(self.config.bus.min_fraction * len(members))))
         start = time.monotonic()
         warned = False
         while True:
-            got = self.weights_inbox.wait(round_k, self.all_silos(), REPUBLISH_S, alive=self._alive)
+            got = self.channel.gather(self.weights_inbox, round_k, members, REPUBLISH_S,
+                                      alive=self.liveness, hold=False).messages
             elapsed = time.monotonic() - start
-            missing_alive = (self.all_silos() - set(got)) & self._alive()
+            missing_alive = (members - set(got) - set(self.out)) & self._alive()
             if not missing_alive and len(got) >= needed:
                 return got
             if elapsed >= deadline_s and len(got) >= needed:
@@ -113,7 +117,7 @@ class SflServer(Coordinator):
         record.bytes_rx = sum(m.nbytes for m in got.values())
         record.heard = sorted(updates)
         alive = self._alive()
-        record.missed = {str(keys.silo_id_of(s)): ("timeout" if s in alive else "dead")
+        record.missed = {str(keys.silo_id_of(s)): self.out.get(s) or ("timeout" if s in alive else "dead")
                          for s in sorted(self.all_silos() - set(got))}
         record.global_hash = state_hash(self.global_state)
         self.weights_inbox.advance(round_k + 1)
@@ -140,7 +144,7 @@ class SflServer(Coordinator):
         if self.codec_spec.name != "raw":
             raise ValueError(f"resuming a {self.codec_spec.name!r}-codec server is not supported: "
                              "its codec state is not checkpointed")
-        checkpoint = load_latest(folder, at_most_round)
+        checkpoint = load_latest(folder, at_most_round, run_id=self.config.run_id)
         if checkpoint is None:
             log.warning("no usable server checkpoint in %s, starting from round 0", folder)
             return 0

@@ -24,7 +24,7 @@ from typing import Any
 
 from runtime.records import read_jsonl
 from runtime.rundir import RunDir
-from runtime.session import EXIT_STARTUP_FAILED
+from runtime.session import exit_reason
 from runtime.settings import RunConfig
 from runtime.storage import atomic_write_json
 
@@ -50,19 +50,36 @@ def child_command(role: str, run_dir: Path, silo_id: int | None = None, resume: 
     return cmd
 
 
+class ResumeError(ValueError):
+    """The run cannot be resumed as asked; the message names who lacks what."""
+
+
 def plan_resume(run_dir: RunDir, config: RunConfig) -> int:
-    """Fix the round a whole run restarts after: the newest round every silo has a checkpoint of.
+    """Fix the round a whole run restarts after: the newest round every process can restore.
 
-    Writes resume.json so every process loads the same round and the run continues as if it
-    had never stopped; returns that round (-1: start from scratch).
+    Writes resume.json (with the run id, which every process checks) so each loads the same
+    round and the run continues as if it had never stopped. Refuses, naming who lacks what,
+    when some process has no checkpoint of this run or no round is common to all: a resume
+    never starts over from round 0 and never throws away records it cannot replay.
     """
-    from runtime.checkpoint import latest_round
+    from runtime.checkpoint import available_rounds
 
-    rounds = [latest_round(run_dir.checkpoints(f"silo-{i}")) for i in range(config.silos)]
-    if config.mode == "sfl":
-        rounds.append(latest_round(run_dir.checkpoints("coordinator")))
-    last = min((-1 if r is None else r) for r in rounds)
-    atomic_write_json(run_dir.resume_plan, {"last_completed_round": last, "planned_at": time.time()})
+    if config.checkpoint_every == 0:
+        raise ResumeError(f"{run_dir.root}: the run kept no checkpoints ([run] checkpoint_every = 0); "
+                          "it cannot be resumed")
+    roles = [f"silo-{i}" for i in range(config.silos)] + (["coordinator"] if config.mode == "sfl" else [])
+    have = {role: available_rounds(run_dir.checkpoints(role), config.run_id) for role in roles}
+    lacking = sorted(role for role, rounds in have.items() if not rounds)
+    if lacking:
+        raise ResumeError(f"{run_dir.root}: no checkpoint of run {config.run_id} for {', '.join(lacking)} "
+                          f"(in {run_dir.root / 'checkpoints'}): cannot resume")
+    common = set.intersection(*have.values())
+    if not common:
+        listing = "; ".join(f"{role} has rounds {sorted(rounds)}" for role, rounds in have.items())
+        raise ResumeError(f"{run_dir.root}: no round that every process can restore ({listing})")
+    last = max(common)
+    atomic_write_json(run_dir.resume_plan, {"run_id": config.run_id, "last_completed_round": last,
+                                            "planned_at": time.time()})
     return last
 
 
@@ -220,8 +237,12 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
     """Run every process of a Zenoh run to completion; returns (exit status, summary).
 
     ``progress(k, record)`` is called for each coordinator record as it lands on disk.
-    A silo that dies does not stop the run (its peers stop waiting for it); the coordinator
-    dying does. Either way the exit status is non-zero and names who failed.
+    A silo that dies, or never joins, does not stop the run: the coordinator declares it
+    absent (this launcher tells it at once, through records/failures.json) and its peers
+    stop waiting for it. The coordinator dying does stop it. A process that makes no
+    progress once the others are done is ``hung`` and stopped (the watchdog). Whatever
+    happens, a summary of what completed is written; the exit status is non-zero and names
+    who failed and why.
     """
     if resume:
         last = plan_resume(run_dir, config)
@@ -242,8 +263,10 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
+    suffix = f".resume-{int(time.time())}" if resume else ""
+    hung: set[str] = set()
     try:
-        suffix = f".resume-{int(time.time())}" if resume else ""
+        atomic_write_json(run_dir.failures, {})  # a stale one must not tell the coordinator who is gone
         children.start("coordinator", child_command("coordinator", run_dir.root, resume=resume),
                        run_dir.logs / f"coordinator{suffix}.log", env)
         if fork_silos_wanted(config):
@@ -253,7 +276,8 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
             for i in range(config.silos):
                 children.start(f"silo-{i}", child_command("silo", run_dir.root, i, resume=resume),
                                run_dir.logs / f"silo-{i}{suffix}.log", env)
-        atomic_write_json(run_dir.pids, {"launcher": os.getpid(), **children.pids()})
+        atomic_write_json(run_dir.pids, {"launcher": os.getpid(), "run_id": config.run_id, **children.pids()})
+        watchdog = Watchdog(run_dir, config, suffix)
         reported: set[str] = set()
         seen = 0
         while True:
@@ -261,22 +285,25 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
                 say(f"[yellow]signal {interrupted[0]}: stopping every process of the run[/]")
                 code = 128 + interrupted[0]
                 break
-            fatal = False
-            for name, rc in children.failed():
-                if name not in reported:
-                    reported.add(name)
-                    log_path = run_dir.logs / f"{name}{suffix}.log"
-                    # a silo that never joined is waited for by its peers: the run cannot go on
-                    stops = name == "coordinator" or rc == EXIT_STARTUP_FAILED
-                    fatal = fatal or stops
-                    what = "failed to start" if rc == EXIT_STARTUP_FAILED else "failed"
-                    say(f"[bold red]{name} {what}[/] (exit {rc}, log {log_path})"
-                        + (": stopping the run" if stops else ""))
-                    for line in _log_tail(log_path):
-                        say(f"  {name}| " + line.replace("[", "\\["))
-            if fatal:
+            failed = dict(children.failed())
+            if set(failed) - reported:
+                atomic_write_json(run_dir.failures, _failure_facts(failed, hung))
+            for name in sorted(set(failed) - reported):
+                reported.add(name)
+                log_path = run_dir.logs / f"{name}{suffix}.log"
+                stops = name == "coordinator"
+                say(f"[bold red]{name}: {exit_reason(failed[name])}[/] (exit {failed[name]}, log {log_path})"
+                    + (": stopping the run" if stops else ": the run goes on without it"))
+                for line in _log_tail(log_path):
+                    say(f"  {name}| " + line.replace("[", "\\["))
+            if "coordinator" in failed:
                 code = 1
                 break
+            for name in watchdog.hung(children):
+                hung.add(name)
+                say(f"[bold red]{name}: hung[/] (no progress for {watchdog.after_s:.0f} s while the others are "
+                    "done): stopping it")
+                children.procs[name].kill()
             if progress is not None and run_dir.coordinator_records.exists():
                 rows = read_jsonl(run_dir.coordinator_records)
                 for row in rows[seen:]:
@@ -293,16 +320,58 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
         # (fedcdl silo --resume) must load its own newest checkpoint, not this round
         run_dir.resume_plan.unlink(missing_ok=True)
     failed = dict(children.failed())
-    atomic_write_json(run_dir.records / "failures.json", failed)
-    if code != 0 or not run_dir.summary.exists():
-        return code or 1, {}
+    atomic_write_json(run_dir.failures, _failure_facts(failed, hung))
     from runtime.report import finalize
 
-    summary = finalize(run_dir)  # again, now that the launcher knows who failed
+    summary = finalize(run_dir)  # what completed, with who failed and why: always written
     if failed:
-        say(f"[bold red]failed processes:[/] {', '.join(f'{n} (exit {rc})' for n, rc in failed.items())}")
-        return 1, summary
-    return 0, summary
+        say(f"[bold red]failed processes:[/] " + ", ".join(f"{n} ({why['why']})" for n, why in
+                                                          _failure_facts(failed, hung).items()))
+    if code == 0 and (failed or summary.get("status") != "complete"):
+        code = 1
+    return code, summary
+
+
+class Watchdog:
+    """Notices a process that has stopped making progress (its records and log unchanged)
+    once some silo has finished: deadlines bound every wait of a live process, so one that
+    is silent for two deadlines plus two leases after the others are done is hung (SIGSTOP,
+    a deadlock)."""
+
+    def __init__(self, run_dir: RunDir, config: RunConfig, suffix: str) -> None:
+        self.run_dir, self.suffix = run_dir, suffix
+        self.after_s = 2.0 * (config.bus.deadline_s + config.bus.lease_ms / 1e3) + 10.0
+        self.last: dict[str, tuple[float, float]] = {}  # name -> (last seen signature, when it changed)
+
+    def _signature(self, name: str) -> float:
+        records = self.run_dir.coordinator_records if name == "coordinator" else \
+            self.run_dir.silo_records(int(name.split("-")[1])) if name.startswith("silo-") else None
+        total = 0.0
+        for path in (records, self.run_dir.logs / f"{name}{self.suffix}.log"):
+            with contextlib.suppress(OSError, TypeError):
+                info = os.stat(path)
+                total += info.st_mtime_ns + info.st_size
+        return total
+
+    def hung(self, children: "Children") -> list[str]:
+        now = time.monotonic()
+        finished = any(p.returncode == 0 for n, p in children.procs.items() if n.startswith("silo-"))
+        out = []
+        for name, proc in children.procs.items():
+            if proc.poll() is not None or name == "forkserver":
+                continue
+            signature = self._signature(name)
+            previous = self.last.get(name)
+            if previous is None or previous[0] != signature:
+                self.last[name] = (signature, now)
+            elif finished and now - previous[1] > self.after_s:
+                out.append(name)
+        return out
+
+
+def _failure_facts(failed: dict[str, int], hung: set[str]) -> dict[str, dict[str, Any]]:
+    """records/failures.json: who exited non-zero, with the exit status and what it means."""
+    return {name: {"exit": rc, "why": "hung" if name in hung else exit_reason(rc)} for name, rc in sorted(failed.items())}
 
 
 def _log_tail(path: Path, lines: int = 6) -> list[str]:

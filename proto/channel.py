@@ -9,6 +9,7 @@ delay-model arrival time.
 
 from __future__ import annotations
 
+import random
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -19,6 +20,8 @@ import numpy as np
 from proto import keys
 from proto.bus import Bus
 from proto.inbox import Inbox
+from proto.liveness import Liveness
+from proto.secret import check_secret
 from proto.wire import Message, WireError, encode, peek_header
 
 WAN_HOLD_TOLERANCE_S = 0.5
@@ -45,22 +48,42 @@ class Gathered:
     nbytes: int = 0           # frame bytes of the messages returned
 
 
+@dataclass(frozen=True)
+class EmulatedWan:
+    """What the emulated WAN does to what arrives: the delay model's transit time of each
+    link (``transit_ms(sender)``), plus a latency every link gets, and losses: each weight
+    message is lost with probability ``loss``, decided by (seed, receiver, sender, round) so
+    a run loses the same messages every time."""
+
+    transit_ms: Callable[[str], float]
+    extra_latency_ms: float = 0.0
+    loss: float = 0.0
+    seed: int = 0
+
+    def delay_s(self, sender: str) -> float:
+        return (self.transit_ms(sender) + self.extra_latency_ms) / 1e3
+
+    def lost(self, receiver: str, sender: str, round_k: int) -> bool:
+        if self.loss <= 0.0:
+            return False
+        return random.Random(f"{self.seed}/{receiver}/{sender}/{round_k}").random() < self.loss
+
+
 class Channel:
     """Send signed messages as ``sender`` and gather the run's messages by round.
 
-    ``transit_ms(sender_name)``: the delay-model transit time of the link from that sender
-    to us; given only when the run emulates the WAN.
+    ``wan``: the emulated WAN of the links into us (None: messages count when they land).
     """
 
-    def __init__(self, bus: Bus, secret: bytes, run_id: str, sender: str,
-                 transit_ms: Callable[[str], float] | None = None,
+    def __init__(self, bus: Bus, secret: bytes, run_id: str, sender: str, wan: EmulatedWan | None = None,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.bus = bus
-        self.secret = secret
+        self.secret = check_secret(secret)
         self.run_id = run_id
         self.sender = sender
-        self.transit_ms = transit_ms
+        self.wan = wan
         self.clock = clock
+        self.lost = 0  # weight messages the emulated WAN dropped
         self._last: dict[str, bytes] = {}
 
     # ------------------------------------------------------------------ send side
@@ -87,37 +110,50 @@ class Channel:
                 self.bus.publish(key, data)
 
     # ------------------------------------------------------------------ receive side
-    def inbox(self, key_expr: str, kind: str, *, admit_round: Callable[[int], bool] | None = None,
-              **inbox_args: Any) -> Inbox:
-        """Subscribe ``key_expr`` into a new :class:`Inbox` for messages of ``kind``.
+    def inbox(self, key_exprs: str | Iterable[str], kind: str, *,
+              admit_round: Callable[[int], bool] | None = None, lossy: bool = False, **inbox_args: Any) -> Inbox:
+        """Subscribe ``key_exprs`` (one or several) into a new :class:`Inbox` for ``kind``.
 
         ``admit_round``: frames claiming a round it refuses are dropped before verification
-        (the observer keeps evaluation rounds only); the claim is checked again when decoded."""
+        (the observer keeps evaluation rounds only); the claim is checked again when decoded.
+        ``lossy``: the emulated WAN may lose these frames (weights, not control traffic)."""
         inbox = Inbox(self.secret, self.run_id, kind=kind, **inbox_args)
-        if admit_round is None:
-            self.bus.subscribe(key_expr, inbox.on_message)
+        exprs = [key_exprs] if isinstance(key_exprs, str) else list(key_exprs)
+        loses = lossy and self.wan is not None and self.wan.loss > 0
+        if admit_round is None and not loses:
+            for key_expr in exprs:
+                self.bus.subscribe(key_expr, inbox.on_message)
             return inbox
 
         def admit(key: str, payload: bytes) -> None:
             try:
-                claimed = peek_header(payload).get("round")
+                header = peek_header(payload)
             except WireError:
-                claimed = None
-            if isinstance(claimed, int) and not admit_round(claimed):
-                return
+                header = {}
+            claimed, sender = header.get("round"), header.get("sender")
+            if isinstance(claimed, int):
+                if admit_round is not None and not admit_round(claimed):
+                    return
+                if loses and isinstance(sender, str) and self.wan.lost(self.sender, sender, claimed):
+                    self.lost += 1
+                    return
             inbox.on_message(key, payload)
 
-        self.bus.subscribe(key_expr, admit)
+        for key_expr in exprs:
+            self.bus.subscribe(key_expr, admit)
         return inbox
 
     def gather(self, inbox: Inbox, round_k: int, senders: set[str], deadline_s: float,
-               alive: Callable[[], set[str]] | None = None) -> Gathered:
+               alive: Callable[[], set[str]] | None = None, hold: bool = True) -> Gathered:
         """Round-``round_k`` messages of ``senders`` (until the deadline, or until every missing
-        sender is gone), then the emulated WAN's hold."""
+        sender is gone), then the emulated WAN's hold. Senders a :class:`Liveness` knows to be
+        long gone are not waited for at all."""
         start = self.clock()
+        if isinstance(alive, Liveness):
+            senders = set(senders) - alive.settled_dead()
         messages = inbox.wait(round_k, senders, deadline_s, alive=alive)
-        hold = self.hold_wan(messages.values())
-        return Gathered(messages, self.clock() - start, hold, sum(m.nbytes for m in messages.values()))
+        held = self.hold_wan(messages.values()) if hold else 0.0
+        return Gathered(messages, self.clock() - start, held, sum(m.nbytes for m in messages.values()))
 
     def hold_wan(self, messages: Iterable[Message]) -> float:
         """With WAN emulation, sleep until the last message's delay-model arrival time.
@@ -126,12 +162,12 @@ class Channel:
         one machine the bytes are already here, so the receiver waits out the difference,
         never more than d + WAN_HOLD_TOLERANCE_S whatever the sender's clock says. Returns
         the seconds held (0 when emulation is off)."""
-        if self.transit_ms is None:
+        if self.wan is None:
             return 0.0
         now = time.time()
         hold = 0.0
         for message in messages:
-            transit_s = self.transit_ms(message.sender) / 1e3
+            transit_s = self.wan.delay_s(message.sender)
             arrival_s = message.clock_ns / 1e9 + transit_s
             hold = max(hold, min(arrival_s - now, transit_s + WAN_HOLD_TOLERANCE_S))
         if hold > 0:

@@ -4,7 +4,9 @@
 checks that the key's last chunk names the header's sender, and files the message under
 (round, sender), keeping only the latest per pair. Only rounds in
 ``[current, current + window_rounds]`` are buffered: earlier ones are ``stale_round``,
-later ones ``future_round``. Every drop is counted in ``rejected`` by reason and nothing is
+later ones ``future_round``. A verified frame up to ``horizon_rounds`` ahead (at least the
+window; a run passes its length) still says how far its sender has got (``newest``: how a
+silo that was away learns the current round); one beyond the horizon changes nothing. Every drop is counted in ``rejected`` by reason and nothing is
 ever raised out of the callback (it runs on a transport thread). Memory is bounded by
 ``max_buffered_bytes`` (frames past it are dropped as ``oversized``) and, structurally, by
 (window_rounds + 1) x senders frames.
@@ -22,6 +24,7 @@ import time
 from collections.abc import Callable
 
 from proto.keys import last_part
+from proto.secret import check_secret
 from proto.wire import Limits, Message, WireError, decode, peek_header
 
 ALIVE_POLL_S = 0.05
@@ -34,19 +37,22 @@ class Inbox:
                  limits: Limits = Limits(), window_rounds: int = 2,
                  allowed_senders: set[str] | None = None,
                  max_buffered_bytes: int = 1 << 30, allow_non_finite: bool = False,
-                 sender_in_key: bool = True) -> None:
+                 sender_in_key: bool = True, horizon_rounds: int | None = None,
+                 on_accept: Callable[[Message], None] | None = None) -> None:
         if window_rounds < 0:
             raise ValueError("window_rounds must be >= 0")
-        self.secret = secret
+        self.secret = check_secret(secret)
         self.run = run
         self.kind = kind
         self.expected_shapes = expected_shapes
         self.limits = limits
         self.window_rounds = window_rounds
+        self.horizon_rounds = max(window_rounds, horizon_rounds if horizon_rounds is not None else window_rounds)
         self.allowed_senders = set(allowed_senders) if allowed_senders is not None else None
         self.max_buffered_bytes = max_buffered_bytes
         self.allow_non_finite = allow_non_finite
         self.sender_in_key = sender_in_key  # False for keys naming no sender (the global model)
+        self.on_accept = on_accept  # called with each accepted message, outside the lock (control streams)
         self.rejected: collections.Counter[str] = collections.Counter()
         self.accepted = 0
         self.bytes_rx = 0  # bytes of accepted frames
@@ -84,6 +90,8 @@ class Inbox:
             raise WireError("wrong_sender", msg.sender)
         size = len(payload)
         with self._cond:
+            if msg.round > self._current + self.horizon_rounds:
+                raise WireError("future_round", f"{msg.round} is beyond the run's horizon")
             # A verified message tells how far its sender has got, even if it is too far ahead
             # to buffer: a silo that fell behind (rejoin, SIGCONT) learns the current round.
             if msg.round > self.newest.get(msg.sender, -1):
@@ -100,6 +108,8 @@ class Inbox:
             self.accepted += 1
             self.bytes_rx += size
             self._cond.notify_all()
+        if self.on_accept is not None:
+            self.on_accept(msg)
 
     def _check_window(self, round_: int) -> None:
         if round_ < self._current:

@@ -1,11 +1,14 @@
-"""Who of a run is up, from the liveliness tokens on a :class:`proto.bus.Bus`."""
+"""Who of a run is up, from the liveliness tokens on a :class:`proto.bus.Bus` and what the
+run has declared (absent at start-up, diverged)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterable
 
 from proto import keys
 from proto.bus import Bus
+from proto.inbox import DEAD_GRACE_S
 
 
 def alive_silos(bus: Bus, run_id: str) -> set[str]:
@@ -19,27 +22,52 @@ def alive_silos(bus: Bus, run_id: str) -> set[str]:
 
 
 class Liveness:
-    """Who counts as alive for waiting purposes: a silo is dead only once its token was seen
-    and then went away. A token never seen (not joined yet, or a liveliness event lost under
-    load) is given the benefit of the doubt, so nobody is skipped by mistake."""
+    """Who counts as alive for waiting purposes: a silo is dead once its token was seen and
+    then went away, or once the run declared it out (absent from the roster, diverged). A
+    token never seen (not joined yet, or a liveliness event lost under load) is given the
+    benefit of the doubt, so nobody is skipped by mistake."""
 
     def __init__(self, bus: Bus, run_id: str, silos: int,
-                 on_return: Callable[[set[str]], None] | None = None) -> None:
+                 on_return: Callable[[set[str]], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.bus = bus
         self.run_id = run_id
         self.everyone = {keys.silo_name(i) for i in range(silos)}
         self.seen: set[str] = set()
         self.gone: set[str] = set()
+        self.out: dict[str, str] = {}  # declared out of the run: name -> why (absent | diverged)
         self.on_return = on_return  # called with the silos whose token came back since the last look
+        self.clock = clock
+        self._gone_since: dict[str, float] = {}
 
     def __call__(self) -> set[str]:
-        current = alive_silos(self.bus, self.run_id)
+        current = alive_silos(self.bus, self.run_id) - set(self.out)
         returned = self.gone & current
+        now = self.clock()
+        for name in (self.seen - current) - self.gone:
+            self._gone_since.setdefault(name, now)
+        for name in returned:
+            self._gone_since.pop(name, None)
         self.gone = (self.gone | (self.seen - current)) - current
         self.seen |= current
         if returned and self.on_return is not None:
             self.on_return(returned)
-        return current | (self.everyone - self.seen)
+        return current | (self.everyone - self.seen - set(self.out))
+
+    def declare_out(self, names: Iterable[str], why: str) -> None:
+        """The run says these silos take no further part: never wait for them again."""
+        now = self.clock()
+        for name in names:
+            self.out.setdefault(name, why)
+            self._gone_since.setdefault(name, now - DEAD_GRACE_S)
 
     def dead(self) -> set[str]:
         return self.everyone - self()
+
+    def settled_dead(self) -> set[str]:
+        """Silos gone for longer than the grace: what they sent has landed, so they are not
+        waited for at all (a dead peer costs its grace once, not every round)."""
+        self()
+        now = self.clock()
+        return {name for name, since in self._gone_since.items()
+                if now - since >= DEAD_GRACE_S and (name in self.gone or name in self.out)}

@@ -116,6 +116,7 @@ class ZenohConfig:
     keep_alive: int = 4  # keep-alive messages per lease period
     gossip: bool = False  # peer mode: learn about (and link to) peers of peers
     connect_timeout_ms: int = 10_000  # how long open() waits for the connect endpoints
+    connect_blocking: bool = True  # fail open() when the endpoints are not reachable by then; False: retry in the background
     connect_retry_ms: int = 100  # first retry period for endpoints not up yet
     rx_queue: int = 16  # frames buffered per subscription before back-pressure
     extra: tuple[tuple[str, str], ...] = field(default=())  # (json5 key, json5 value) escapes
@@ -140,7 +141,7 @@ class ZenohConfig:
             "listen/endpoints": list(self.listen),
             "connect/endpoints": list(self.connect),
             "connect/timeout_ms": self.connect_timeout_ms if self.connect else 0,
-            "connect/exit_on_failure": bool(self.connect),
+            "connect/exit_on_failure": bool(self.connect) and self.connect_blocking,
             "connect/retry": {"period_init_ms": self.connect_retry_ms,
                               "period_max_ms": max(self.connect_retry_ms, 1000),
                               "period_increase_factor": 2},

@@ -60,9 +60,22 @@ def save_checkpoint(folder: Path, round_k: int, tensors: Mapping[str, torch.Tens
     header = {"format": FORMAT, "round": str(int(round_k)), "sha256": _digest(clean),
               "meta": json.dumps(dict(meta), sort_keys=True)}
     path = atomic_write_bytes(folder / f"round-{int(round_k):06d}.safetensors", save(clean, metadata=header))
-    for old in list_checkpoints(folder)[keep:]:
+    run_id = meta.get("run_id")
+    ours = [p for p in list_checkpoints(folder) if run_id is None or _run_of(p) == run_id]
+    for old in ours[keep:]:  # never another run's files, whatever their round numbers say
         old.unlink(missing_ok=True)
     return path
+
+
+def _run_of(path: Path) -> str | None:
+    """The run id in a checkpoint's header, read without loading its tensors."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            return json.loads((handle.metadata() or {}).get("meta", "{}")).get("run_id")
+    except Exception:  # unreadable: not ours to judge here (load_latest reports it)
+        return None
 
 
 def list_checkpoints(folder: Path) -> list[Path]:
@@ -98,23 +111,42 @@ def load_checkpoint(path: Path) -> Checkpoint:
     return Checkpoint(round_k, tensors, meta, path)
 
 
-def load_latest(folder: Path, at_most_round: int | None = None) -> Checkpoint | None:
-    """The newest readable checkpoint (optionally of a round <= ``at_most_round``).
+def load_latest(folder: Path, at_most_round: int | None = None, run_id: str | None = None) -> Checkpoint | None:
+    """The newest readable checkpoint of run ``run_id`` (optionally of a round <= ``at_most_round``).
 
-    A corrupt newer file is reported and skipped in favour of the previous one; None when
-    the folder holds no usable checkpoint.
+    A corrupt newer file, or one of another run, is reported and skipped in favour of the
+    previous one; None when the folder holds no usable checkpoint.
     """
     for path in list_checkpoints(folder):
         match = _NAME.match(path.name)
         if at_most_round is not None and match and int(match.group(1)) > at_most_round:
             continue
         try:
-            return load_checkpoint(path)
+            checkpoint = load_checkpoint(path)
         except CheckpointError as err:
             log.error("%s; falling back to the previous checkpoint", err)
+            continue
+        if run_id is not None and checkpoint.meta.get("run_id") != run_id:
+            log.error("%s: a checkpoint of run %r, not of %r; skipped", path, checkpoint.meta.get("run_id"), run_id)
+            continue
+        return checkpoint
     return None
 
 
-def latest_round(folder: Path) -> int | None:
-    checkpoint = load_latest(folder)
+def available_rounds(folder: Path, run_id: str | None = None) -> set[int]:
+    """Rounds of the readable, checksum-valid checkpoints of run ``run_id`` in ``folder``."""
+    rounds = set()
+    for path in list_checkpoints(folder):
+        try:
+            checkpoint = load_checkpoint(path)
+        except CheckpointError as err:
+            log.error("%s", err)
+            continue
+        if run_id is None or checkpoint.meta.get("run_id") == run_id:
+            rounds.add(checkpoint.round)
+    return rounds
+
+
+def latest_round(folder: Path, run_id: str | None = None) -> int | None:
+    checkpoint = load_latest(folder, run_id=run_id)
     return None if checkpoint is None else checkpoint.round

@@ -27,10 +27,11 @@ def write_run_meta(run_dir: RunDir, meta: dict[str, Any]) -> None:
     atomic_write_json(run_meta_path(run_dir), meta)
 
 
-def read_run_meta(run_dir: RunDir) -> dict[str, Any]:
+def read_run_meta(run_dir: RunDir) -> dict[str, Any] | None:
+    """records/run.json, written when a run ends normally; None for a run that did not."""
     path = run_meta_path(run_dir)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: missing; the run did not finish writing its records")
+        return None
     return json.loads(path.read_text())
 
 
@@ -47,16 +48,58 @@ def simulated_cycle_time_ms(config: RunConfig, model_bits: float, compute_ms: fl
     return float(overlay.cycle_time_ms)
 
 
-def _failures(run_dir: RunDir) -> dict[str, int]:
-    """Processes the launcher saw exit non-zero (records/failures.json), by name."""
-    path = run_dir.records / "failures.json"
-    return json.loads(path.read_text()) if path.exists() else {}
+def _failures(run_dir: RunDir) -> dict[str, dict[str, Any]]:
+    """Processes the launcher saw exit non-zero (records/failures.json): name -> exit, why."""
+    from runtime.session import exit_reason
+
+    facts = run_dir.failed_processes()
+    return {name: fact if isinstance(fact, dict) else {"exit": fact, "why": exit_reason(int(fact))}
+            for name, fact in facts.items()}
+
+
+def _membership(run_dir: RunDir) -> dict[str, Any]:
+    try:
+        return json.loads(run_dir.membership.read_text())
+    except (FileNotFoundError, ValueError):
+        return {}
+
+
+def run_status(finished_normally: bool, summary: dict[str, Any], failures: dict, membership: dict) -> str:
+    """complete: every process did every round; degraded: the run finished with a finite
+    result, some silos out (absent, diverged, failed, hung); failed: it did not finish, was
+    called off, or its result is not finite."""
+    result_ok = all(isinstance(v, float) and np.isfinite(v) for v in (summary.get("rmse"), summary.get("mae")))
+    if not finished_normally or not result_ok or membership.get("abort") or "coordinator" in failures:
+        return "failed"
+    if failures or membership.get("out") or any(outcome != "finished" for outcome in summary["processes"].values()):
+        return "degraded"
+    return "complete"
+
+
+def process_outcomes(config: RunConfig, failures: dict[str, dict[str, Any]], membership: dict[str, Any],
+                     completed: dict[str, int], finished_normally: bool) -> dict[str, str]:
+    """Every process of the run and how it ended: finished, absent, diverged, hung, killed, ..."""
+    out = {f"silo-{silo}": why for silo, why in (membership.get("out") or {}).items()}
+    names = ["coordinator"] + [f"silo-{i}" for i in range(config.silos)] if config.mode != "cll" else ["trainer"]
+    outcomes = {}
+    for name in names:
+        if name in failures:
+            outcomes[name] = failures[name]["why"]
+        elif name in out:
+            outcomes[name] = out[name]
+        elif name.startswith("silo-") and completed.get(name.split("-")[1], 0) < config.rounds:
+            outcomes[name] = f"stopped after {completed.get(name.split('-')[1], 0)} of {config.rounds} rounds"
+        else:
+            outcomes[name] = "finished" if finished_normally else "unknown"
+    return outcomes
 
 
 def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]:
     run_dir = run_dir if isinstance(run_dir, RunDir) else RunDir(Path(run_dir))
     config = RunConfig.load(run_dir.config)
     meta = read_run_meta(run_dir)
+    finished_normally = meta is not None
+    meta = meta or {}
     coord_rows = run_dir.coordinator_rows()
     silo_rows = run_dir.silo_rows(config.silos)
     scored = curve_rows(coord_rows)
@@ -73,6 +116,8 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         if config.train.codec == "stc" and sent:  # STAR: the delay model sees the compressed message
             model_bits = 8.0 * sent
         simulated = simulated_cycle_time_ms(config, model_bits, compute_ms)
+    failures = _failures(run_dir)
+    membership = _membership(run_dir)
     missed: dict[str, int] = {}
     rejected: dict[str, int] = {}
     for rows in silo_rows.values():
@@ -100,7 +145,8 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         "rounds_completed": {str(i): len(rows) for i, rows in silo_rows.items()},
         "missed_rounds_by_silo": missed,
         "rejected_messages": rejected,
-        "failed": _failures(run_dir),
+        "failed": {name: fact["why"] for name, fact in failures.items()},
+        "absent": membership.get("absent", []),
         # every point on the same frames: the fixed evaluation subset (curve_frames of them)
         "rmse_curve": [[r["round"], curve_value(r, "rmse")] for r in scored],
         "mae_curve": [[r["round"], curve_value(r, "mae")] for r in scored],
@@ -111,6 +157,9 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         "codec": config.train.codec,
         "bytes_per_round": bytes_per_round(coord_rows, silo_rows),
     }
+    summary["processes"] = process_outcomes(config, failures, membership, summary["rounds_completed"],
+                                            finished_normally)
+    summary["status"] = run_status(finished_normally, summary, failures, membership)
     summary.update(meta.get("extra", {}))
     write_summary(run_dir, summary)
     if plots:

@@ -96,21 +96,46 @@ class RunDir:
         if os.stat(self.secret).st_mode & 0o077:
             raise PermissionError(f"{self.secret}: must not be readable by group or others (chmod 600)")
         try:
-            return bytes.fromhex(text)
+            key = bytes.fromhex(text)
         except ValueError:
             raise ValueError(f"{self.secret}: not a hex key") from None
+        from proto.secret import check_secret
+
+        return check_secret(key, str(self.secret))
+
+    @property
+    def failures(self) -> Path:
+        """records/failures.json: process name -> exit status, kept current by the launcher."""
+        return self.records / "failures.json"
+
+    @property
+    def membership(self) -> Path:
+        """records/membership.json: silos out of the run (absent, diverged), by the coordinator."""
+        return self.records / "membership.json"
+
+    def failed_processes(self) -> dict[str, int]:
+        import json
+
+        try:
+            return json.loads(self.failures.read_text())
+        except (FileNotFoundError, ValueError):
+            return {}
 
     @property
     def resume_plan(self) -> Path:
         return self.root / "resume.json"
 
-    def resume_round_limit(self) -> int | None:
-        """The round a whole-run resume restarts after, if the launcher fixed one (resume.json)."""
+    def resume_round_limit(self, run_id: str | None = None) -> int | None:
+        """The round a whole-run resume restarts after, if the launcher fixed one (resume.json);
+        a plan made for another run is refused, never followed."""
         import json
 
         if not self.resume_plan.exists():
             return None
-        return int(json.loads(self.resume_plan.read_text())["last_completed_round"])
+        plan = json.loads(self.resume_plan.read_text())
+        if run_id is not None and plan.get("run_id") != run_id:
+            raise ValueError(f"{self.resume_plan}: a resume plan of run {plan.get('run_id')!r}, not {run_id!r}")
+        return int(plan["last_completed_round"])
 
     def silo_rows(self, silos: int) -> dict[int, list[dict[str, Any]]]:
         return {i: read_jsonl(self.silo_records(i)) for i in range(silos) if self.silo_records(i).exists()}

@@ -12,8 +12,26 @@ from typing import Any
 
 from runtime.settings import RunConfig
 
-STARTUP_TIMEOUT_S = 600.0
-EXIT_STARTUP_FAILED = 3  # died before joining: its peers would wait for it, so the launcher stops the run
+ROSTER_MARGIN_S = 30.0     # a silo waits this much past the join deadline for the coordinator's roster
+CONNECT_WAIT_MS = 2_000    # a session waits this long for its first links at open; the rest come in the background
+
+# Exit statuses of a run's processes, and what the launcher and the summary call them.
+EXIT_STARTUP_FAILED = 3    # never joined (bad config or data, no peers, run aborted)
+EXIT_DIVERGED = 4          # its weights stopped being finite; it told the run and left
+EXIT_ABSENT = 5            # came up after the join deadline: the roster names it absent
+EXIT_BAD_RESULT = 6        # the coordinator's final evaluation is not finite
+EXIT_TOO_FEW = 7           # the coordinator: fewer silos than [run] min_silos joined
+EXIT_REASONS = {EXIT_STARTUP_FAILED: "failed to start", EXIT_DIVERGED: "diverged", EXIT_ABSENT: "absent",
+                EXIT_BAD_RESULT: "non-finite result", EXIT_TOO_FEW: "too few silos joined"}
+
+
+def exit_reason(code: int) -> str:
+    """How a process's exit status reads in a summary: ``diverged``, ``killed (signal 9)``, ..."""
+    if code == 0:
+        return "finished"
+    if code < 0:
+        return f"killed (signal {-code})"
+    return EXIT_REASONS.get(code, f"failed (exit {code})")
 
 
 def zenoh_config_for(config: RunConfig, role: str, silo_id: int | None = None, sources: list[int] | None = None):
@@ -26,8 +44,10 @@ def zenoh_config_for(config: RunConfig, role: str, silo_id: int | None = None, s
     from proto.zenoh_bus import ZenohConfig
 
     bus = config.bus
-    common = {"shared_memory": bus.shared_memory, "lease_ms": bus.lease_ms,
-              "connect_timeout_ms": int(STARTUP_TIMEOUT_S * 1000)}
+    # connecting never blocks start-up: a peer that is not up yet (or never comes) is retried in
+    # the background, and the join deadline decides who is in the run
+    common = {"shared_memory": bus.shared_memory, "lease_ms": bus.lease_ms, "connect_timeout_ms": CONNECT_WAIT_MS,
+              "connect_blocking": False}
     if bus.zenoh_mode == "client":
         return ZenohConfig(mode="client", connect=tuple(bus.routers), **common)
     if role == "coordinator":

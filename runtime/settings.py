@@ -22,6 +22,8 @@ import tomli_w
 from runtime.storage import atomic_write_text
 
 MODES = ("cll", "sfl", "dfl")
+MAX_WAIT_S = 86_400.0      # no wait of a run is unbounded: a day at the most
+MIN_LEASE_MS, MAX_LEASE_MS = 500, 600_000  # Zenoh keep-alives every lease/4; below 0.5 s a busy host drops links
 BUSES = ("memory", "zenoh")
 ZENOH_MODES = ("peer", "client")
 
@@ -44,6 +46,10 @@ class TrainConfig:
     fedprox_mu: float = 0.01
     codec: str = "raw"
     stc_sparsity: float = 0.0025
+    aggregator: str = "mean"          # mean | median | trimmed_mean | clip (silo/aggregate.py): DFL mixing and SFL
+    trim_fraction: float = 0.2        # trimmed_mean: share of the inputs cut at each end, per coordinate
+    clip_factor: float = 2.0          # clip: radius = factor x median distance of the inputs from the center
+    clip_radius: float = 0.0          # clip: a fixed L2 radius instead (0: the adaptive one)
 
     def validate(self) -> None:
         _positive(self, "batch_size", "local_steps", "lr")
@@ -55,6 +61,10 @@ class TrainConfig:
                 raise ConfigError(f"[train] {name}: must lie in [0, 1], got {getattr(self, name)!r}")
         if not 0.0 < self.beta_rate <= 1.0:
             raise ConfigError(f"[train] beta_rate: must lie in (0, 1], got {self.beta_rate!r}")
+        if not 0.0 <= self.trim_fraction < 0.5:
+            raise ConfigError(f"[train] trim_fraction: must lie in [0, 0.5), got {self.trim_fraction!r}")
+        _bounded(self, "clip_factor", 0.0, 1e6, low_open=True)
+        _bounded(self, "clip_radius", 0.0, 1e12)
         if not 0.0 < self.stc_sparsity <= 1.0:
             raise ConfigError(f"[train] stc_sparsity: must lie in (0, 1], got {self.stc_sparsity!r}")
 
@@ -68,9 +78,12 @@ class BusConfig:
     routers: tuple[str, ...] = ()     # client mode: router endpoints, e.g. tcp/127.0.0.1:7447
     shared_memory: bool = True
     deadline_s: float = 120.0         # longest wait for a round's messages
+    join_deadline_s: float = 0.0      # start-up: a silo not up by then is absent for the run; 0: 60 s + 2 s a silo
     min_fraction: float = 1.0         # SFL: fraction of silos that must arrive before aggregating
-    lease_ms: int = 3000
+    lease_ms: int = 3000              # a hung peer's liveliness token vanishes after about this long
     emulate_wan: bool = False         # hold messages until their delay-model arrival time
+    wan_loss: float = 0.0             # with emulate_wan: fraction of weight messages lost on arrival (seeded)
+    wan_extra_latency_ms: float = 0.0  # with emulate_wan: one-way latency added to every link
     mac: str = "hmac-sha256"          # message MAC this process signs with: hmac-sha256 | blake3 (keyed; pip install blake3)
 
     def validate(self) -> None:
@@ -79,7 +92,15 @@ class BusConfig:
         _choice(self, "mac", ("hmac-sha256", "blake3"))
         if not 0 <= self.base_port <= 65000:
             raise ConfigError(f"[bus] base_port: must lie in [0, 65000], got {self.base_port!r}")
-        _positive(self, "deadline_s", "lease_ms")
+        _bounded(self, "deadline_s", 0.0, MAX_WAIT_S, low_open=True)
+        _bounded(self, "join_deadline_s", 0.0, MAX_WAIT_S)
+        _bounded(self, "wan_extra_latency_ms", 0.0, 60_000.0)
+        if not MIN_LEASE_MS <= self.lease_ms <= MAX_LEASE_MS:
+            raise ConfigError(f"[bus] lease_ms: must lie in [{MIN_LEASE_MS}, {MAX_LEASE_MS}], got {self.lease_ms!r}")
+        if not 0.0 <= self.wan_loss < 1.0:
+            raise ConfigError(f"[bus] wan_loss: must lie in [0, 1), got {self.wan_loss!r}")
+        if (self.wan_loss or self.wan_extra_latency_ms) and not self.emulate_wan:
+            raise ConfigError("[bus] wan_loss / wan_extra_latency_ms: they shape the emulated WAN; set emulate_wan")
         if not 0.0 < self.min_fraction <= 1.0:
             raise ConfigError(f"[bus] min_fraction: must lie in (0, 1], got {self.min_fraction!r}")
         if self.kind == "zenoh" and self.zenoh_mode == "client" and not self.routers:
@@ -87,6 +108,10 @@ class BusConfig:
         for endpoint in self.routers:
             if not isinstance(endpoint, str) or "/" not in endpoint:
                 raise ConfigError(f"[bus] routers: {endpoint!r} is not an endpoint like tcp/HOST:PORT")
+
+    def join_deadline(self, silos: int) -> float:
+        """Seconds every silo has to come up; after that the missing ones are absent."""
+        return self.join_deadline_s or 60.0 + 2.0 * silos
 
     def silo_endpoint(self, silo_id: int) -> str:
         return f"tcp/{self.host}:{self.base_port + 1 + silo_id}"
@@ -111,6 +136,7 @@ class RunConfig:
     eval_frames: int = 256            # test frames every curve point is scored on (0: all); the last round also all
     matcha_budget: float = 0.5
     checkpoint_every: int = 5         # silos checkpoint every K rounds (0: never); SFL server every round
+    min_silos: int = 0                # fewer silos up by the join deadline fail the run at once; 0: any one
     max_concurrent_compute: int = 0   # silos training at once on this machine (lock files in the run dir); 0: no cap
     train: TrainConfig = field(default_factory=TrainConfig)
     bus: BusConfig = field(default_factory=BusConfig)
@@ -118,7 +144,10 @@ class RunConfig:
     def validate(self) -> "RunConfig":
         _choice(self, "mode", MODES, section="run")
         _positive(self, "silos", "rounds", "eval_every", section="run")
-        _non_negative(self, "seed", "checkpoint_every", "eval_frames", "max_concurrent_compute", section="run")
+        _non_negative(self, "seed", "checkpoint_every", "eval_frames", "max_concurrent_compute", "min_silos",
+                      section="run")
+        if self.min_silos > self.silos:
+            raise ConfigError(f"[run] min_silos: {self.min_silos} is more than the run's {self.silos} silos")
         if not 0.0 < self.matcha_budget <= 1.0:
             raise ConfigError(f"[run] matcha_budget: must lie in (0, 1], got {self.matcha_budget!r}")
         if not self.run_id or not all(c.isalnum() or c in "_.-" for c in self.run_id):
@@ -126,6 +155,11 @@ class RunConfig:
         self.train.validate()
         self.bus.validate()
         return self
+
+    def needed_silos(self) -> int:
+        """How many silos must be up by the join deadline for the run to go on (the rest are
+        absent: their mass is mixed back, SFL averages without them)."""
+        return self.min_silos or 1
 
     def replace(self, **changes: Any) -> "RunConfig":
         return dataclasses.replace(self, **changes)
@@ -267,6 +301,14 @@ def _positive(obj: Any, *names: str, section: str | None = None) -> None:
         value = getattr(obj, name)
         if not value > 0:
             raise ConfigError(f"[{_section(obj, section)}] {name}: must be > 0, got {value!r}")
+
+
+def _bounded(obj: Any, name: str, low: float, high: float, low_open: bool = False) -> None:
+    value = getattr(obj, name)
+    ok = (low < value if low_open else low <= value) and value <= high  # NaN and inf fail both
+    if not ok:
+        where = f"({low}, {high}]" if low_open else f"[{low}, {high}]"
+        raise ConfigError(f"[{_section(obj, None)}] {name}: must be a finite number in {where}, got {value!r}")
 
 
 def _non_negative(obj: Any, *names: str, section: str | None = None) -> None:

@@ -21,14 +21,27 @@ import numpy as np
 
 from proto import keys
 from proto.bus import Bus
-from proto.channel import Channel
+from proto.channel import Channel, EmulatedWan
+from proto.control import Roster, listen, send_status
 from proto.liveness import Liveness
 from runtime.settings import RunConfig
-from silo.aggregate import state_hash
+from silo.aggregate import Robustness, state_hash
 from silo.learner import LocalLearner, SplitLike
 
 Clock = Callable[[], float]
 log = logging.getLogger("fedcdl.silo")
+
+
+class RunAborted(RuntimeError):
+    """The coordinator called the run off at start-up (too few silos joined)."""
+
+
+class LeftOut(RuntimeError):
+    """The roster names this silo absent: it came up after the join deadline."""
+
+
+class Diverged(RuntimeError):
+    """This silo's weights stopped being finite; it has told the run and leaves."""
 
 
 @dataclass
@@ -63,6 +76,19 @@ class RoundRecord:
         self.divergence = losses.get("divergence", float("nan"))
 
 
+def robustness_of(config: RunConfig) -> Robustness:
+    train = config.train
+    return Robustness(train.aggregator, train.trim_fraction, train.clip_factor, train.clip_radius)
+
+
+def emulated_wan(config: RunConfig, transit_ms: Callable[[str], float]) -> EmulatedWan | None:
+    """The run's emulated WAN into one process (None when the run does not emulate one)."""
+    bus = config.bus
+    if not bus.emulate_wan:
+        return None
+    return EmulatedWan(transit_ms, bus.wan_extra_latency_ms, bus.wan_loss, config.seed)
+
+
 class SiloRole:
     """One silo of a run; subclasses say how a round opens and closes."""
 
@@ -78,17 +104,19 @@ class SiloRole:
         self.clock = clock
         self.checkpoints = checkpoints  # folder of this silo's checkpoints; None: never checkpoint
         self.learner = LocalLearner(config, train_split, image_size, silo_id)
+        self.robustness = robustness_of(config)
         self.compute_slots: Any = None  # runtime.slots.ComputeSlots when the run caps concurrent compute
         self.bus: Bus | None = None
         self.channel: Channel | None = None
         self.liveness: Liveness | None = None
+        self.roster: Roster | None = None
 
     # -- lifecycle -------------------------------------------------------------------------
     def connect(self, bus: Bus) -> None:
         """Attach the bus (opened after the learner is built: start-up order, see silo.process)."""
         self.bus = bus
-        transit = self._transit_ms if self.config.bus.emulate_wan else None
-        self.channel = Channel(bus, self.secret, self.config.run_id, self.name, transit_ms=transit, clock=self.clock)
+        self.channel = Channel(bus, self.secret, self.config.run_id, self.name,
+                               wan=emulated_wan(self.config, self._transit_ms), clock=self.clock)
 
     def join(self) -> None:
         """Subscribe first, then declare liveliness: a peer that sees our token can publish to us."""
@@ -96,6 +124,7 @@ class SiloRole:
         run = self.config.run_id
         self.liveness = Liveness(self.bus, run, self.config.silos, on_return=self._peers_returned)
         self._subscribe()
+        listen(self.channel, self.config.rounds, self._on_roster, self._on_status)
         self.bus.declare_alive(keys.alive(run, "silo", str(self.silo_id)))
         self.bus.alive(keys.alive_all(run))  # start tracking every token of the run now, not mid-round
 
@@ -109,6 +138,29 @@ class SiloRole:
 
     def allow_slow_start(self, seconds: float) -> None:
         """The first round may wait this long for its inputs (the run is still starting)."""
+
+    def wait_until_ready(self, timeout_s: float) -> None:
+        """Start-up: wait until the coordinator and every expected peer holds its token, or
+        until the roster says who is absent (then only for the others), at most ``timeout_s``."""
+        run = self.config.run_id
+        end = time.monotonic() + timeout_s
+        while True:
+            roster = self.roster
+            if roster is not None and roster.abort:
+                raise RunAborted(f"{self.name}: the coordinator called the run off: {roster.reason}")
+            if roster is not None and self.name in roster.absent:
+                raise LeftOut(f"{self.name}: up after the join deadline; the roster names it absent")
+            absent = roster.absent if roster is not None else frozenset()
+            wanted = {keys.alive(run, "coordinator", "0")}
+            wanted |= {keys.alive(run, "silo", str(keys.silo_id_of(s))) for s in self.expected_peers() - absent}
+            remaining = end - time.monotonic()
+            missing = self.bus.wait_for_alive(wanted, min(1.0, max(0.0, remaining)))
+            if not missing:
+                self.liveness()  # the peers just confirmed count as seen: if they vanish now, they are dead
+                return
+            if remaining <= 0:
+                raise TimeoutError(f"{self.name}: peers not up after {timeout_s:.0f} s and no roster: "
+                                   f"{sorted(missing)}")
 
     def after_round(self, round_k: int) -> None:
         """Checkpoint every ``checkpoint_every`` rounds and after the last one."""
@@ -132,6 +184,15 @@ class SiloRole:
     def _peers_returned(self, names: set[str]) -> None:
         """A peer's token came back; by default nothing is owed to it."""
 
+    def _on_roster(self, roster: Roster) -> None:
+        self.roster = roster
+        self.liveness.declare_out(roster.absent - {self.name}, "absent")
+
+    def _on_status(self, sender: str, state: str, round_k: int) -> None:
+        if sender != self.name:
+            log.warning("%s: %s is %s since round %d: not waiting for it again", self.name, sender, state, round_k)
+            self.liveness.declare_out({sender}, state)
+
     # -- checkpoints ---------------------------------------------------------------------------
     def save_checkpoint(self, folder: Path, round_k: int) -> Path:
         """Checkpoint after completing round ``round_k`` (weights, optimiser, RNG, sampler)."""
@@ -145,7 +206,7 @@ class SiloRole:
         """Load the newest usable checkpoint; returns the round to run next (0 if none)."""
         from runtime.checkpoint import load_latest
 
-        checkpoint = load_latest(folder, at_most_round)
+        checkpoint = load_latest(folder, at_most_round, run_id=self.config.run_id)
         if checkpoint is None:
             log.warning("%s: no usable checkpoint in %s, starting from round 0", self.name, folder)
             return 0
@@ -170,6 +231,10 @@ class SiloRole:
                 losses = self.learner.train_round(round_k)
                 record.t_train = self.clock() - start
         record.take_losses(losses)
+        if not self.learner.is_finite():
+            send_status(self.channel, "diverged", round_k)
+            raise Diverged(f"{self.name}: weights are not finite after round {round_k}'s local steps "
+                           f"(loss {record.loss!r}); it leaves the run")
 
     def _publish_weights(self, round_k: int, record: RoundRecord,
                          encode: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None,

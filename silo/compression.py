@@ -36,7 +36,7 @@ import numpy as np
 from torch import nn
 
 from proto.codecs import StcEncoder
-from silo.aggregate import fedavg, state_hash
+from silo.aggregate import Robustness, fedavg, robust_fedavg, state_hash
 
 State = Mapping[str, np.ndarray]
 BITS_DTYPE = "uint32"  # float32 buffers travel as their bit patterns in an stc frame
@@ -119,7 +119,8 @@ class StarSilo:
 class StarServer:
     """The server's side: the downstream encoder and the delta D_k the next broadcast carries."""
 
-    def __init__(self, initial_state: State, params: set[str], sparsity: float) -> None:
+    def __init__(self, initial_state: State, params: set[str], sparsity: float,
+                 robustness: Robustness = Robustness()) -> None:
         self.params = set(params)
         self.encoder = StcEncoder(sparsity)
         self.pending = {name: np.zeros_like(value, dtype=np.float32)
@@ -157,17 +158,20 @@ class RawSilo:
 
 
 class RawServer:
-    """Plain SFL (FedAvg): global_{k+1} = FedAvg of the silos' trained backbones."""
+    """Plain SFL: global_{k+1} = FedAvg of the silos' trained backbones (or the run's robust
+    aggregator around global_k)."""
 
-    def __init__(self, initial_state: State, params: set[str], sparsity: float) -> None:
+    def __init__(self, initial_state: State, params: set[str], sparsity: float,
+                 robustness: Robustness = Robustness()) -> None:
         del initial_state, params, sparsity
+        self.robustness = robustness
 
     def broadcast_tensors(self, global_state: State) -> tuple[State, dict[str, str]]:
         return global_state, {}
 
     def aggregate(self, global_state: State, updates: Mapping[int, State],
                   samples: Mapping[int, int]) -> dict[str, np.ndarray]:
-        return fedavg(updates, samples)
+        return robust_fedavg(updates, samples, global_state, self.robustness)
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ import numpy as np
 
 from proto import keys
 from proto.inbox import Inbox
-from silo.aggregate import mix
+from silo.aggregate import robust_mix
 from silo.learner import tensor_specs
 from silo.base import RoundRecord, SiloRole
 
@@ -56,15 +56,14 @@ class DflSilo(SiloRole):
         return float(self.overlay.transit_ms(keys.silo_id_of(sender), self.silo_id))
 
     def _subscribe(self) -> None:
-        run, specs = self.config.run_id, tensor_specs(self.learner.backbone)
-        self.weights_inbox = Inbox(self.secret, run, kind="weights", expected_shapes=specs,
-                                   window_rounds=max(2, self.config.silos))  # a ring neighbour may run ahead
-        self.peer_metrics = Inbox(self.secret, run, kind="metrics", expected_shapes={},
-                                  window_rounds=self.config.rounds + 1)  # out-neighbours' progress, for leave()
-        for j in self.sources():
-            self.bus.subscribe(keys.weights(run, keys.silo_name(j)), self.weights_inbox.on_message)
-        for name in self._out_neighbours():
-            self.bus.subscribe(keys.metrics(run, name), self.peer_metrics.on_message)
+        run, rounds = self.config.run_id, self.config.rounds
+        self.weights_inbox = self.channel.inbox(
+            [keys.weights(run, keys.silo_name(j)) for j in self.sources()], "weights", lossy=True,
+            expected_shapes=tensor_specs(self.learner.backbone),
+            window_rounds=max(2, self.config.silos), horizon_rounds=rounds + 1)  # a ring neighbour may run ahead
+        self.peer_metrics = self.channel.inbox(  # out-neighbours' progress, for leave()
+            [keys.metrics(run, name) for name in sorted(self._out_neighbours())], "metrics", expected_shapes={},
+            window_rounds=rounds + 1)
 
     def _peers_returned(self, names: set[str]) -> None:
         """A neighbour's token came back (it was stopped, or its link broke): what we published
@@ -116,7 +115,8 @@ class DflSilo(SiloRole):
         start = self.clock()
         received = {keys.silo_id_of(sender): msg.tensors for sender, msg in arrived.items()}
         record.bytes_rx = gathered.nbytes
-        self.learner.load_backbone(mix(self.silo_id, row, self.learner.backbone_arrays(), received))
+        self.learner.load_backbone(robust_mix(self.silo_id, row, self.learner.backbone_arrays(), received,
+                                               self.robustness))
         record.t_mix = self.clock() - start
         alive = self.liveness() if wanted - set(arrived) else set()
         record.heard = sorted(received)

@@ -229,6 +229,13 @@ class LocalLearner:
     def backbone_arrays(self) -> dict[str, np.ndarray]:
         return state_arrays(self.backbone)
 
+    def is_finite(self) -> bool:
+        """Whether every parameter and buffer of the networks is finite (no NaN, no inf)."""
+        networks = [self.backbone] + ([self.sub_network] if self.sub_network is not None else [])
+        with torch.no_grad():
+            return all(bool(torch.isfinite(v).all()) for net in networks for v in net.state_dict().values()
+                       if v.is_floating_point())
+
     def load_backbone(self, arrays: Mapping[str, np.ndarray]) -> None:
         load_state_arrays(self.backbone, arrays)
 

@@ -14,12 +14,11 @@ import sys
 import time
 from pathlib import Path
 
-from proto import keys
 from runtime.driver import drive
 from runtime.records import JsonlWriter, truncate_records
 from runtime.rundir import RunDir
-from runtime.session import (EXIT_STARTUP_FAILED, STARTUP_TIMEOUT_S, build_run_overlay, exit_on_sigterm,
-                             use_configured_mac, zenoh_config_for)
+from runtime.session import (EXIT_ABSENT, EXIT_DIVERGED, EXIT_STARTUP_FAILED, ROSTER_MARGIN_S, build_run_overlay,
+                             exit_on_sigterm, use_configured_mac, zenoh_config_for)
 from runtime.settings import RunConfig
 
 log = logging.getLogger("fedcdl.silo")
@@ -32,10 +31,21 @@ class StartupFailed(RuntimeError):
     """The silo could not join its run (config, data, session or peers); nothing was trained."""
 
 
+def refuse_to_forget(records: Path, start_round: int, who: str) -> None:
+    """A resume that found no checkpoint would start over and truncate rounds it cannot replay."""
+    from runtime.records import read_jsonl
+
+    if start_round == 0 and records.exists() and read_jsonl(records):
+        raise ValueError(f"{who}: --resume found no checkpoint of this run in its checkpoints folder, and "
+                         f"{records} holds rounds it could not replay; not starting over")
+
+
 def run_silo(run_dir: Path, silo_id: int, resume: bool = False) -> int:
+    from silo.base import LeftOut
+
     try:
         role, bus, layout, start_round = _start(run_dir, silo_id, resume)
-    except (SystemExit, KeyboardInterrupt):
+    except (SystemExit, KeyboardInterrupt, LeftOut):
         raise
     except Exception as error:
         raise StartupFailed(f"silo {silo_id} could not join: {error}") from error
@@ -79,7 +89,8 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
         role.compute_slots = ComputeSlots(layout.root / "slots", config.max_concurrent_compute, preferred=silo_id)
     start_round = 0
     if resume:
-        start_round = role.restore(layout.checkpoints(f"silo-{silo_id}"), layout.resume_round_limit())
+        start_round = role.restore(layout.checkpoints(f"silo-{silo_id}"), layout.resume_round_limit(config.run_id))
+        refuse_to_forget(layout.silo_records(silo_id), start_round, f"silo {silo_id}")
         truncate_records(layout.silo_records(silo_id), start_round)
     phase("learner")
     bus = ZenohBus(zenoh_config_for(config, "silo", silo_id, role.sources()))
@@ -88,17 +99,13 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
         phase("session")
         role.join()
         phase("join")
-        peers = {keys.alive(config.run_id, "coordinator", "0")}
-        peers |= {keys.alive(config.run_id, "silo", str(keys.silo_id_of(s))) for s in role.expected_peers()}
-        missing = bus.wait_for_alive(peers, STARTUP_TIMEOUT_S)
-        if missing:
-            raise TimeoutError(f"silo {silo_id}: peers not up after {STARTUP_TIMEOUT_S:.0f} s: {sorted(missing)}")
-        role.liveness()  # the peers just confirmed count as seen: if they vanish now, they are dead
+        startup_s = config.bus.join_deadline(config.silos) + ROSTER_MARGIN_S
+        role.wait_until_ready(startup_s)
         phase("peers")
     except BaseException:
         bus.close()
         raise
-    role.allow_slow_start(STARTUP_TIMEOUT_S)
+    role.allow_slow_start(startup_s)
     log.info("silo %d joined run %s (start-up s: %s)", silo_id, config.run_id,
              ", ".join(f"{name} {seconds:.2f}" for name, seconds in phases.items()))
     return role, bus, layout, start_round
@@ -125,6 +132,8 @@ def _run(role, bus, layout: RunDir, start_round: int, resume: bool) -> int:
 
 
 def main(run_dir: Path, silo_id: int, resume: bool = False) -> int:
+    from silo.base import Diverged, LeftOut
+
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s silo-{silo_id} %(levelname)s %(message)s")
     start = time.perf_counter()
@@ -136,6 +145,12 @@ def main(run_dir: Path, silo_id: int, resume: bool = False) -> int:
     except StartupFailed:
         log.exception("silo %d failed to start", silo_id)
         return EXIT_STARTUP_FAILED
+    except LeftOut as err:
+        log.error("%s", err)
+        return EXIT_ABSENT
+    except Diverged as err:
+        log.error("%s", err)
+        return EXIT_DIVERGED
     except Exception:
         log.exception("silo %d failed", silo_id)
         return 1

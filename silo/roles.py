@@ -31,6 +31,13 @@ def check_methods(config) -> None:
         raise ConfigError(f"[run] model: {config.model!r} is not one of {sorted(MODELS)}")
     if config.train.codec not in UPDATE_CODECS:
         raise ConfigError(f"[train] codec: {config.train.codec!r} is not one of {sorted(UPDATE_CODECS)}")
+    from silo.aggregate import AGGREGATORS
+
+    if config.train.aggregator not in AGGREGATORS:
+        raise ConfigError(f"[train] aggregator: {config.train.aggregator!r} is not one of {list(AGGREGATORS)}")
+    if config.train.aggregator != "mean" and config.train.codec != "raw":
+        raise ConfigError(f"[train] aggregator: {config.train.aggregator!r} needs whole updates; "
+                          f"codec {config.train.codec!r} sends compressed deltas")
     if config.train.codec != "raw" and config.mode != "sfl":
         raise ConfigError(f"[train] codec: {config.train.codec!r} compresses server-based FL's updates "
                           f"(STAR): use mode sfl, not {config.mode}")

@@ -36,10 +36,10 @@ class SflSilo(SiloRole):
         self.first_deadline_s = seconds  # the first global model comes once every process is up
 
     def _subscribe(self) -> None:
-        self.global_inbox = Inbox(self.secret, self.config.run_id, kind="global",
-                                  expected_shapes=self.codec_spec.wire_specs(self.learner.backbone),
-                                  allowed_senders={keys.COORDINATOR}, sender_in_key=False)
-        self.bus.subscribe(keys.global_model(self.config.run_id), self.global_inbox.on_message)
+        self.global_inbox = self.channel.inbox(keys.global_model(self.config.run_id), "global",
+                                               expected_shapes=self.codec_spec.wire_specs(self.learner.backbone),
+                                               allowed_senders={keys.COORDINATOR}, sender_in_key=False,
+                                               horizon_rounds=self.config.rounds + 1)
 
     def _transit_ms(self, sender: str) -> float:
         server = self.overlay.server  # the coordinator sits at the server node, co-located with that silo

@@ -10,7 +10,7 @@ import numpy as np
 from proto import wire
 from proto.wire import Message
 
-SECRET = b"run-secret-0123456789abcdef"
+SECRET = b"run-secret-0123456789abcdef-32byte"  # the 32 bytes a run secret needs at least
 
 
 def resnet8_tensors(seed: int = 0) -> dict[str, np.ndarray]:

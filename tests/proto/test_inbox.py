@@ -40,7 +40,7 @@ def test_rejects_are_counted_never_raised():
     box = inbox()
     key = keys.weights(RUN, "silo-1")
     box.on_message(key, b"garbage")
-    box.on_message(key, frame(secret=b"wrong"))
+    box.on_message(key, frame(secret=b"wrong-secret-but-long-enough-32b"))
     box.on_message(key, frame(run="run2"))
     box.on_message(key, frame(kind="metrics"))
     box.on_message(key, frame(shape=(5,)))

@@ -11,7 +11,7 @@ import pytest
 from proto import wire
 from proto.wire import Message, WireError, decode, encode
 
-SECRET = b"mac-test-secret"
+SECRET = b"mac-test-secret-of-thirty-two-bytes"
 
 
 def _msg() -> Message:
