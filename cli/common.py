@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import errno
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,6 +14,8 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from runtime.storage import os_error_line
+
 console = Console()
 errors = Console(stderr=True, soft_wrap=True)  # an error is one line, however long
 
@@ -23,15 +24,6 @@ def fail(message: str, code: int = 2) -> typer.Exit:
     """Print ``error: message`` on stderr and return the Exit to raise."""
     errors.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
     return typer.Exit(code)
-
-
-def os_error_line(err: OSError) -> str:
-    """One line naming what failed and where: ``/out/x: read-only file system``."""
-    where = err.filename if err.filename is not None else ""
-    if err.filename2 is not None:
-        where = f"{where} -> {err.filename2}"
-    reason = err.strerror or (errno.errorcode.get(err.errno, "") if err.errno else "") or str(err)
-    return f"{where}: {reason.lower()}" if where else reason
 
 
 @contextlib.contextmanager

@@ -23,7 +23,7 @@ from runtime.report import finalize
 from runtime.rundir import RunDir
 from runtime.session import (EXIT_BAD_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm, use_configured_mac,
                              zenoh_config_for)
-from runtime.storage import atomic_write_json
+from runtime.storage import atomic_write_json, os_error_line
 from runtime.settings import RunConfig
 from silo.aggregate import state_hash
 from silo.process import refuse_to_forget
@@ -149,6 +149,9 @@ def main(run_dir: Path, resume: bool = False) -> int:
     except SystemExit as exit_:
         log.warning("coordinator stopped by signal")
         return int(exit_.code or 1)
+    except OSError as err:  # a full or read-only disk, a missing file: one line naming it
+        log.error("coordinator failed: %s", os_error_line(err))
+        return 1
     except Exception:
         log.exception("coordinator failed")
         return 1

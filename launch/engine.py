@@ -42,6 +42,29 @@ def open_run_data(config: RunConfig) -> Any:
     return dataset
 
 
+def build_roles(config: RunConfig, dataset: Any, silo_record: Callable[[int, Any], None] | None = None,
+                coordinator_record: Callable[[Any], None] | None = None) -> tuple[list[Any], Any]:
+    """Every silo and the coordinator of a run on one in-memory hub, joined, clock started."""
+    image_size = dataset.image_size
+    secret = secrets.token_bytes(32)
+    hub = MemoryHub()
+    overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, image_size, config.seed)))
+    silos = []
+    for i in range(config.silos):
+        on_record = None if silo_record is None else (lambda rec, i=i: silo_record(i, rec))
+        silo = silo_role(config.mode)(config, i, dataset.train(i), image_size, secret, overlay, on_record=on_record)
+        silo.connect(hub.endpoint())
+        silos.append(silo)
+    coordinator = coordinator_role(config.mode)(
+        config, hub.endpoint(), image_size, secret, dataset.test(), on_record=coordinator_record,
+        overlay=overlay if config.mode == "sfl" else None, val_splits=val_splits_of(dataset, config.silos))
+    coordinator.join()
+    for silo in silos:
+        silo.join()
+    coordinator.start_clock()
+    return silos, coordinator
+
+
 def run_memory(config: RunConfig, run_dir: RunDir, progress: Progress | None = None,
                dataset: Any = None) -> dict[str, Any]:
     """A whole SFL or DFL run on the in-memory bus; writes the run directory, returns the summary.
@@ -52,27 +75,11 @@ def run_memory(config: RunConfig, run_dir: RunDir, progress: Progress | None = N
     configure_torch()
     started = time.perf_counter()
     dataset = dataset if dataset is not None else open_run_data(config)
-    image_size = dataset.image_size
-    secret = secrets.token_bytes(32)
-    hub = MemoryHub()
     writers = {i: JsonlWriter(run_dir.silo_records(i), truncate=True) for i in range(config.silos)}
     coord_writer = JsonlWriter(run_dir.coordinator_records, truncate=True)
     try:
-        overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, image_size, config.seed)))
-        silos = []
-        for i in range(config.silos):
-            silo = silo_role(config.mode)(config, i, dataset.train(i), image_size, secret, overlay,
-                                          on_record=lambda rec, w=writers[i]: w.write(rec.as_row()))
-            silo.connect(hub.endpoint())
-            silos.append(silo)
-        coordinator = coordinator_role(config.mode)(
-            config, hub.endpoint(), image_size, secret, dataset.test(),
-            on_record=lambda rec: coord_writer.write(rec.as_row()),
-            overlay=overlay if config.mode == "sfl" else None, val_splits=val_splits_of(dataset, config.silos))
-        coordinator.join()
-        for silo in silos:
-            silo.join()
-        coordinator.start_clock()
+        silos, coordinator = build_roles(config, dataset, lambda i, rec: writers[i].write(rec.as_row()),
+                                         lambda rec: coord_writer.write(rec.as_row()))
         drive(silos, coordinator, config.rounds, progress=progress)
         hashes = {}
         for silo in silos:

@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 
-from proto import keys
 from proto.bus import Bus
 from proto.inbox import Inbox
 from proto.liveness import Liveness
@@ -76,13 +75,15 @@ class Channel:
     """
 
     def __init__(self, bus: Bus, secret: bytes, run_id: str, sender: str, wan: EmulatedWan | None = None,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
         self.bus = bus
         self.secret = check_secret(secret)
         self.run_id = run_id
         self.sender = sender
         self.wan = wan
         self.clock = clock
+        self.sleep = sleep
         self.lost = 0  # weight messages the emulated WAN dropped
         self._last: dict[str, bytes] = {}
 
@@ -171,10 +172,6 @@ class Channel:
             arrival_s = message.clock_ns / 1e9 + transit_s
             hold = max(hold, min(arrival_s - now, transit_s + WAN_HOLD_TOLERANCE_S))
         if hold > 0:
-            time.sleep(hold)
+            self.sleep(hold)
         return max(0.0, hold)
 
-
-def sender_index(sender: str) -> int:
-    """Silo id of a sender name, -1 for the coordinator (the delay model's server node)."""
-    return -1 if sender == keys.COORDINATOR else keys.silo_id_of(sender)

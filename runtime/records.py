@@ -5,6 +5,7 @@ A crash can at worst leave a torn last line, which :func:`read_jsonl` reports an
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -16,15 +17,25 @@ class JsonlWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._handle = open(self.path, "w" if truncate else "a", encoding="utf-8")
+        self._failed = False
 
     def write(self, row: dict[str, Any]) -> None:
-        self._handle.write(json.dumps(row, sort_keys=True, default=_default) + "\n")
-        self._handle.flush()
-        os.fsync(self._handle.fileno())
+        try:
+            self._handle.write(json.dumps(row, sort_keys=True, default=_default) + "\n")
+            self._handle.flush()
+            os.fsync(self._handle.fileno())
+        except OSError:
+            self._failed = True  # the disk said no: what is not on disk is not claimed anywhere
+            raise
 
     def close(self) -> None:
-        if not self._handle.closed:
-            self._handle.close()
+        if self._handle.closed:
+            return
+        if self._failed:  # the unwritten tail would only fail again; the error was raised already
+            with contextlib.suppress(OSError):
+                self._handle.close()
+            return
+        self._handle.close()
 
     def __enter__(self) -> "JsonlWriter":
         return self

@@ -16,6 +16,15 @@ from pathlib import Path
 from typing import Any, Iterator
 
 
+def os_error_line(err: OSError) -> str:
+    """One line naming what failed and where: ``/out/x: read-only file system``."""
+    where = err.filename if err.filename is not None else ""
+    if err.filename2 is not None:
+        where = f"{where} -> {err.filename2}"
+    reason = err.strerror or str(err)
+    return f"{where}: {reason.lower()}" if where else reason
+
+
 def _fsync_dir(path: Path) -> None:
     with contextlib.suppress(OSError):
         fd = os.open(path, os.O_RDONLY)

@@ -20,6 +20,7 @@ from runtime.rundir import RunDir
 from runtime.session import (EXIT_ABSENT, EXIT_DIVERGED, EXIT_STARTUP_FAILED, ROSTER_MARGIN_S, build_run_overlay,
                              exit_on_sigterm, use_configured_mac, zenoh_config_for)
 from runtime.settings import RunConfig
+from runtime.storage import os_error_line
 
 log = logging.getLogger("fedcdl.silo")
 
@@ -151,6 +152,9 @@ def main(run_dir: Path, silo_id: int, resume: bool = False) -> int:
     except Diverged as err:
         log.error("%s", err)
         return EXIT_DIVERGED
+    except OSError as err:  # a full or read-only disk, a missing file: one line naming it
+        log.error("silo %d failed: %s", silo_id, os_error_line(err))
+        return 1
     except Exception:
         log.exception("silo %d failed", silo_id)
         return 1

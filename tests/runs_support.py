@@ -47,14 +47,14 @@ def wait_for(predicate, timeout: float, what: str) -> None:
 
 
 
-def tiny_config(topology: str, data: Path, mode: str = "dfl", rounds: int = 6, **bus_changes):
-    """A small Zenoh run's config (built the way `fedcdl run` builds it)."""
+def tiny_config(topology: str, data: Path, mode: str = "dfl", rounds: int = 6, **changes):
+    """A small Zenoh run's config, built the way `fedcdl run` builds it (``changes``: any settings)."""
     from launch.runner import resolve
     from runtime.settings import RunConfig
 
     given = dict(mode=mode, algo="cdl", topology=str(topology), overlay="ring", rounds=rounds, seed=5,
                  data=str(data), batch_size=8, deadline_s=20.0, checkpoint_every=1, **{"bus.kind": "zenoh"})
-    given.update({f"bus.{key}": value for key, value in bus_changes.items()})
+    given.update(changes)
     return resolve(RunConfig().with_overrides(**given))
 
 
@@ -65,10 +65,10 @@ class Processes:
         self.run_dir = run_dir
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, *args: str) -> subprocess.Popen:
+    def start(self, name: str, *args: str, preexec_fn=None) -> subprocess.Popen:
         log = open(self.run_dir / "logs" / f"{name}.{len(self.procs)}.log", "wb")
         proc = subprocess.Popen([sys.executable, "-m", "cli", *args, "--run-dir", str(self.run_dir)],
-                                stdout=log, stderr=subprocess.STDOUT)
+                                stdout=log, stderr=subprocess.STDOUT, preexec_fn=preexec_fn)
         self.procs[name] = proc
         return proc
 

@@ -39,10 +39,14 @@ def _memory_hashes(config, tmp_path: Path) -> dict:
     return run_memory(clean, run_dir)["backbone_hashes"]
 
 
+FAULT_SEED = int(os.environ.get("FEDCDL_FAULT_SEED", "0"))  # replay a failure: FEDCDL_FAULT_SEED=<seed in its message>
+
+
 def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(gaia_tiny, tmp_path):
     rounds = 6
-    victim = random.Random(os.getpid()).randrange(11)
-    kill_round = random.Random(os.getpid() + 1).randrange(1, rounds - 2)
+    chance = random.Random(FAULT_SEED)
+    victim, kill_round = chance.randrange(11), chance.randrange(1, rounds - 2)
+    seed_note = f"FEDCDL_FAULT_SEED={FAULT_SEED}: silo {victim} killed after round {kill_round}"
     out = tmp_path / "run"
     args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", "gaia", "--overlay", "ring", "--rounds",
             str(rounds), "--batch-size", "8", "--data", str(gaia_tiny), "--bus", "zenoh", "--deadline", "20",
@@ -57,23 +61,26 @@ def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(gai
         output, _ = launcher.communicate(timeout=240)
     finally:
         launcher.kill()
-    assert launcher.returncode != 0 and f"silo-{victim}" in output  # the launcher names who failed
+    assert launcher.returncode != 0 and f"silo-{victim}" in output, seed_note  # the launcher names who failed
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["failed"] == {f"silo-{victim}": -9}
-    assert str(victim) in summary["missed_rounds_by_silo"]
+    assert summary["failed"] == {f"silo-{victim}": "killed (signal 9)"}, seed_note
+    assert summary["status"] == "degraded" and summary["processes"][f"silo-{victim}"] == "killed (signal 9)"
+    assert str(victim) in summary["missed_rounds_by_silo"], seed_note
     for i in range(11):
         if i == victim:
             continue
         rows = records(out, f"silo-{i}")
-        assert [r["round"] for r in rows] == list(range(rounds)), f"silo {i} did not finish every round"
-        assert max(r["t_wait"] for r in rows) <= 20 + 1.0
+        assert [r["round"] for r in rows] == list(range(rounds)), f"silo {i} did not finish every round; {seed_note}"
+        assert max(r["t_wait"] for r in rows) <= 20 + 1.0, seed_note
         for row in rows:
-            assert row["missed"].get(str(victim)) in (None, "dead")
-    assert sorted(summary["backbone_hashes"]) == sorted(str(i) for i in range(11) if i != victim)
+            assert row["missed"].get(str(victim)) in (None, "dead"), seed_note
+    assert sorted(summary["backbone_hashes"]) == sorted(str(i) for i in range(11) if i != victim), seed_note
 
 
-def test_a_silo_that_cannot_start_stops_the_run_at_once_and_names_itself(triangle, tmp_path):
-    """Silo 1's port is taken: its peers would wait 10 minutes for it; the launcher stops the run."""
+def test_a_silo_that_cannot_start_is_absent_and_the_run_goes_on(triangle, tmp_path):
+    """Silo 1's port is taken: it exits 3 before joining. The launcher tells the coordinator at
+    once (records/failures.json), the roster names it absent, and the others run every round
+    without it; the summary says so, the exit status is non-zero."""
     import socket
 
     from launch.launcher import launch
@@ -81,22 +88,119 @@ def test_a_silo_that_cannot_start_stops_the_run_at_once_and_names_itself(triangl
 
     gml, data = triangle
     base = free_port_range(4)
-    config = tiny_config(gml, data, rounds=4, base_port=base)
+    config = tiny_config(gml, data, rounds=4, base_port=base, join_deadline_s=600.0)  # cut short, never waited out
     squatter = socket.socket()
     squatter.bind(("127.0.0.1", base + 2))  # silo 1 listens on base + 1 + 1
     squatter.listen()
     try:
-        start = time.monotonic()
         code, summary = launch(RunDir(tmp_path / "run"), config)
-        elapsed = time.monotonic() - start
     finally:
         squatter.close()
-    assert code == 1 and summary == {}
-    assert elapsed < 90, f"the run took {elapsed:.0f} s to notice"
+    assert code == 1 and summary["status"] == "degraded"
+    assert summary["absent"] == [1] and summary["processes"]["silo-1"] == "failed to start"
+    assert summary["rounds_completed"] == {"0": 4, "2": 4}
     failures = json.loads((tmp_path / "run" / "records" / "failures.json").read_text())
-    assert failures["silo-1"] == 3
+    assert failures["silo-1"] == {"exit": 3, "why": "failed to start"}
     log = (tmp_path / "run" / "logs" / "silo-1.log").read_text()
     assert "failed to start" in log and "Address already in use" in log
+    for i in (0, 2):
+        assert all(row["missed"] in ({}, {"1": "dead"}) for row in records(tmp_path / "run", f"silo-{i}"))
+
+
+def test_a_silo_killed_during_start_up_is_absent_and_the_run_finishes(triangle, tmp_path):
+    """The issue's stall: a silo SIGKILLed right after launch, before it joins. Its peers no
+    longer sit in start-up for 10 minutes: the run finishes with it absent."""
+    gml, data = triangle
+    out = tmp_path / "run"
+    args = ["run", "--mode", "dfl", "--algo", "plain", "--topology", str(gml), "--rounds", "3", "--batch-size", "8",
+            "--data", str(data), "--bus", "zenoh", "--deadline", "30", "--set", "bus.join_deadline_s=600",
+            "--out", str(out)]
+    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
+        os.kill(json.loads((out / "pids.json").read_text())["silo-2"], signal.SIGKILL)
+        output, _ = launcher.communicate(timeout=240)
+    finally:
+        launcher.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert launcher.returncode == 1 and "silo-2" in output, output
+    assert summary["absent"] == [2] and summary["processes"]["silo-2"] == "killed (signal 9)"
+    assert summary["status"] == "degraded" and summary["rounds_completed"] == {"0": 3, "1": 3}
+    membership = json.loads((out / "records" / "membership.json").read_text())
+    assert membership["absent"] == [2] and membership["out"] == {"2": "absent"}
+
+
+def test_a_silo_stopped_for_good_is_stopped_as_hung_and_the_run_ends(triangle, tmp_path):
+    """SIGSTOP and never SIGCONT: the others finish; the launcher's watchdog stops the silent
+    process and the run ends non-zero with a summary that says hung."""
+    gml, data = triangle
+    out = tmp_path / "run"
+    args = ["run", "--mode", "dfl", "--algo", "plain", "--topology", str(gml), "--rounds", "8", "--batch-size", "8",
+            "--data", str(data), "--bus", "zenoh", "--deadline", "4", "--set", "bus.lease_ms=1000",
+            "--out", str(out)]
+    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: len(records(out, "silo-1")) >= 2, 180, "two rounds")
+        os.kill(json.loads((out / "pids.json").read_text())["silo-1"], signal.SIGSTOP)
+        output, _ = launcher.communicate(timeout=240)
+    finally:
+        launcher.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert launcher.returncode == 1 and "silo-1: hung" in output, output
+    assert summary["processes"]["silo-1"] == "hung" and summary["failed"]["silo-1"] == "hung"
+    assert summary["rounds_completed"]["0"] == 8 and summary["rounds_completed"]["2"] == 8
+    assert summary["status"] == "degraded"
+
+
+def test_weights_that_go_non_finite_are_announced_and_the_run_fails(triangle, tmp_path):
+    """--lr 1e12: every silo's weights leave the finite range; each says so on the control
+    stream and leaves, nobody waits out a deadline for it, and the run is never exit 0."""
+    gml, data = triangle
+    out = tmp_path / "run"
+    result = fedcdl("run", "--mode", "dfl", "--algo", "plain", "--topology", str(gml), "--rounds", "6",
+                    "--batch-size", "8", "--lr", "1e12", "--data", str(data), "--bus", "zenoh", "--deadline", "60",
+                    "--out", str(out))
+    assert result.returncode != 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed"
+    assert {summary["processes"][f"silo-{i}"] for i in range(3)} == {"diverged"}
+    for i in range(3):
+        rows = records(out, f"silo-{i}")
+        assert len(rows) < 6 and all(row["t_wait"] < 30 for row in rows)
+        assert "weights are not finite" in (out / "logs" / f"silo-{i}.log").read_text()
+
+
+def test_a_silo_that_cannot_write_its_records_fails_alone_and_says_where(triangle, tmp_path):
+    """A full disk, as far as one process can tell (RLIMIT_FSIZE: its record file may not
+    grow past 1.5 kB): that silo exits with one line naming its records file; the others run
+    every round; the summary counts only the rounds on disk."""
+    import resource
+
+    gml, data = triangle
+    run_dir = RunDir(tmp_path / "run")
+    prepare(run_dir, tiny_config(gml, data, rounds=5, checkpoint_every=0))
+    procs = Processes(run_dir.root)
+
+    def small_disk() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1500, 1500))
+
+    try:
+        procs.start("coordinator", "coordinator")
+        procs.start("silo-0", "silo", "--id", "0")
+        procs.start("silo-1", "silo", "--id", "1", preexec_fn=small_disk)
+        procs.start("silo-2", "silo", "--id", "2")
+        codes = procs.wait_all(240)
+    finally:
+        procs.kill_all()
+    assert codes["silo-1"] != 0 and codes["silo-0"] == codes["silo-2"] == codes["coordinator"] == 0
+    log = next(run_dir.logs.glob("silo-1.*.log")).read_text()
+    assert f"{run_dir.silo_records(1)}: file too large" in log
+    assert [r["round"] for r in records(run_dir.root, "silo-0")] == list(range(5))
+    summary = json.loads(run_dir.summary.read_text())
+    assert summary["rounds_completed"]["1"] == len(records(run_dir.root, "silo-1")) < 5
 
 
 @contextlib.contextmanager
@@ -242,7 +346,7 @@ def test_a_rogue_publisher_changes_nothing(triangle, tmp_path):
     try:
         procs.start_run(3)
         rogue = subprocess.Popen([sys.executable, "-c", (
-            "import sys; sys.path.insert(0, 'tests'); from test_faults import _rogue; "
+            f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); from test_faults import _rogue; "
             "from runtime.settings import RunConfig; from runtime.rundir import RunDir; "
             f"d = RunDir(__import__('pathlib').Path({str(run_dir.root)!r})); "
             "_rogue(RunConfig.load(d.config), d.read_secret(), 90)")])

@@ -60,3 +60,21 @@ def test_checkpoint_for_another_objective_is_refused(toy, tmp_path):
     tensors, meta = _learner(toy, "plain").checkpoint_state()
     with pytest.raises(ValueError, match="objective"):
         _learner(toy, "cdl").restore_state(tensors, meta)
+
+
+def test_another_runs_checkpoints_are_neither_pruned_nor_loaded(tmp_path):
+    """An older run's round-7 files sort newer than this run's round 2: they must not push
+    this run's checkpoints out, and a resume must never load them."""
+    for k in (6, 7):
+        save_checkpoint(tmp_path, k, {"w": torch.full((3,), -1.0)}, {"run_id": "older"})
+    for k in range(3):
+        save_checkpoint(tmp_path, k, {"w": torch.full((3,), float(k))}, {"run_id": "mine"})
+    names = [p.name for p in list_checkpoints(tmp_path)]
+    assert names == ["round-000007.safetensors", "round-000006.safetensors",
+                     "round-000002.safetensors", "round-000001.safetensors"]
+    mine = load_latest(tmp_path, run_id="mine")
+    assert mine.round == 2 and float(mine.tensors["w"][0]) == 2.0
+    assert load_latest(tmp_path, run_id="third") is None
+    from runtime.checkpoint import available_rounds
+
+    assert available_rounds(tmp_path, "mine") == {1, 2} and available_rounds(tmp_path, "older") == {6, 7}

@@ -30,3 +30,35 @@ def test_missing_and_malformed_files(tmp_path):
     bad.write_text("[run\nmode=")
     with pytest.raises(ConfigError, match="not valid TOML"):
         RunConfig.load(bad)
+
+
+@pytest.mark.parametrize("given, needle", [
+    ({"deadline_s": float("inf")}, "[bus] deadline_s: must be a finite number"),
+    ({"deadline_s": float("nan")}, "[bus] deadline_s: must be a finite number"),
+    ({"deadline_s": 0.0}, "[bus] deadline_s: must be a finite number"),
+    ({"join_deadline_s": float("inf")}, "[bus] join_deadline_s: must be a finite number"),
+    ({"lease_ms": 50}, "[bus] lease_ms: must lie in [500, 600000]"),
+    ({"wan_loss": 1.0, "emulate_wan": True}, "[bus] wan_loss: must lie in [0, 1)"),
+    ({"wan_loss": 0.1}, "set emulate_wan"),
+    ({"min_silos": 12}, "[run] min_silos: 12 is more than the run's 11 silos"),
+    ({"trim_fraction": 0.5}, "[train] trim_fraction"),
+])
+def test_every_wait_and_knob_is_bounded(given, needle):
+    with pytest.raises(ConfigError) as info:
+        RunConfig().with_overrides(**given)
+    assert needle in str(info.value)
+
+
+def test_overrides_keep_everything_not_given_and_names_are_unique():
+    import dataclasses
+
+    from runtime.settings import BusConfig, TrainConfig
+
+    names = [f.name for cls in (RunConfig, TrainConfig, BusConfig) for f in dataclasses.fields(cls)
+             if f.name not in ("train", "bus")]
+    assert len(names) == len(set(names)), "flat setting names must be unique across sections"
+    base = RunConfig().with_overrides(lr=0.05, rounds=3, **{"bus.deadline_s": 9.0})
+    changed = base.with_overrides(rounds=4)
+    assert (changed.train.lr, changed.rounds, changed.bus.deadline_s) == (0.05, 4, 9.0)
+    assert changed.get("lr") == 0.05 and changed.get("bus.deadline_s") == 9.0
+    assert RunConfig().bus.join_deadline(11) == 82.0 and base.with_overrides(join_deadline_s=5.0).bus.join_deadline(11) == 5.0

@@ -1,0 +1,132 @@
+"""Insiders and clocks, at the level no process is needed: short secrets, far-future frames,
+WAN holds against a lying sender clock, the grace a dead peer costs, the control stream."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from proto import keys
+from proto.channel import WAN_HOLD_TOLERANCE_S, Channel, EmulatedWan
+from proto.control import Roster, listen, send_roster, send_status
+from proto.inbox import DEAD_GRACE_S, Inbox
+from proto.liveness import Liveness
+from proto.memory_bus import MemoryHub
+from proto.wire import Message, encode
+from wire_support import SECRET
+
+RUN = "rel"
+
+
+@pytest.mark.parametrize("secret", [b"", b"x", b"y" * 31])
+def test_short_secrets_are_refused_everywhere_a_run_uses_one(secret, tmp_path):
+    from runtime.rundir import RunDir
+
+    with pytest.raises(ValueError, match="at least 32 bytes"):
+        Inbox(secret, RUN, "weights")
+    with pytest.raises(ValueError, match="at least 32 bytes"):
+        Channel(MemoryHub().endpoint(), secret, RUN, "silo-0")
+    layout = RunDir(tmp_path).create()
+    layout.secret.write_text(secret.hex())
+    layout.secret.chmod(0o600)
+    with pytest.raises(ValueError, match=f"{layout.secret}: a run secret must be at least 32 bytes"):
+        layout.read_secret()
+    assert len(RunDir(tmp_path / "new").create().write_secret()) >= 32
+
+
+def _frame(round_k: int, sender: str = "silo-1", kind: str = "weights", clock_ns: int = 1) -> bytes:
+    return encode(Message(kind, RUN, round_k, sender, clock_ns, 1, {"w": np.zeros(2, np.float32)}), SECRET)
+
+
+def test_a_signed_frame_beyond_the_horizon_moves_no_state():
+    box = Inbox(SECRET, RUN, "weights", expected_shapes={"w": ("float32", (2,))}, window_rounds=2,
+                horizon_rounds=10)
+    box.on_message(keys.weights(RUN, "silo-1"), _frame(2**63 - 1))
+    box.on_message(keys.weights(RUN, "silo-1"), _frame(11))
+    assert box.rejected["future_round"] == 2
+    assert box.newest == {} and box.newest_round() == -1 and box.buffered_bytes == 0
+    # within the horizon but past the window: it says how far the sender got, unbuffered
+    box.on_message(keys.weights(RUN, "silo-1"), _frame(7))
+    assert box.newest == {"silo-1": 7} and box.messages(7) == {}
+    box.on_message(keys.weights(RUN, "silo-1"), _frame(1))
+    assert set(box.messages(1)) == {"silo-1"}
+
+
+def _message(clock_ns: int, sender: str = "silo-1") -> Message:
+    return Message("weights", RUN, 0, sender, clock_ns, 1, {})
+
+
+def test_a_wan_hold_is_capped_whatever_the_sender_clock_says():
+    import time
+
+    slept = []
+    wan = EmulatedWan(transit_ms=lambda sender: 40.0)
+    channel = Channel(MemoryHub().endpoint(), SECRET, RUN, "silo-0", wan=wan, sleep=slept.append)
+    assert channel.hold_wan([_message(2**62)]) == pytest.approx(0.040 + WAN_HOLD_TOLERANCE_S)
+    now_ns = time.time_ns()
+    held = channel.hold_wan([_message(now_ns)])  # sent just now: the link's 40 ms, a little less
+    assert 0.0 < held <= 0.040
+    assert channel.hold_wan([_message(now_ns - 10**9)]) == 0.0  # sent a second ago: already arrived
+    assert slept == [pytest.approx(0.540), held]
+    extra = EmulatedWan(transit_ms=lambda sender: 40.0, extra_latency_ms=5000.0)
+    assert extra.delay_s("silo-1") == pytest.approx(5.04)
+
+
+def test_emulated_loss_is_seeded_and_near_its_rate():
+    wan = EmulatedWan(transit_ms=lambda sender: 0.0, loss=0.5, seed=3)
+    draws = [wan.lost("silo-0", "silo-1", k) for k in range(2000)]
+    assert draws == [wan.lost("silo-0", "silo-1", k) for k in range(2000)]
+    assert 0.45 < np.mean(draws) < 0.55
+    assert draws != [EmulatedWan(transit_ms=lambda s: 0.0, loss=0.5, seed=4).lost("silo-0", "silo-1", k)
+                     for k in range(2000)]
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_a_dead_peer_costs_its_grace_once():
+    """Gone for less than the grace: still waited for (its last message may be in flight);
+    after that, never again: the gather does not wait for it at all."""
+    hub = MemoryHub()
+    bus, peer = hub.endpoint(), hub.endpoint()
+    clock = FakeClock()
+    liveness = Liveness(bus, RUN, 3, clock=clock)
+    peer.declare_alive(keys.alive(RUN, "silo", "1"))
+    assert "silo-1" in liveness() and liveness.settled_dead() == set()
+    peer.close()
+    liveness()
+    assert "silo-1" in liveness.dead() and liveness.settled_dead() == set()
+    clock.now += DEAD_GRACE_S
+    assert liveness.settled_dead() == {"silo-1"}
+    channel = Channel(bus, SECRET, RUN, "silo-0")
+    box = channel.inbox(keys.weights(RUN, "silo-1"), "weights", expected_shapes={"w": ("float32", (2,))})
+    waited = []
+    box.wait = lambda round_k, senders, deadline_s, alive=None: waited.append(set(senders)) or {}
+    channel.gather(box, 0, {"silo-1", "silo-2"}, 30.0, alive=liveness)
+    assert waited == [{"silo-2"}]
+    liveness.declare_out({"silo-2"}, "diverged")
+    channel.gather(box, 1, {"silo-1", "silo-2"}, 30.0, alive=liveness)
+    assert waited[-1] == set() and liveness.out == {"silo-2": "diverged"}
+
+
+def test_roster_and_status_travel_signed_on_the_control_stream():
+    hub = MemoryHub()
+    coordinator = Channel(hub.endpoint(), SECRET, RUN, keys.COORDINATOR)
+    silo = Channel(hub.endpoint(), SECRET, RUN, "silo-2")
+    rosters, statuses = [], []
+    listen(silo, 10, rosters.append, lambda *args: statuses.append(args))
+    send_roster(coordinator, Roster(frozenset({"silo-4"}), abort=False))
+    send_status(silo, "diverged", 3)
+    forged = Channel(hub.endpoint(), b"z" * 32, RUN, keys.COORDINATOR)  # another key: not the run's
+    send_roster(forged, Roster(frozenset({"silo-2"}), abort=True, reason="forged"))
+    impostor = Channel(hub.endpoint(), SECRET, RUN, "silo-5")  # a silo cannot send a roster
+    impostor.send(keys.ctl(RUN, "roster"), "ctl", 0, {}, meta={"topic": "roster", "absent": ["silo-2"], "abort": True})
+    assert rosters == [Roster(frozenset({"silo-4"}), abort=False, reason="")]
+    assert statuses == [("silo-2", "diverged", 3)]
+    with pytest.raises(ValueError, match="unknown silo state"):
+        send_status(silo, "tired", 1)
