@@ -24,8 +24,10 @@ class JsonlWriter:
             self._handle.write(json.dumps(row, sort_keys=True, default=_default) + "\n")
             self._handle.flush()
             os.fsync(self._handle.fileno())
-        except OSError:
+        except OSError as err:
             self._failed = True  # the disk said no: what is not on disk is not claimed anywhere
+            if err.filename is None:  # a flush or fsync names no file: name it
+                raise OSError(err.errno, err.strerror, str(self.path)) from err
             raise
 
     def close(self) -> None:

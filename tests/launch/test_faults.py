@@ -180,7 +180,8 @@ def test_a_silo_that_cannot_write_its_records_fails_alone_and_says_where(triangl
 
     gml, data = triangle
     run_dir = RunDir(tmp_path / "run")
-    prepare(run_dir, tiny_config(gml, data, rounds=5, checkpoint_every=0))
+    # no Zenoh shared memory: its 64 MB pool is a file too, and would be refused first
+    prepare(run_dir, tiny_config(gml, data, rounds=5, checkpoint_every=0, shared_memory=False))
     procs = Processes(run_dir.root)
 
     def small_disk() -> None:
