@@ -6,7 +6,7 @@ from typing import Optional
 
 import typer
 
-from cli import compose, data, demo, export, report, roles, router, run, table, topology
+from cli import chaos, compose, data, demo, export, report, roles, router, run, table, topology
 
 app = typer.Typer(help="fedcdl: federated autonomous driving with Contrastive Divergence Loss over Zenoh.",
                   no_args_is_help=True, pretty_exceptions_show_locals=False, add_completion=False)
@@ -33,6 +33,7 @@ app.command("run")(run.run)
 app.command("demo")(demo.demo)
 app.command("table")(table.table)
 app.command("report")(report.report)
+app.command("chaos")(chaos.chaos)
 app.add_typer(data.app, name="data")
 app.add_typer(topology.app, name="topology")
 app.command("compose")(compose.compose)

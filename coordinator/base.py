@@ -41,6 +41,7 @@ class CoordinatorRecord:
     t_eval: float = 0.0
     heard: list[int] = field(default_factory=list)
     missed: dict[str, str] = field(default_factory=dict)
+    reported: list[int] = field(default_factory=list)  # silos whose round record (metrics) reached us
     rmse: float | None = None                      # whole test set (the last round, or every eval with eval_frames 0)
     mae: float | None = None
     curve_rmse: float | None = None                # the fixed evaluation subset: the convergence curve's point
@@ -266,6 +267,7 @@ class Coordinator:
         got = self.channel.gather(self.metrics_inbox, round_k, self.all_silos(), deadline_s, alive=self.liveness,
                                   hold=False).messages
         ends = []
+        record.reported = sorted(keys.silo_id_of(sender) for sender in got)
         for sender, message in got.items():
             self.silo_rows.setdefault(keys.silo_id_of(sender), {})[round_k] = dict(message.meta)
             end_ns = message.meta.get("end_ns")

@@ -276,7 +276,7 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
             for i in range(config.silos):
                 children.start(f"silo-{i}", child_command("silo", run_dir.root, i, resume=resume),
                                run_dir.logs / f"silo-{i}{suffix}.log", env)
-        atomic_write_json(run_dir.pids, {"launcher": os.getpid(), "run_id": config.run_id, **children.pids()})
+        atomic_write_json(run_dir.pids, {"launcher": os.getpid(), **children.pids()})
         watchdog = Watchdog(run_dir, config, suffix)
         reported: set[str] = set()
         seen = 0

@@ -193,9 +193,12 @@ def row_config(table: Table, row: Row, scale: str, seed: int, data: str | Path) 
         config = RunConfig().with_overrides(where=where, **{**table.settings, **row.settings, **settings})
         config = config.with_overrides(where=where, run_id=run_id_for(table, row, scale, seed), seed=seed,
                                        data=str(data), silos=topology_silos(config.topology))
-        check_methods(config)
     except ConfigError as err:
         raise TableError(str(err)) from None
+    try:
+        check_methods(config)
+    except ConfigError as err:
+        raise TableError(f"{where}: {err}") from None
     return config
 
 

@@ -253,17 +253,18 @@ class SiloRole:
         record.bytes_tx += sent.nbytes
 
     def _finish_round(self, record: RoundRecord) -> RoundRecord:
-        """Hash the backbone, publish the round's metrics (the observer's clock) and record it."""
+        """Hash the backbone, record the round (on disk first), then publish its metrics (the
+        observer's clock): a round the run heard of is a round the records hold."""
         assert self.channel is not None
         record.backbone_hash = state_hash(self.learner.backbone_arrays())
         record.end_ns = time.time_ns()
+        if self.on_record is not None:
+            self.on_record(record)
         meta = {k: v for k, v in record.as_row().items() if k not in ("heard", "missed", "rejected")}
         meta["heard"] = record.heard
         meta["missed"] = [f"{silo}:{reason}" for silo, reason in record.missed.items()]
         self.channel.send(keys.metrics(self.config.run_id, self.name), "metrics", record.round, {},
                           samples=self.learner.samples, meta=meta, clock_ns=record.end_ns)
-        if self.on_record is not None:
-            self.on_record(record)
         return record
 
     # -- final weights ---------------------------------------------------------------------------

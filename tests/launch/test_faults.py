@@ -206,11 +206,15 @@ def test_a_silo_that_cannot_write_its_records_fails_alone_and_says_where(triangl
 
 @contextlib.contextmanager
 def _triangle_run_three_rounds_in(triangle, tmp_path):
-    """A 40-round triangle DFL run (1 s lease) as separate processes, three rounds in; every
-    process is killed on the way out (SIGKILL ends a stopped one too)."""
+    """A long triangle DFL run (1 s lease) as separate processes, three rounds in; every
+    process is killed on the way out (SIGKILL ends a stopped one too). A dead peer is waited
+    for once, so the others' rounds then take their compute alone (u = 4 steps): the run
+    outlasts a restart (an interpreter, torch, the overlay: 10-30 s) by far, and the tests
+    end it once they have seen what they look for."""
     gml, data = triangle
     run_dir = RunDir(tmp_path / "run")
-    prepare(run_dir, tiny_config(gml, data, rounds=40, lease_ms=1000))
+    prepare(run_dir, tiny_config(gml, data, rounds=2000, lease_ms=1000, local_steps=4, algo="plain",
+                                 checkpoint_every=1))
     procs = Processes(run_dir.root)
     try:
         procs.start_run(3)
@@ -220,22 +224,26 @@ def _triangle_run_three_rounds_in(triangle, tmp_path):
         procs.kill_all()
 
 
+def _heard_from(run_dir: RunDir, silo: int, after_round: int) -> list[int]:
+    """Rounds after ``after_round`` in which an out-neighbour mixed silo ``silo``'s weights."""
+    return [r["round"] for name in ("silo-0", "silo-2") for r in records(run_dir.root, name)
+            if r["round"] > after_round and silo in r["heard"]]
+
+
 def test_a_stopped_silo_is_dropped_through_the_lease_and_rejoins_after_sigcont(triangle, tmp_path):
     with _triangle_run_three_rounds_in(triangle, tmp_path) as (run_dir, procs):
         procs.procs["silo-1"].send_signal(signal.SIGSTOP)
         stopped_at = len(records(run_dir.root, "silo-2"))
         # the others go on without it: its out-neighbour marks it missing (dead once the lease expires)
-        wait_for(lambda: any(r["missed"] for r in records(run_dir.root, "silo-2")[stopped_at:])
-                 or any(r["missed"] for r in records(run_dir.root, "silo-0")[stopped_at:]), 60, "silo 1 missed")
+        wait_for(lambda: any(r["missed"] for r in records(run_dir.root, "silo-2")[stopped_at:]), 60, "silo 1 missed")
         wait_for(lambda: len(records(run_dir.root, "silo-2")) >= stopped_at + 3, 60, "rounds without silo 1")
         procs.procs["silo-1"].send_signal(signal.SIGCONT)
         resumed_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
-        codes = procs.wait_all(240)
-    assert codes == {"coordinator": 0, "silo-0": 0, "silo-1": 0, "silo-2": 0}
-    heard_again = [r["round"] for rows in (records(run_dir.root, "silo-0"), records(run_dir.root, "silo-2"))
-                   for r in rows if r["round"] > resumed_at and 1 in r["heard"]]
-    assert heard_again and min(heard_again) <= resumed_at + 2, "silo 1 did not rejoin within two rounds"
-    assert records(run_dir.root, "silo-1")[-1]["round"] == 39
+        wait_for(lambda: _heard_from(run_dir, 1, resumed_at), 120, "silo 1 heard again")
+    assert min(_heard_from(run_dir, 1, resumed_at)) <= resumed_at + 2, "silo 1 did not rejoin within two rounds"
+    rows = records(run_dir.root, "silo-1")
+    assert len({r["round"] for r in rows}) == len(rows), "a round recorded twice"
+    assert [r["round"] for r in rows] == sorted(r["round"] for r in rows)
 
 
 def test_a_killed_silo_restarted_with_resume_rejoins_within_two_rounds(triangle, tmp_path):
@@ -248,12 +256,11 @@ def test_a_killed_silo_restarted_with_resume_rejoins_within_two_rounds(triangle,
         procs.start("silo-1", "silo", "--id", "1", "--resume")
         wait_for(lambda: new_log.exists() and "joined run" in new_log.read_text(), 120, "silo 1 to rejoin")
         back_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
-        codes = procs.wait_all(240)
-    assert codes == {"coordinator": 0, "silo-0": 0, "silo-1": 0, "silo-2": 0}
+        wait_for(lambda: _heard_from(run_dir, 1, back_at), 120, "silo 1 heard again")
+        assert "resumed from" in new_log.read_text()
+    assert min(_heard_from(run_dir, 1, back_at)) <= back_at + 2, "silo 1 did not rejoin within two rounds"
     rows = records(run_dir.root, "silo-1")
-    assert rows[-1]["round"] == 39 and len({r["round"] for r in rows}) == len(rows), "a round recorded twice"
-    heard_again = [r["round"] for r in records(run_dir.root, "silo-2") if r["round"] > killed_at and 1 in r["heard"]]
-    assert heard_again and min(heard_again) <= back_at + 2, "silo 1 did not rejoin within two rounds"
+    assert len({r["round"] for r in rows}) == len(rows), "a round recorded twice"
 
 
 def test_run_resume_continues_a_stopped_run_with_no_round_lost(triangle, tmp_path):
@@ -272,7 +279,8 @@ def test_run_resume_continues_a_stopped_run_with_no_round_lost(triangle, tmp_pat
         if first.poll() is None:
             first.kill()
             first.wait()
-    assert first.returncode != 0 and not (out / "summary.json").exists()
+    assert first.returncode != 0
+    assert json.loads((out / "summary.json").read_text())["status"] == "failed"  # what completed, said plainly
     stopped_after = len(records(out, "coordinator"))
     assert stopped_after < 12
     resumed = fedcdl("run", "--resume", str(out), timeout=240)
@@ -347,7 +355,8 @@ def test_a_rogue_publisher_changes_nothing(triangle, tmp_path):
     try:
         procs.start_run(3)
         rogue = subprocess.Popen([sys.executable, "-c", (
-            f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); from test_faults import _rogue; "
+            f"import sys; sys.path[:0] = [{str(Path(__file__).parent)!r}, {str(Path(__file__).parents[1])!r}]; "
+            "from test_faults import _rogue; "
             "from runtime.settings import RunConfig; from runtime.rundir import RunDir; "
             f"d = RunDir(__import__('pathlib').Path({str(run_dir.root)!r})); "
             "_rogue(RunConfig.load(d.config), d.read_secret(), 90)")])

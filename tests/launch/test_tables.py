@@ -35,22 +35,28 @@ def test_every_row_maps_to_a_valid_run_config_at_every_scale(path, tmp_path):
     for row in table.rows:
         if row.is_baseline:
             continue
-        assert row.model in MODELS and row.overlay in OVERLAYS
+        base = table.base(row)  # the defaults, then the table's and the row's settings
+        assert base.model in MODELS and base.overlay in OVERLAYS
+        for key, value in row.settings.items():
+            assert base.get(key) == value, (row.name, key)
         for scale in SCALES:
             config = row_config(table, row, scale, seed=1, data=tmp_path)
-            assert config.mode == row.mode and config.algo == row.algo and config.model == row.model
-            assert config.silos == load_underlay(row.topology).num_silos
-            assert config.train.codec == row.codec and config.bus.kind in ("memory", "zenoh")
+            assert (config.mode, config.algo, config.model) == (base.mode, base.algo, base.model)
+            assert config.silos == load_underlay(base.topology).num_silos
+            assert config.train.codec == base.train.codec and config.bus.kind in ("memory", "zenoh")
             settings = table.scale(row, scale)
             assert config.rounds == settings["rounds"] and config.train.batch_size == settings["batch_size"]
-            if row.algo == "fedprox":
-                assert config.train.fedprox_mu == row.mu > 0
-            if row.codec == "stc":
+            for key, value in settings.items():  # the scale's and the row's per-scale settings win
+                if key not in ("data_preset", "image_size", "per_silo", "test_size"):
+                    assert config.get({"bus": "bus.kind"}.get(key, key)) == value, (row.name, scale, key)
+            if config.algo == "fedprox":
+                assert config.train.fedprox_mu > 0
+            if config.train.codec == "stc":
                 assert config.mode == "sfl"
             # a config survives its own TOML round trip (what a Zenoh run's processes read)
             config.save(tmp_path / "c.toml")
             assert RunConfig.load(tmp_path / "c.toml") == config
-        if row.model == "inception_v3":
+        if base.model == "inception_v3":
             assert table.scale(row, "smoke")["image_size"] >= 64
 
 
@@ -58,14 +64,15 @@ def test_table2_has_the_papers_rows_and_buses():
     table = load_table(next(p for p in EXPERIMENTS if p.endswith("table2.toml")))
     rows = {row.name: row for row in table.rows}
     assert {r.baseline for r in rows.values() if r.is_baseline} == {"random", "constant"}
-    assert {r.model for r in rows.values() if r.mode == "cll"} == {"inception_v3", "mobilenet_v2", "vgg16", "dronet"}
-    sfl = {(r.algo, r.codec) for r in rows.values() if r.mode == "sfl"}
+    runs = {name: table.base(row) for name, row in rows.items() if not row.is_baseline}
+    assert {c.model for c in runs.values() if c.mode == "cll"} == {"inception_v3", "mobilenet_v2", "vgg16", "dronet"}
+    sfl = {(c.algo, c.train.codec) for c in runs.values() if c.mode == "sfl"}
     assert sfl == {("plain", "raw"), ("fedprox", "raw"), ("plain", "stc"), ("cdl", "raw")}
-    dfl = {(r.algo, r.model, r.overlay) for r in rows.values() if r.mode == "dfl" and not r.is_baseline}
+    dfl = {(c.algo, c.model, c.overlay) for c in runs.values() if c.mode == "dfl"}
     assert dfl == {("plain", "dronet", "matcha"), ("plain", "dronet", "mbst"), ("plain", "fadnet", "ring"),
                    ("cdl", "dronet", "ring")}
-    assert rows["sfl-fedavg"].bus == "zenoh" and rows["dfl-cdl"].bus == "zenoh"
-    assert rows["sfl-fedprox"].mu == pytest.approx(0.01)
+    assert runs["sfl-fedavg"].bus.kind == "zenoh" and runs["dfl-cdl"].bus.kind == "zenoh"
+    assert runs["sfl-fedprox"].train.fedprox_mu == pytest.approx(0.01)
     smoke = {name: table.scale(row, "smoke") for name, row in rows.items()}
     assert all(s["data_preset"] == "tiny" and s["image_size"] <= 96 for s in smoke.values())
 
@@ -77,7 +84,10 @@ def test_bad_experiment_files_name_the_problem(tmp_path):
     with pytest.raises(TableError, match="row x.*algo"):
         row_config(table, table.rows[0], "smoke", 0, tmp_path)
     bad.write_text('[[row]]\nname = "x"\nmethod = "X"\ncolour = "red"\n')
-    with pytest.raises(TableError, match="colour"):
+    with pytest.raises(TableError, match="row 0 \\(x\\): unknown setting 'colour'"):
+        load_table(bad)
+    bad.write_text('[table]\nrounds = "many"\n')
+    with pytest.raises(TableError, match=r"\[table\] \[run\] rounds: expected int"):
         load_table(bad)
     with pytest.raises(TableError):
         parse_seeds("0,a")
