@@ -16,7 +16,7 @@ from rich.table import Table
 
 from runtime.storage import os_error_line
 
-console = Console()
+console = Console(soft_wrap=True)  # a path or a result line is never broken across lines
 errors = Console(stderr=True, soft_wrap=True)  # an error is one line, however long
 
 

@@ -7,6 +7,8 @@ from typing import Any, Optional
 
 import typer
 
+from cli.common import console, fail
+
 
 def table(
     file: Path = typer.Argument(..., help="experiment file, e.g. experiments/table2.toml"),
@@ -21,13 +23,11 @@ def table(
     """Run every row of an experiment file (finished rows are kept) and write <out>/<table>-<scale>.md/.csv/.png."""
     import dataclasses
 
-    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from launch.data import default_cache_dir
     from launch.tables import SCALES, TableError, load_table, parse_seeds, run_table, write_table
 
-    console = Console()
     try:
         if scale not in SCALES:
             raise TableError(f"--scale {scale!r}: use one of {list(SCALES)}")
@@ -41,8 +41,7 @@ def table(
             spec = dataclasses.replace(spec, rows=tuple(r for r in spec.rows if r.name in wanted or r.is_baseline))
         spec.scale(spec.rows[0], scale)  # fails early when the file has no such scale
     except (TableError, ValueError) as err:
-        Console(stderr=True).print(f"[bold red]error:[/] {err}")
-        raise typer.Exit(2)
+        raise fail(str(err)) from None
 
     if not report_only:
         progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -82,9 +81,8 @@ def table(
                 run_table(spec, scale, seed_list, out, default_cache_dir(), data, data_iid,
                           on_start=on_start, on_round=on_round, on_done=on_done, on_busy=on_busy)
         except (TableError, ValueError, RuntimeError, FileNotFoundError) as err:
-            Console(stderr=True).print(f"[bold red]error:[/] {err}")
             write_table(full, scale, seed_list, out)
-            raise typer.Exit(1)
+            raise fail(str(err), 1) from None
     paths = write_table(full, scale, seed_list, out)
     console.print(Path(paths["md"]).read_text())
     console.print("wrote " + ", ".join(str(p) for p in paths.values()))
