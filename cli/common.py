@@ -52,6 +52,7 @@ SETTING_OF_FLAG = {
     "eval_every": "eval_every", "eval_frames": "eval_frames", "deadline": "deadline_s", "codec": "codec",
     "zenoh_mode": "zenoh_mode", "router": "routers", "emulate_wan": "emulate_wan",
     "matcha_budget": "matcha_budget", "checkpoint_every": "checkpoint_every",
+    "precision": "precision", "memory_format": "memory_format",
 }
 
 

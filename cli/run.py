@@ -44,6 +44,10 @@ def run(
     matcha_budget: Optional[float] = typer.Option(None, help=setting_help("matcha_budget", "MATCHA budget")),
     checkpoint_every: Optional[int] = typer.Option(None, min=0, help=setting_help(
         "checkpoint_every", "silos checkpoint every K rounds (0: never)")),
+    precision: Optional[str] = typer.Option(None, help=setting_help(
+        "precision", "fp32 | bf16: forward pass in bf16 autocast (weights, loss, Adam, wire stay fp32)")),
+    memory_format: Optional[str] = typer.Option(None, help=setting_help(
+        "memory_format", "channels_last | contiguous layout of conv models and batches")),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE (e.g. "
                                                                  "train.weight_decay=0, bus.mac=blake3); repeatable"),
     config: Optional[Path] = typer.Option(None, help="start from this config.toml: its values are kept, only the "

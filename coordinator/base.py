@@ -26,6 +26,7 @@ from runtime.settings import RunConfig
 from silo.evaluate import evaluate_state, predict, scores
 from silo.base import emulated_wan
 from silo.learner import ArraySplit, init_model, state_arrays
+from silo.precision import prepare_model
 
 MAX_VAL_FRAMES_PER_SILO = 256  # per-silo view: first N held-out frames of each silo (bounds eval cost)
 
@@ -96,7 +97,8 @@ class Evaluator:
 
     def __init__(self, config: RunConfig, image_size: int, test_split: Any, val_splits: list[Any]) -> None:
         self.config = config
-        self.model = init_model(config.model, image_size, config.seed)
+        self.model = prepare_model(init_model(config.model, image_size, config.seed),  # precision hook:
+                                   config.train.memory_format)                   # evaluation layout
         self.test_split = test_split
         self.subset = curve_subset(test_split, config.eval_frames)
         self.val_splits = val_splits

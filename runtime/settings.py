@@ -26,6 +26,8 @@ MAX_WAIT_S = 86_400.0      # no wait of a run is unbounded: a day at the most
 MIN_LEASE_MS, MAX_LEASE_MS = 500, 600_000  # Zenoh keep-alives every lease/4; below 0.5 s a busy host drops links
 BUSES = ("memory", "zenoh")
 ZENOH_MODES = ("peer", "client")
+PRECISIONS = ("fp32", "bf16")                      # silo/precision.py runs them
+MEMORY_FORMATS = ("channels_last", "contiguous")
 
 
 class ConfigError(ValueError):
@@ -50,12 +52,16 @@ class TrainConfig:
     trim_fraction: float = 0.2        # trimmed_mean: share of the inputs cut at each end, per coordinate
     clip_factor: float = 2.0          # clip: radius = factor x median distance of the inputs from the center
     clip_radius: float = 0.0          # clip: a fixed L2 radius instead (0: the adaptive one)
+    precision: str = "fp32"           # fp32 | bf16 (autocast forward; weights, loss, Adam, wire stay fp32)
+    memory_format: str = "channels_last"  # channels_last | contiguous (convolutional models and batches)
 
     def validate(self) -> None:
         _positive(self, "batch_size", "local_steps", "lr")
         _non_negative(self, "weight_decay", "fedprox_mu")
         _choice(self, "regression_loss", ("mse", "mae"))
         _choice(self, "beta_schedule", ("constant", "linear", "exp"))
+        _choice(self, "precision", PRECISIONS)
+        _choice(self, "memory_format", MEMORY_FORMATS)
         for name in ("beta", "beta_final"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"[train] {name}: must lie in [0, 1], got {getattr(self, name)!r}")

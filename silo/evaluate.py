@@ -9,6 +9,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from silo.precision import memory_format_of, prepare_batch
+
 
 @dataclass(frozen=True)
 class Scores:
@@ -29,13 +31,15 @@ def scores(predictions: np.ndarray, labels: np.ndarray) -> Scores:
 
 @torch.no_grad()
 def predict(model: nn.Module, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
-    """Steering for every image, in eval mode (BN running statistics, no dropout)."""
+    """Steering for every image, in eval mode (BN running statistics, no dropout), fp32,
+    batches in the model's memory format."""
+    layout = memory_format_of(model)  # precision hook
     was_training = model.training
     model.eval()
     out = np.empty(len(images), dtype=np.float32)
     try:
         for start in range(0, len(images), batch_size):
-            batch = torch.from_numpy(np.ascontiguousarray(images[start : start + batch_size]))
+            batch = prepare_batch(torch.from_numpy(np.ascontiguousarray(images[start : start + batch_size])), layout)
             out[start : start + len(batch)] = model(batch).numpy()
     finally:
         model.train(was_training)

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from runtime.settings import RunConfig, TrainConfig
+from silo import precision
 from silo.models import build_model
 from silo.objectives import Objective, objective_class
 
@@ -67,9 +68,11 @@ def exchanged_names(module: nn.Module) -> list[str]:
 
 
 def state_arrays(module: nn.Module) -> dict[str, np.ndarray]:
-    """The exchanged state as float32 numpy arrays (copies, safe to send while training goes on)."""
+    """The exchanged state as C-contiguous float32 numpy arrays (copies, safe to send while
+    training goes on), whatever memory format the module keeps its weights in."""
     state = module.state_dict()
-    return {name: state[name].detach().cpu().numpy().astype(np.float32, copy=True) for name in exchanged_names(module)}
+    return {name: np.array(state[name].detach().cpu().numpy(), dtype=np.float32, order="C", copy=True)
+            for name in exchanged_names(module)}
 
 
 def load_state_arrays(module: nn.Module, arrays: Mapping[str, np.ndarray]) -> None:
@@ -137,6 +140,11 @@ class LocalLearner:
         self.split = train_split
         self.samples = len(train_split.labels)
         self.backbone = init_model(config.model, image_size, config.seed)
+        # precision hook (silo/precision.py): refuse what this device cannot run, lay out the model.
+        self._device = precision.module_device(self.backbone)
+        precision.check_precision(self.train_cfg.precision, self._device)
+        self._batch_format = precision.memory_format_of(
+            precision.prepare_model(self.backbone, self.train_cfg.memory_format))
         self.sub_network = copy.deepcopy(self.backbone) if objective.siamese else None
         self.backbone_opt = self._adam(self.backbone)
         self.sub_opt = self._adam(self.sub_network) if self.sub_network is not None else None
@@ -164,7 +172,12 @@ class LocalLearner:
         labels = np.asarray(self.split.labels[idx], dtype=np.float32)
         if not np.all(np.isfinite(labels)):
             raise ValueError(f"silo {self.silo_id}: non-finite steering label in batch {idx.tolist()[:8]}")
-        return images, torch.from_numpy(labels)
+        return precision.prepare_batch(images, self._batch_format), torch.from_numpy(labels)  # precision hook
+
+    def forward(self, module: nn.Module, images: torch.Tensor) -> torch.Tensor:
+        """Steering output in fp32 for the loss; the forward itself runs at ``[train] precision``."""
+        with precision.forward_context(self.train_cfg.precision, self._device):  # precision hook
+            return module(images).float()
 
     def train_round(self, round_k: int, steps: int | None = None) -> dict[str, float]:
         """Run ``u`` local steps of the objective; returns mean losses over the steps."""

@@ -54,7 +54,7 @@ class Plain(Objective):
 
     def step(self, learner, images, labels, round_k):
         learner.backbone_opt.zero_grad(set_to_none=True)
-        loss = regression_loss(learner.backbone(images), labels, self.train_cfg.regression_loss)
+        loss = regression_loss(learner.forward(learner.backbone, images), labels, self.train_cfg.regression_loss)
         regression = float(loss.detach())
         extra = self.extra_loss(learner)
         if extra is not None:
@@ -98,11 +98,11 @@ class Cdl(Objective):
     def step(self, learner, images, labels, round_k):
         assert learner.sub_network is not None and learner.sub_opt is not None
         learner.backbone_opt.zero_grad(set_to_none=True)
-        out_b = learner.backbone(images)
+        out_b = learner.forward(learner.backbone, images)
         cdl_on = round_k > 0
         learner.sub_opt.zero_grad(set_to_none=True)
         # Round 0: CDL is off and the sub-network stays an exact copy (no forward, no BN update).
-        out_s = learner.sub_network(images) if cdl_on else out_b
+        out_s = learner.forward(learner.sub_network, images) if cdl_on else out_b
         terms = cdl_losses(out_b, out_s, labels, self.beta.at(round_k), cdl_on=cdl_on,
                            regression=self.train_cfg.regression_loss)
         terms.total.backward()

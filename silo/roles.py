@@ -32,6 +32,9 @@ def check_methods(config) -> None:
     if config.train.codec not in UPDATE_CODECS:
         raise ConfigError(f"[train] codec: {config.train.codec!r} is not one of {sorted(UPDATE_CODECS)}")
     from silo.aggregate import AGGREGATORS
+    from silo.precision import check_precision
+
+    check_precision(config.train.precision)  # fail in the launcher, not in every silo process
 
     if config.train.aggregator not in AGGREGATORS:
         raise ConfigError(f"[train] aggregator: {config.train.aggregator!r} is not one of {list(AGGREGATORS)}")

@@ -30,7 +30,7 @@ CASES = {
     "cll-cdl": dict(mode="cll", algo="cdl"),
 }
 # Settings whose defaults changed since the recording, pinned to the values the recording used.
-RECORDING_SETTINGS: dict[str, object] = {}
+RECORDING_SETTINGS: dict[str, object] = {"memory_format": "contiguous"}  # channels_last became the default
 
 
 @pytest.fixture(scope="module")
