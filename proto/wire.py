@@ -12,8 +12,9 @@ Frame layout (all integers little-endian)::
                package). The sender picks (``[bus] mac``, :func:`set_default_mac`); a
                receiver verifies whichever of the two the preamble names, so both are
                strong keyed MACs of the same bytes and a run may mix them. BLAKE3 is offered
-               because the MAC dominates the exchange cost: measured 0.9 ms (HMAC-SHA256,
-               with SHA-NI) vs 0.25 ms (BLAKE3) per 1.26 MB message, see docs/PERFORMANCE.md.
+               because the MAC dominates the exchange cost: per 1.26 MB message, HMAC-SHA256
+               0.9 ms on a CPU with SHA-NI and 7-17 ms on one without, keyed BLAKE3
+               0.25-0.5 ms (AVX-512), see docs/PERFORMANCE.md.
 
 The header is a msgpack map::
 
@@ -30,9 +31,15 @@ rounded up to 8, and padding bytes are zero.
 Decoding is strict and total: for *any* input it either returns a :class:`Message` or
 raises :class:`WireError` whose ``reason`` is one of :data:`REJECT_REASONS`. Size limits
 are checked before anything is parsed, the tag before the header is parsed (so the
-msgpack parser only ever sees authenticated bytes), and decoded raw arrays are
-``np.frombuffer`` views over the received buffer (read-only when it is ``bytes``; copy
-before modifying in place).
+msgpack parser only ever sees authenticated bytes), and decoded raw arrays are read-only
+``np.frombuffer`` views over the received buffer, never copies: they live as long as the
+buffer does and see any change made to it (a ``bytes`` frame cannot change; see
+:class:`FrameEncoder` for the one buffer that is reused). Finiteness is checked with one
+pass per stretch of same-dtype float tensors, not one per tensor.
+
+Costs per 1.26 MB frame (docs/PERFORMANCE.md): :func:`encode` / :class:`FrameEncoder` copy
+each tensor once and make one MAC pass; :func:`decode` makes one MAC pass and one
+finiteness pass and copies nothing.
 """
 
 from __future__ import annotations
@@ -192,18 +199,80 @@ def _check_id(value: str, what: str) -> None:
 
 
 def encode(msg: Message, secret: bytes, mac: str | None = None) -> bytes:
-    """Serialise and sign ``msg``; one copy of each tensor into a preallocated buffer.
+    """Serialise and sign ``msg`` into a new immutable frame: one copy of each tensor, one MAC pass.
 
-    Returns ``bytes``: the buffer is built in a ``bytearray`` and converted with one memcpy,
-    because ``zenoh.ZBytes(bytes)`` is zero-copy while ``ZBytes(bytearray)`` costs a slower
-    copy (measured: 0.35 ms vs 0.07 ms for bytes() at 1.26 MB). With ``codec="stc"``
-    every float tensor must be sparse ternary (values in {0, -mu, +mu}, as produced by
-    :class:`proto.codecs.StcEncoder`) and is sent as positions + signs + mu; other dtypes
-    go raw. An empty ``secret`` produces an unsigned frame, which every decoder rejects
-    (for tests of that path only). ``mac``: ``"hmac-sha256"`` or ``"blake3"`` (default: the
-    process default, see :func:`set_default_mac`).
+    The frame is built by a single ``bytes.join`` over the header, the tensors'
+    little-endian bytes (views of the arrays: a C-contiguous little-endian array is not
+    copied before the join) and the zero padding; the tag is computed over the same pieces
+    before the join (a streamed MAC, small pieces coalesced because keyed BLAKE3 costs ~6 us
+    per ``update`` call), so it is appended without copying the frame again. The result is
+    safe to keep (re-publishing), to share between subscribers and to decode into views.
+    For a stream that is published at once and never kept, :class:`FrameEncoder` writes
+    into one reused buffer instead (no 1.26 MB allocation per message; same bytes).
+
+    ``msg.tensors`` must not change while this runs (the tag covers what was read for it).
+    With ``codec="stc"`` every float tensor must be sparse ternary (values in {0, -mu,
+    +mu}, as produced by :class:`proto.codecs.StcEncoder`) and is sent as positions + signs +
+    mu; other dtypes go raw. An empty ``secret`` produces an unsigned frame, which every
+    decoder rejects (for tests of that path only). ``mac``: ``"hmac-sha256"`` or
+    ``"blake3"`` (default: the process default, see :func:`set_default_mac`).
     """
     mac_id = MACS.index(mac or _default_mac)
+    signed = bool(secret)
+    head, payload, _ = _layout(msg, mac_id, signed)
+    pieces = [head, *(piece for _, piece in payload)]
+    if signed:
+        pieces.append(_tag_of_pieces(mac_id, secret, pieces))
+    return b"".join(pieces)
+
+
+class FrameEncoder:
+    """Encodes the messages of one stream into one reused buffer: no allocation per message.
+
+    :meth:`encode` returns the buffer itself, a ``bytearray`` of exactly the frame's size
+    whose bytes equal :func:`encode`'s result. It is valid only until the next
+    :meth:`encode` on this encoder, which overwrites it: hand it at once to a bus whose
+    ``publish`` copies the payload before returning (:class:`proto.zenoh_bus.ZenohBus`
+    does; the copy into Zenoh happens in any case) and never keep it, nor decode it and
+    keep the result. Why: on this project's VMs a fresh 1.26 MB buffer costs up to
+    1.8-5 ms of page faults (measured, docs/PERFORMANCE.md), more than the whole raw
+    Zenoh round trip. Not thread-safe: one encoder per publishing thread.
+    """
+
+    def __init__(self, secret: bytes, mac: str | None = None) -> None:
+        if mac is not None and mac not in MACS:
+            raise ValueError(f"unknown mac {mac!r}; expected one of {MACS}")
+        if mac == "blake3":
+            _blake3()
+        self.secret = secret
+        self.mac = mac  # None: the process default at each encode
+        self._buffer = bytearray()
+
+    def encode(self, msg: Message) -> bytearray:
+        mac_id = MACS.index(self.mac or _default_mac)
+        signed = bool(self.secret)
+        head, payload, total = _layout(msg, mac_id, signed)
+        if len(self._buffer) != total:
+            self._buffer = bytearray(total)
+        with memoryview(self._buffer) as view:
+            view[:len(head)] = head
+            for start, piece in payload:  # every byte after the header, padding included
+                view[start:start + len(piece)] = piece
+            if signed:
+                end = total - TAG_BYTES
+                view[end:] = _tag(mac_id, self.secret, view[:end])  # one pass over the frame
+        return self._buffer
+
+
+_U4 = np.dtype("<u4")
+_U1 = np.dtype(np.uint8)
+_ZERO_PADS = tuple(bytes(n) for n in range(ALIGN))
+_COALESCE_BYTES = 16384  # MAC pieces smaller than this are joined first (one update, not many)
+
+
+def _layout(msg: Message, mac_id: int, signed: bool) -> tuple[bytes, list[tuple[int, Any]], int]:
+    """Validate ``msg`` and lay its frame out: (preamble + header + padding, [(frame offset,
+    byte buffer)] covering the payload with its zero padding, total frame size)."""
     if msg.kind not in KINDS:
         raise ValueError(f"unknown message kind {msg.kind!r}; expected one of {KINDS}")
     if msg.codec not in CODECS:
@@ -211,7 +280,7 @@ def encode(msg: Message, secret: bytes, mac: str | None = None) -> bytes:
     _check_id(msg.run, "run id")
     _check_id(msg.sender, "sender")
     table: list[list[Any]] = []
-    sources: list[tuple[int, Any]] = []  # (offset, array or tuple of segment arrays)
+    payload: list[tuple[int, Any]] = []  # (payload offset, uint8 array or bytes)
     offset = 0
     for name, array in msg.tensors.items():
         if not isinstance(name, str) or not _TENSOR_NAME.match(name):
@@ -225,40 +294,51 @@ def encode(msg: Message, secret: bytes, mac: str | None = None) -> bytes:
             k, mu, indices, signs = codecs.pack_ternary(array)
             nbytes = codecs.stc_segment_bytes(k)
             table.append([name, dtype_name, shape, offset, nbytes, [k, mu]])
-            sources.append((offset, (indices, signs)))
+            payload += [(offset, _bytes_of(indices, _U4)), (offset + 4 * k, _bytes_of(signs, _U1))]
         else:
-            nbytes = array.size * array.dtype.itemsize
+            nbytes = array.nbytes
             table.append([name, dtype_name, shape, offset, nbytes, None])
-            sources.append((offset, array))
+            if nbytes:
+                payload.append((offset, _bytes_of(array, DTYPES[dtype_name])))
+        if nbytes & (ALIGN - 1):
+            payload.append((offset + nbytes, _ZERO_PADS[-nbytes & (ALIGN - 1)]))
         offset = _align(offset + nbytes)
-    payload_len = offset
     header = msgpack.packb({
         "v": SCHEMA_VERSION, "kind": msg.kind, "run": msg.run, "round": int(msg.round),
         "sender": msg.sender, "clock_ns": int(msg.clock_ns), "samples": int(msg.samples),
         "codec": msg.codec, "meta": dict(msg.meta), "tensors": table,
     }, use_bin_type=True)
-    payload_start = _align(PREAMBLE_BYTES + len(header))
-    signed = bool(secret)
-    total = payload_start + payload_len + (TAG_BYTES if signed else 0)
-    buf = bytearray(total)
-    _PREAMBLE.pack_into(buf, 0, MAGIC, FLAG_SIGNED if signed else 0, mac_id if signed else 0, len(header),
-                        payload_len)
-    buf[PREAMBLE_BYTES:PREAMBLE_BYTES + len(header)] = header
-    for (off, source), entry in zip(sources, table):
-        start = payload_start + off
-        if isinstance(source, tuple):
-            indices, signs = source
-            k = len(indices)
-            np.frombuffer(buf, dtype="<u4", count=k, offset=start)[:] = indices
-            np.frombuffer(buf, dtype=np.uint8, count=len(signs), offset=start + 4 * k)[:] = signs
-        elif source.size:
-            dst = np.frombuffer(buf, dtype=DTYPES[entry[1]], count=source.size, offset=start)
-            np.copyto(dst.reshape(source.shape), source, casting="equiv")
-    if signed:
-        view = memoryview(buf)
-        buf[total - TAG_BYTES:] = _tag(mac_id, secret, view[:total - TAG_BYTES])
-        view.release()
-    return bytes(buf)
+    head = _PREAMBLE.pack(MAGIC, FLAG_SIGNED if signed else 0, mac_id if signed else 0, len(header), offset) \
+        + header + _ZERO_PADS[-(PREAMBLE_BYTES + len(header)) & (ALIGN - 1)]
+    payload_start = len(head)
+    return head, [(payload_start + at, piece) for at, piece in payload], \
+        payload_start + offset + (TAG_BYTES if signed else 0)
+
+
+def _bytes_of(array: np.ndarray, wire_dtype: np.dtype) -> np.ndarray:
+    """The array's bytes as a flat uint8 view, converted (copied) only if not already
+    C-contiguous in the wire dtype (little-endian)."""
+    return np.ascontiguousarray(array, dtype=wire_dtype).reshape(-1).view(np.uint8)
+
+
+def _tag_of_pieces(mac_id: int, secret: bytes, pieces: list[Any]) -> bytes:
+    """The frame's tag over the concatenation of ``pieces``, without concatenating them."""
+    if mac_id == 0:
+        mac = hmac.new(secret, digestmod="sha256")
+    else:
+        mac = _blake3()(key=_blake3_key(secret))
+    small: list[Any] = []
+    for piece in pieces:
+        if len(piece) < _COALESCE_BYTES:
+            small.append(piece)
+            continue
+        if small:
+            mac.update(b"".join(small))
+            small = []
+        mac.update(piece)
+    if small:
+        mac.update(b"".join(small))
+    return mac.digest()
 
 
 # --------------------------------------------------------------------------- decoding
@@ -271,7 +351,9 @@ def _as_view(data: Any) -> memoryview:
         raise WireError("malformed", "payload is not a contiguous byte buffer")
     if view.format != "B":
         view = view.cast("B")
-    return view
+    # Decoded arrays are views over this buffer: read-only even over a bytearray, so that no
+    # receiver can change what another one (or the sender's kept frame) sees.
+    return view.toreadonly()
 
 
 def _frame(view: memoryview, limits: Limits) -> tuple[int, int, int, int, int]:
@@ -404,7 +486,7 @@ def _decode(data: Any, secret: bytes, limits: Limits, expected_run: str | None,
     table = header["tensors"]
     if not isinstance(table, list) or len(table) > limits.max_tensors:
         raise WireError("malformed", "tensor table")
-    tensors = _tensors(view, payload_start, payload_len, table, codec, limits)
+    tensors, float_runs = _tensors(view, payload_start, payload_len, table, codec, limits)
     if expected_shapes is not None:
         if tensors.keys() != expected_shapes.keys():
             raise WireError("wrong_shape", "tensor names differ from the expected ones")
@@ -414,44 +496,78 @@ def _decode(data: Any, secret: bytes, limits: Limits, expected_run: str | None,
             if dtype_name != want_dtype or tuple(shape) != tuple(want_shape):
                 raise WireError("wrong_shape", f"{name}: {dtype_name}{tuple(shape)}")
     if not allow_non_finite:
-        for entry in table:
-            if entry[1] in FLOAT_DTYPES and not np.isfinite(tensors[entry[0]]).all():
-                raise WireError("non_finite", entry[0])
+        _check_finite(view, float_runs, tensors)
     return Message(kind=kind, run=run, round=round_, sender=sender, clock_ns=clock_ns,
                    samples=samples, tensors=tensors, codec=codec, meta=header["meta"],
                    nbytes=view.nbytes)
 
 
+# A stretch of the payload holding only raw tensors of one float dtype and their (zero)
+# padding: (dtype, start byte in the frame, end byte, names). Zero bytes are +0.0 in every
+# float format, so one finiteness pass over the stretch checks all its tensors at once.
+# start = -1: one decoded sparse tensor (a dense array of its own), checked by itself.
+_FloatRun = tuple[np.dtype, int, int, list[str]]
+
+
+def _check_finite(view: memoryview, float_runs: list[_FloatRun], tensors: dict[str, np.ndarray]) -> None:
+    for dtype, start, end, names in float_runs:
+        values = tensors[names[0]] if start < 0 else \
+            np.frombuffer(view, dtype=dtype, count=(end - start) // dtype.itemsize, offset=start)
+        if not np.isfinite(values).all():
+            bad = next((n for n in names if not np.isfinite(tensors[n]).all()), names[0])
+            raise WireError("non_finite", bad)
+
+
 def _tensors(view: memoryview, payload_start: int, payload_len: int, table: list[Any],
-             codec: str, limits: Limits) -> dict[str, np.ndarray]:
+             codec: str, limits: Limits) -> tuple[dict[str, np.ndarray], list[_FloatRun]]:
+    """The tensors as views (raw) or dense arrays (sparse), and the float stretches to check."""
     tensors: dict[str, np.ndarray] = {}
+    float_runs: list[_FloatRun] = []
+    run: _FloatRun | None = None
+    max_ndim, max_elements = limits.max_ndim, limits.max_elements
     expected_offset = 0
     for entry in table:
-        if not isinstance(entry, list) or len(entry) != 6:
+        if type(entry) is not list or len(entry) != 6:
             raise WireError("malformed", "tensor entry")
         name, dtype_name, shape, offset, nbytes, enc = entry
-        if not isinstance(name, str) or not _TENSOR_NAME.match(name) or name in tensors:
+        if type(name) is not str or name in tensors or not _TENSOR_NAME.match(name):
             raise WireError("malformed", f"tensor name {name!r}")
-        if not isinstance(dtype_name, str) or dtype_name not in DTYPES:
+        dtype = DTYPES.get(dtype_name) if type(dtype_name) is str else None
+        if dtype is None:
             raise WireError("malformed", f"dtype {dtype_name!r}")
-        if not isinstance(shape, list) or len(shape) > limits.max_ndim \
-                or not all(_is_int(d, 0, limits.max_elements) for d in shape):
+        if type(shape) is not list or len(shape) > max_ndim:
             raise WireError("malformed", f"shape of {name}")
-        count = math.prod(shape)
-        if count > limits.max_elements:
+        count = 1
+        for d in shape:
+            if type(d) is not int or not 0 <= d <= max_elements:
+                raise WireError("malformed", f"shape of {name}")
+            count *= d
+        if count > max_elements:
             raise WireError("oversized", f"{name} has {count} elements")
-        if not (_is_int(offset) and _is_int(nbytes)) or offset != expected_offset:
+        if type(offset) is not int or type(nbytes) is not int or offset != expected_offset \
+                or not 0 <= nbytes <= _U63:
             raise WireError("malformed", f"{name}: offsets do not tile the payload")
-        dtype = DTYPES[dtype_name]
         start = payload_start + offset
+        end = start + nbytes
         if offset + nbytes > payload_len:
             raise WireError("malformed", f"{name} runs past the payload")
+        pad_end = _align(offset + nbytes)
+        if pad_end > payload_len or (pad_end != offset + nbytes and any(view[end:payload_start + pad_end])):
+            raise WireError("malformed", f"{name}: bad padding")
         if enc is None:
             if nbytes != count * dtype.itemsize:
                 raise WireError("malformed", f"{name}: nbytes {nbytes} != {count} x {dtype.itemsize}")
-            array = np.frombuffer(view, dtype=dtype, count=count, offset=start).reshape(shape)
+            tensors[name] = np.frombuffer(view, dtype=dtype, count=count, offset=start).reshape(shape)
+            if dtype_name in FLOAT_DTYPES:
+                if run is not None and run[0] is dtype and run[2] == start:
+                    run = (dtype, run[1], payload_start + pad_end, run[3])
+                    float_runs[-1] = run
+                    run[3].append(name)
+                else:
+                    run = (dtype, start, payload_start + pad_end, [name])
+                    float_runs.append(run)
         else:
-            if codec != "stc" or dtype_name not in FLOAT_DTYPES or not isinstance(enc, list) \
+            if codec != "stc" or dtype_name not in FLOAT_DTYPES or type(enc) is not list \
                     or len(enc) != 2:
                 raise WireError("malformed", f"{name}: sparse entry in a {codec} message")
             k, mu = enc
@@ -459,14 +575,12 @@ def _tensors(view: memoryview, payload_start: int, payload_len: int, table: list
                     or nbytes != codecs.stc_segment_bytes(k):
                 raise WireError("malformed", f"{name}: sparse entry")
             try:
-                array = codecs.unpack_ternary(view[start:start + nbytes], k, mu, dtype, tuple(shape))
+                tensors[name] = codecs.unpack_ternary(view[start:end], k, mu, dtype, tuple(shape))
             except ValueError as exc:
                 raise WireError("malformed", f"{name}: {exc}") from None
-        tensors[name] = array
-        pad_end = _align(offset + nbytes)
-        if pad_end > payload_len or any(view[payload_start + offset + nbytes:payload_start + pad_end]):
-            raise WireError("malformed", f"{name}: bad padding")
+            run = None
+            float_runs.append((dtype, -1, -1, [name]))
         expected_offset = pad_end
     if expected_offset != payload_len:
         raise WireError("malformed", "the tensor table does not cover the payload")
-    return tensors
+    return tensors, float_runs

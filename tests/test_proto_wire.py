@@ -272,3 +272,79 @@ def test_signed_bad_headers_are_rejected_cleanly(data):
 def test_hmac_is_sha256_over_everything_before_the_tag():
     frame = bytes(encode(message(), SECRET))
     assert frame[-32:] == hmac.new(SECRET, frame[:-32], hashlib.sha256).digest()
+
+
+# --------------------------------------------------------------------------- reused buffers and views
+
+def _stc_message() -> Message:
+    return message({"w": np.array([0, 2.0, 0, -2.0, 0], np.float32), "n": np.array(5, np.int64),
+                    "h": np.array([0, 1.5, 0], np.float16)}, codec="stc")
+
+
+@pytest.mark.parametrize("mac", wire.MACS)
+def test_frame_encoder_writes_the_bytes_of_encode_into_one_reused_buffer(mac):
+    encoder = wire.FrameEncoder(SECRET, mac)
+    first = encoder.encode(message(resnet8_tensors(0)))
+    assert isinstance(first, bytearray) and bytes(first) == encode(message(resnet8_tensors(0)), SECRET, mac=mac)
+    first[:] = b"\xff" * len(first)  # stale bytes everywhere, padding included, must be overwritten
+    again = encoder.encode(message(resnet8_tensors(1)))
+    assert again is first  # same size: the same buffer, no new allocation
+    assert bytes(again) == encode(message(resnet8_tensors(1)), SECRET, mac=mac)
+    for msg in (_stc_message(), message({}), message({"e": np.zeros((0, 3), np.float32)}), message()):
+        assert bytes(encoder.encode(msg)) == encode(msg, SECRET, mac=mac)  # sizes change: new buffers
+    assert bytes(wire.FrameEncoder(b"").encode(message())) == encode(message(), b"")
+    with pytest.raises(ValueError):
+        wire.FrameEncoder(SECRET, "md5")
+
+
+def test_decoded_message_does_not_change_when_the_encoder_buffer_is_reused():
+    encoder = wire.FrameEncoder(SECRET)
+    received = bytes(encoder.encode(message(resnet8_tensors(0))))  # what a bus hands a subscriber
+    msg = decode(received, SECRET)
+    encoder.encode(message(resnet8_tensors(1)))  # the next message, same size, same buffer
+    for name, array in resnet8_tensors(0).items():
+        np.testing.assert_array_equal(msg.tensors[name], array)
+    # The documented lifetime: a frame decoded straight out of the encoder's buffer is a
+    # view of it, valid only until the next encode (so never keep one; buses copy).
+    live = decode(encoder.encode(message(resnet8_tensors(2))), SECRET)
+    np.testing.assert_array_equal(live.tensors["fc.bias"], resnet8_tensors(2)["fc.bias"])
+    encoder.encode(message(resnet8_tensors(3)))
+    np.testing.assert_array_equal(live.tensors["fc.bias"], resnet8_tensors(3)["fc.bias"])
+
+
+def test_views_over_bytearray_and_memoryview_inputs_are_read_only():
+    frame = encode(message(resnet8_tensors()), SECRET)
+    for data in (bytearray(frame), memoryview(bytearray(frame)), memoryview(frame)):
+        msg = decode(data, SECRET)
+        for name, array in msg.tensors.items():
+            assert not array.flags.writeable, name
+            with pytest.raises(ValueError):
+                array[...] = 0
+        np.testing.assert_array_equal(msg.tensors["conv1.weight"], resnet8_tensors()["conv1.weight"])
+    assert not decode(encode(_stc_message(), SECRET), SECRET).tensors["n"].flags.writeable
+
+
+def test_non_finite_found_in_every_position_and_dtype_but_never_in_integers():
+    base = {"a": np.ones(3, np.float32), "b": np.ones(4, np.float32), "i": np.array(1, np.int64),
+            "c": np.ones(5, np.float32), "h": np.ones(3, np.float16), "d": np.ones(2, np.float64)}
+    assert decode(encode(message(base), SECRET), SECRET).tensors.keys() == base.keys()
+    for name in ("a", "b", "c", "h", "d"):
+        for bad in (np.nan, np.inf, -np.inf):
+            tensors = {k: v.copy() for k, v in base.items()}
+            tensors[name][-1] = bad
+            with pytest.raises(WireError) as info:
+                decode(encode(message(tensors), SECRET), SECRET)
+            assert (info.value.reason, info.value.detail) == ("non_finite", name)
+    # integers whose bytes read as float32 NaN / inf are not floats: accepted
+    nan_bits = np.array([0x7FC000007FC00000, 0x7F800000], np.int64)
+    tensors = dict(base, i=nan_bits, j=np.array([0x7FC00000, 0x7F800000], np.uint32))
+    np.testing.assert_array_equal(decode(encode(message(tensors), SECRET), SECRET).tensors["i"], nan_bits)
+
+
+def test_non_zero_padding_between_tensors_is_malformed():
+    table = [["w", "float32", [1], 0, 4, None], ["v", "float32", [1], 8, 4, None]]
+    good = np.array([1.0], "<f4").tobytes() + bytes(4) + np.array([2.0], "<f4").tobytes() + bytes(4)
+    assert decode(signed_frame(_header(tensors=table), good), SECRET).tensors["v"].tolist() == [2.0]
+    bad = good[:4] + b"\x00\x01\x00\x00" + good[8:]
+    assert reason(signed_frame(_header(tensors=table), bad)) == "malformed"
+    assert reason(signed_frame(_header(tensors=table), good[:12] + b"\x01" + bytes(3))) == "malformed"
