@@ -69,6 +69,10 @@ class Inbox:
                 self.rejected["malformed"] += 1
 
     def _receive(self, key: str, payload: bytes) -> None:
+        if not isinstance(payload, bytes):
+            # Buffered messages are views over the payload: never over a buffer the caller may
+            # reuse (a wire.FrameEncoder's). Both buses hand over bytes; this copy is for others.
+            payload = bytes(payload)
         # Cheap, unauthenticated pre-filter: do not spend an HMAC on frames we would drop anyway.
         header = peek_header(payload, self.limits)
         claimed = header.get("round")

@@ -56,6 +56,16 @@ def test_rejects_are_counted_never_raised():
     assert box.accepted == 0
 
 
+def test_buffered_message_survives_reuse_of_a_mutable_payload():
+    box = inbox()
+    payload = bytearray(frame(value=1.0))
+    box.on_message(keys.weights(RUN, "silo-1"), payload)
+    payload[:] = frame(value=2.0)  # the sender's reused buffer, next message
+    assert box.messages(0)["silo-1"].tensors["w"].tolist() == [1.0] * 4
+    box.on_message(keys.weights(RUN, "silo-2"), memoryview(frame(sender="silo-2", value=3.0)))
+    assert box.messages(0)["silo-2"].tensors["w"].tolist() == [3.0] * 4
+
+
 def test_allowed_senders():
     box = inbox(allowed_senders={"silo-1"})
     box.on_message(keys.weights(RUN, "silo-9"), frame(sender="silo-9"))
