@@ -198,8 +198,14 @@ class ZenohBus(Bus):
         """Declare the publisher of ``key`` ahead of the first publish (lets peers match it)."""
         self._publisher(key)
 
-    def publish(self, key: str, payload: bytes) -> None:
-        if not isinstance(payload, bytes):  # ZBytes(bytes) is zero-copy; bytearray is copied slowly
+    def publish(self, key: str, payload: bytes | bytearray | memoryview) -> None:
+        """Send ``payload``; it is copied into Zenoh before this returns, so the caller may
+        reuse its buffer at once (:class:`proto.wire.FrameEncoder` does).
+
+        ``bytes`` and ``bytearray`` go to Zenoh as they are (zenoh-python copies either
+        one into its own buffer: measured 0.08 and 0.16 ms per 1.26 MB; it takes no other
+        buffer type, so a memoryview is copied to ``bytes`` first)."""
+        if not isinstance(payload, (bytes, bytearray)):
             payload = bytes(payload)
         self._publisher(key).put(payload)
         self.bytes_tx += len(payload)
@@ -243,6 +249,9 @@ class ZenohBus(Bus):
                 return
             if sample.kind != zenoh.SampleKind.PUT:
                 continue
+            # One copy out of Zenoh's buffer (or its shared-memory segment): zenoh-python 1.10
+            # offers no zero-copy view (ZBytes and ZShm have no buffer protocol); decode then
+            # makes views over these bytes, so this is the only copy on the receive side.
             payload = sample.payload.to_bytes()
             self.bytes_rx += len(payload)
             try:

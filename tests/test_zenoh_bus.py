@@ -15,7 +15,7 @@ import pytest
 
 from proto import keys
 from proto.inbox import Inbox
-from proto.wire import Message, encode, expected_shapes_of
+from proto.wire import FrameEncoder, Message, encode, expected_shapes_of
 from proto.zenoh_bus import ZenohBus, ZenohConfig, free_tcp_port, loopback, run_router
 from test_proto_wire import SECRET, resnet8_tensors
 
@@ -214,6 +214,50 @@ def test_rogue_publisher_is_rejected_and_counted():
             rogue.join(timeout=10)
             if rogue.is_alive():
                 os.kill(rogue.pid, signal.SIGKILL)
+        bus.close()
+
+
+def _reusing_publisher(config: ZenohConfig, rounds: int, done) -> None:
+    """Child: publish ``rounds`` different backbones back to back out of one reused buffer."""
+    bus = ZenohBus(config)
+    try:
+        key = keys.weights(RUN, "silo-1")
+        bus.wait_subscribers([key], 10)
+        encoder = FrameEncoder(SECRET)
+        for round_ in range(rounds):
+            frame = encoder.encode(Message("weights", RUN, round_, "silo-1", 0, 1, resnet8_tensors(seed=round_)))
+            # the bytearray itself, and a memoryview of it for the last round
+            bus.publish(key, frame if round_ < rounds - 1 else memoryview(frame))
+        done.wait(15)
+    finally:
+        bus.close()
+
+
+def test_publish_copies_so_a_reused_encoder_buffer_is_safe():
+    rounds = 4
+    port = free_tcp_port()
+    done = CTX.Event()
+    bus = ZenohBus(ZenohConfig(listen=(loopback(port),)))
+    child = None
+    try:
+        box = Inbox(SECRET, RUN, "weights", expected_shapes=expected_shapes_of(resnet8_tensors()),
+                    window_rounds=rounds)
+        bus.subscribe(keys.weights_all(RUN), box.on_message)
+        child = CTX.Process(target=_reusing_publisher, args=(ZenohConfig(connect=(loopback(port),)), rounds, done))
+        child.start()
+        end = time.monotonic() + 20
+        while box.accepted + sum(box.rejected.values()) < rounds and time.monotonic() < end:
+            time.sleep(0.05)
+        assert dict(box.rejected) == {} and box.accepted == rounds
+        for round_ in range(rounds):
+            got = box.messages(round_)["silo-1"]
+            assert _digest(got.tensors) == _digest(resnet8_tensors(seed=round_)), round_
+    finally:
+        done.set()
+        if child is not None:
+            child.join(timeout=10)
+            if child.is_alive():
+                os.kill(child.pid, signal.SIGKILL)
         bus.close()
 
 
