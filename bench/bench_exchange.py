@@ -1,22 +1,29 @@
 """Weights exchange vs raw Zenoh, between two processes, measured in one run.
 
-    python bench/bench_exchange.py [--iterations 200] [--no-shm] [--models resnet8,25mb]
+    python bench/bench_exchange.py [--iterations 200] [--macs hmac-sha256,blake3]
+                                   [--models resnet8,25mb] [--encoder frame|bytes] [--no-shm]
 
 Ping-pong round trips over loopback between this process and a spawned echo process:
 
 - raw:     Publisher.put(bytes) -> subscriber receive (payload.to_bytes()) -> put back
            the received bytes -> receive; a pre-built frame of the same size.
-- project: wire.encode (one copy + HMAC-SHA256) -> ZenohBus.publish -> dispatcher ->
-           wire.decode (verify + views + finiteness) -> re-encode the decoded tensors ->
+- project: encode (``--encoder frame``: wire.FrameEncoder, one reused buffer, the default;
+           ``bytes``: wire.encode, a new frame each time) -> ZenohBus.publish -> dispatcher
+           -> wire.decode (verify + views + finiteness) -> re-encode the decoded tensors ->
            publish back -> receive -> decode. Two encodes and two decodes per round trip.
 
-The two are interleaved iteration by iteration so both see the same machine state.
-Prints median and p95 of each and the ratio (target: project <= 1.3 x raw).
+Raw and every MAC's project round trip are interleaved iteration by iteration, so all see
+the same machine state. Prints median and p95 of each, the ratio to raw, the primitive
+costs that bound the ratio (one MAC pass, one memcpy, one finiteness pass, a buffer of
+fresh pages) timed in the same iterations, and the targets at 1.26 MB (issue 18): keyed
+BLAKE3 <= 1.5 x raw, HMAC-SHA256 <= 2.5 x raw.
 """
 
 from __future__ import annotations
 
 import argparse
+import hmac
+import mmap
 import multiprocessing as mp
 import os
 import queue
@@ -33,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh  # noqa: E402
 
+from proto import wire  # noqa: E402
 from proto.wire import MACS, Message, decode, encode  # noqa: E402
 from proto.zenoh_bus import ZenohBus, ZenohConfig, free_tcp_port, loopback  # noqa: E402
 
@@ -40,6 +48,7 @@ SECRET = b"bench-secret-0123456789"
 RUN = "bench"
 PING_RAW, PONG_RAW = "bench/raw/ping", "bench/raw/pong"
 PING, PONG = "bench/proj/ping", "bench/proj/pong"
+TARGETS = {"blake3": 1.5, "hmac-sha256": 2.5}  # at 1.26 MB (resnet8), issue 18
 
 
 def resnet8_backbone() -> dict[str, np.ndarray]:
@@ -75,13 +84,24 @@ def big_model(total_bytes: int = 25_000_000) -> dict[str, np.ndarray]:
 MODELS = {"resnet8": resnet8_backbone, "25mb": big_model}
 
 
+class Encoders:
+    """The project's encode step: one wire.FrameEncoder per MAC (reused buffer) or wire.encode."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self._frame = {mac: wire.FrameEncoder(SECRET, mac) for mac in MACS} if kind == "frame" else {}
+
+    def __call__(self, msg: Message, mac: str):
+        return self._frame[mac].encode(msg) if self._frame else encode(msg, SECRET, mac=mac)
+
+
 def _config(listen: int | None, connect: int | None, shm: bool) -> ZenohConfig:
     return ZenohConfig(listen=(loopback(listen),) if listen else (),
                        connect=(loopback(connect),) if connect else (), shared_memory=shm,
                        shm_pool_bytes=128 * 2**20, rx_queue=4)
 
 
-def echo(port: int, shm: bool, ready) -> None:
+def echo(port: int, shm: bool, encoder: str, ready) -> None:
     """Child: bounce raw bytes as they are, and project frames through decode + encode."""
     bus = ZenohBus(_config(port, None, shm))
     try:
@@ -90,11 +110,12 @@ def echo(port: int, shm: bool, ready) -> None:
                                             reliability=zenoh.Reliability.RELIABLE)
         raw_sub = session.declare_subscriber(PING_RAW, zenoh.handlers.FifoChannel(4))
         bus.declare_publisher(PONG)
+        encoders = Encoders(encoder)
 
         def on_ping(key: str, payload: bytes) -> None:
             msg = decode(payload, SECRET, expected_run=RUN)
             reply = Message("weights", RUN, msg.round, "echo", time.time_ns(), msg.samples, msg.tensors)
-            bus.publish(PONG, encode(reply, SECRET, mac=MACS[payload[5]]))  # answer with the sender's MAC
+            bus.publish(PONG, encoders(reply, MACS[payload[5]]))  # answer with the sender's MAC
 
         bus.subscribe(PING, on_ping)
 
@@ -124,7 +145,8 @@ _SUBSCRIBED: list[bool] = []
 
 
 def bench_model(bus: ZenohBus, name: str, tensors: dict[str, np.ndarray], iterations: int,
-                mac: str = "hmac-sha256") -> dict:
+                macs: list[str], encoders: Encoders) -> list[dict]:
+    """Raw, one project round trip per MAC and the primitives, interleaved in every iteration."""
     session = bus.session
     raw_pub = session.declare_publisher(PING_RAW, congestion_control=zenoh.CongestionControl.BLOCK,
                                         reliability=zenoh.Reliability.RELIABLE)
@@ -133,11 +155,14 @@ def bench_model(bus: ZenohBus, name: str, tensors: dict[str, np.ndarray], iterat
     if not _SUBSCRIBED:  # once per process: a second subscription would decode every reply twice
         bus.subscribe(PONG, lambda key, payload: _REPLIES.put(decode(payload, SECRET, expected_run=RUN)))
         _SUBSCRIBED.append(True)
-    frame_bytes = bytes(encode(Message("weights", RUN, 0, "bench", 0, 1, tensors), SECRET))
+    frame_bytes = encode(Message("weights", RUN, 0, "bench", 0, 1, tensors), SECRET)
+    primitive = Primitives(frame_bytes, tensors, macs)
     if not (bus.wait_subscribers([PING], 10) and raw_pub.matching_status.matching):
         time.sleep(0.5)
-    raw_rtt, proj_rtt = [], []
+    raw_rtt: list[float] = []
+    proj_rtt: dict[str, list[float]] = {mac: [] for mac in macs}
     warmup = max(5, iterations // 10)
+    count = 0
     try:
         for i in range(warmup + iterations):
             t0 = time.perf_counter()
@@ -145,36 +170,90 @@ def bench_model(bus: ZenohBus, name: str, tensors: dict[str, np.ndarray], iterat
             got = raw_sub.handler.recv().payload.to_bytes()
             t1 = time.perf_counter()
             assert len(got) == len(frame_bytes)
-
-            t2 = time.perf_counter()
-            bus.publish(PING, encode(Message("weights", RUN, i, "bench", time.time_ns(), 1, tensors), SECRET, mac=mac))
-            reply = replies.get(timeout=30)
-            t3 = time.perf_counter()
-            assert reply.round == i
+            del got
             if i >= warmup:
                 raw_rtt.append(t1 - t0)
-                proj_rtt.append(t3 - t2)
+            for mac in macs:
+                t2 = time.perf_counter()
+                bus.publish(PING, encoders(Message("weights", RUN, count, "bench", time.time_ns(), 1, tensors), mac))
+                reply = replies.get(timeout=60)
+                t3 = time.perf_counter()
+                assert reply.round == count
+                del reply
+                count += 1
+                if i >= warmup:
+                    proj_rtt[mac].append(t3 - t2)
+            primitive.sample(record=i >= warmup)
     finally:
         raw_sub.undeclare()
         raw_pub.undeclare()
     raw_med, raw_p95 = _stats(raw_rtt)
-    proj_med, proj_p95 = _stats(proj_rtt)
-    return {"mac": mac, "model": name, "bytes": len(frame_bytes), "raw_med_ms": raw_med, "raw_p95_ms": raw_p95,
-            "proj_med_ms": proj_med, "proj_p95_ms": proj_p95, "ratio_med": proj_med / raw_med,
-            "ratio_p95": proj_p95 / raw_p95}
+    costs = primitive.medians_ms()
+    rows = []
+    for mac in macs:
+        proj_med, proj_p95 = _stats(proj_rtt[mac])
+        rows.append({"mac": mac, "model": name, "bytes": len(frame_bytes), "raw_med_ms": raw_med,
+                     "raw_p95_ms": raw_p95, "proj_med_ms": proj_med, "proj_p95_ms": proj_p95,
+                     "ratio_med": proj_med / raw_med, "ratio_p95": proj_p95 / raw_p95, "primitives": costs})
+    return rows
 
 
-def local_costs(tensors: dict[str, np.ndarray], repeats: int = 20, mac: str = "hmac-sha256") -> tuple[float, float]:
+def _median_ms(fn, repeats: int) -> float:
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return statistics.median(samples) * 1e3
+
+
+def local_costs(tensors: dict[str, np.ndarray], mac: str, encoders: Encoders, repeats: int) -> tuple[float, float]:
+    """Median ms of one encode (the bench's encoder) and one decode of this message, in-process."""
     msg = Message("weights", RUN, 0, "bench", 0, 1, tensors)
-    frame = bytes(encode(msg, SECRET, mac=mac))
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        encode(msg, SECRET, mac=mac)
-    t1 = time.perf_counter()
-    for _ in range(repeats):
-        decode(frame, SECRET)
-    t2 = time.perf_counter()
-    return (t1 - t0) / repeats * 1e3, (t2 - t1) / repeats * 1e3
+    frame = encode(msg, SECRET, mac=mac)
+    return _median_ms(lambda: encoders(msg, mac), repeats), _median_ms(lambda: decode(frame, SECRET), repeats)
+
+
+def _fresh_pages(size: int) -> None:
+    """Map ``size`` bytes of new anonymous memory and touch every page (what a new buffer costs
+    when the allocator hands back pages the kernel has to fault in)."""
+    block = mmap.mmap(-1, size)
+    try:
+        np.frombuffer(block, dtype=np.uint8)[::mmap.PAGESIZE] = 1
+    finally:
+        block.close()
+
+
+class Primitives:
+    """The operations a round trip is made of, over one frame, timed once per iteration."""
+
+    def __init__(self, frame: bytes, tensors: dict[str, np.ndarray], macs: list[str]) -> None:
+        self.frame = frame
+        self.floats = np.concatenate([a.reshape(-1) for a in tensors.values() if a.dtype.kind == "f"])
+        self.target = bytearray(len(frame))
+        key = wire._blake3_key(SECRET) if "blake3" in macs else b""
+        ops = {}
+        for mac in macs:
+            if mac == "hmac-sha256":
+                ops["mac hmac-sha256"] = lambda: hmac.digest(SECRET, frame, "sha256")
+            else:
+                blake3 = wire._blake3()
+                ops["mac blake3"] = lambda: blake3(frame, key=key).digest()
+        ops["memcpy"] = lambda: self.target.__setitem__(slice(None), frame)
+        ops["isfinite"] = lambda: np.isfinite(self.floats).all()
+        ops["fresh pages"] = lambda: _fresh_pages(len(frame))
+        self.ops = ops
+        self.samples: dict[str, list[float]] = {name: [] for name in ops}
+
+    def sample(self, record: bool) -> None:
+        for name, op in self.ops.items():
+            t0 = time.perf_counter()
+            op()
+            if record:
+                self.samples[name].append(time.perf_counter() - t0)
+
+    def medians_ms(self) -> dict[str, float]:
+        return {name: statistics.median(xs) * 1e3 for name, xs in self.samples.items()}
 
 
 def main() -> int:
@@ -183,15 +262,23 @@ def main() -> int:
     parser.add_argument("--models", default="resnet8,25mb")
     parser.add_argument("--no-shm", action="store_true", help="disable Zenoh shared memory")
     parser.add_argument("--macs", default="hmac-sha256,blake3", help="message MACs to measure (proto.wire.MACS)")
+    parser.add_argument("--encoder", choices=("frame", "bytes"), default="frame",
+                        help="frame: wire.FrameEncoder (reused buffer); bytes: wire.encode (new frame)")
     args = parser.parse_args()
     shm = not args.no_shm
+    macs = args.macs.split(",")
+    for mac in macs:
+        if mac not in MACS:
+            parser.error(f"--macs: unknown mac {mac!r}; expected some of {','.join(MACS)}")
     port = free_tcp_port()
     ctx = mp.get_context("spawn")
     ready = ctx.Event()
-    child = ctx.Process(target=echo, args=(port, shm, ready))
+    child = ctx.Process(target=echo, args=(port, shm, args.encoder, ready))
     child.start()
     bus = None
     rows = []
+    prims = {}
+    encoders = Encoders(args.encoder)
     try:
         if not ready.wait(20):
             raise RuntimeError("echo process did not come up")
@@ -201,11 +288,13 @@ def main() -> int:
         for name in args.models.split(","):
             tensors = MODELS[name]()
             iterations = args.iterations if name == "resnet8" else max(20, args.iterations // 4)
-            for mac in args.macs.split(","):
-                enc_ms, dec_ms = local_costs(tensors, mac=mac)
-                row = bench_model(bus, name, tensors, iterations, mac)
+            model_rows = bench_model(bus, name, tensors, iterations, macs, encoders)
+            repeats = 20 if name == "resnet8" else 5
+            for row in model_rows:
+                enc_ms, dec_ms = local_costs(tensors, row["mac"], encoders, repeats)
                 row.update(iterations=iterations, encode_ms=enc_ms, decode_ms=dec_ms)
-                rows.append(row)
+            prims[name] = model_rows[0]["primitives"]
+            rows += model_rows
     finally:
         if bus is not None:
             bus.close()
@@ -218,15 +307,31 @@ def main() -> int:
     import platform
 
     print(f"ping-pong round trips between two processes over loopback, shared memory {'on' if shm else 'off'}, "
-          f"{os.cpu_count()} CPUs, {platform.node()}, {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}")
+          f"encoder {args.encoder}, {os.cpu_count()} CPUs, {platform.node()}, "
+          f"{datetime.datetime.now().astimezone().isoformat(timespec='seconds')}, "
+          f"load average {os.getloadavg()[0]:.1f}")
     print(f"{'mac':12} {'model':8} {'frame MB':>9} {'iters':>5} {'raw med':>8} {'raw p95':>8} {'proj med':>9} "
           f"{'proj p95':>9} {'ratio med':>9} {'ratio p95':>9} {'encode':>7} {'decode':>7}  (ms)")
     for r in rows:
         print(f"{r['mac']:12} {r['model']:8} {r['bytes'] / 1e6:9.3f} {r['iterations']:5d} {r['raw_med_ms']:8.2f} "
               f"{r['raw_p95_ms']:8.2f} {r['proj_med_ms']:9.2f} {r['proj_p95_ms']:9.2f} "
               f"{r['ratio_med']:9.2f} {r['ratio_p95']:9.2f} {r['encode_ms']:7.2f} {r['decode_ms']:7.2f}")
-    print("target: ratio <= 1.3; rerun: python bench/bench_exchange.py --iterations "
-          f"{args.iterations} --macs {args.macs}{' --no-shm' if not shm else ''}")
+    print("primitives over one frame, median ms, timed in the same iterations:")
+    for name, costs in prims.items():
+        print(f"  {name:8} " + "  ".join(f"{k} {v:.3f}" for k, v in costs.items()))
+    print("floor = raw + 4 MAC passes + 2 memcpy + 2 finiteness passes (two encodes, two decodes):")
+    for r in rows:
+        costs = prims[r["model"]]
+        floor = r["raw_med_ms"] + 4 * costs[f"mac {r['mac']}"] + 2 * costs["memcpy"] + 2 * costs["isfinite"]
+        verdict = ""
+        if r["model"] == "resnet8" and r["mac"] in TARGETS:
+            target = TARGETS[r["mac"]]
+            verdict = f"  target <= {target}: {'met' if r['ratio_med'] <= target else 'MISSED'}" \
+                f" (floor {'allows it' if floor / r['raw_med_ms'] <= target else 'rules it out'})"
+        print(f"  {r['mac']:12} {r['model']:8} floor {floor:8.2f} ms = {floor / r['raw_med_ms']:5.2f} x raw, "
+              f"measured {r['ratio_med']:5.2f} x{verdict}")
+    print(f"rerun: python bench/bench_exchange.py --iterations {args.iterations} --macs {args.macs} "
+          f"--models {args.models} --encoder {args.encoder}{' --no-shm' if not shm else ''}")
     return 0
 
 
