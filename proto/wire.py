@@ -285,11 +285,12 @@ def _layout(msg: Message, mac_id: int, signed: bool) -> tuple[bytes, list[tuple[
     for name, array in msg.tensors.items():
         if not isinstance(name, str) or not _TENSOR_NAME.match(name):
             raise ValueError(f"invalid tensor name {name!r}")
-        array = np.asarray(array)
+        if type(array) is not np.ndarray:
+            array = np.asarray(array)
         dtype_name = _NAME_OF.get(array.dtype)
         if dtype_name is None:
             raise ValueError(f"tensor {name!r}: dtype {array.dtype} not in {sorted(DTYPES)}")
-        shape = [int(d) for d in array.shape]
+        shape = list(array.shape)  # Python ints already
         if msg.codec == "stc" and dtype_name in FLOAT_DTYPES:
             k, mu, indices, signs = codecs.pack_ternary(array)
             nbytes = codecs.stc_segment_bytes(k)
@@ -302,7 +303,7 @@ def _layout(msg: Message, mac_id: int, signed: bool) -> tuple[bytes, list[tuple[
                 payload.append((offset, _bytes_of(array, DTYPES[dtype_name])))
         if nbytes & (ALIGN - 1):
             payload.append((offset + nbytes, _ZERO_PADS[-nbytes & (ALIGN - 1)]))
-        offset = _align(offset + nbytes)
+        offset = (offset + nbytes + ALIGN - 1) & -ALIGN
     header = msgpack.packb({
         "v": SCHEMA_VERSION, "kind": msg.kind, "run": msg.run, "round": int(msg.round),
         "sender": msg.sender, "clock_ns": int(msg.clock_ns), "samples": int(msg.samples),
@@ -315,9 +316,11 @@ def _layout(msg: Message, mac_id: int, signed: bool) -> tuple[bytes, list[tuple[
         payload_start + offset + (TAG_BYTES if signed else 0)
 
 
-def _bytes_of(array: np.ndarray, wire_dtype: np.dtype) -> np.ndarray:
-    """The array's bytes as a flat uint8 view, converted (copied) only if not already
-    C-contiguous in the wire dtype (little-endian)."""
+def _bytes_of(array: np.ndarray, wire_dtype: np.dtype) -> memoryview | np.ndarray:
+    """The array's bytes as a flat byte buffer: a view when the array is C-contiguous in the
+    wire dtype (little-endian), else a converted copy."""
+    if array.flags.c_contiguous and array.dtype == wire_dtype:
+        return memoryview(array).cast("B")  # one call; numpy's reshape + view cost 3x more
     return np.ascontiguousarray(array, dtype=wire_dtype).reshape(-1).view(np.uint8)
 
 
@@ -551,13 +554,13 @@ def _tensors(view: memoryview, payload_start: int, payload_len: int, table: list
         end = start + nbytes
         if offset + nbytes > payload_len:
             raise WireError("malformed", f"{name} runs past the payload")
-        pad_end = _align(offset + nbytes)
+        pad_end = (offset + nbytes + ALIGN - 1) & -ALIGN
         if pad_end > payload_len or (pad_end != offset + nbytes and any(view[end:payload_start + pad_end])):
             raise WireError("malformed", f"{name}: bad padding")
         if enc is None:
             if nbytes != count * dtype.itemsize:
                 raise WireError("malformed", f"{name}: nbytes {nbytes} != {count} x {dtype.itemsize}")
-            tensors[name] = np.frombuffer(view, dtype=dtype, count=count, offset=start).reshape(shape)
+            tensors[name] = np.ndarray(shape, dtype, view, start)  # a read-only view, one call
             if dtype_name in FLOAT_DTYPES:
                 if run is not None and run[0] is dtype and run[2] == start:
                     run = (dtype, run[1], payload_start + pad_end, run[3])
