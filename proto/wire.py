@@ -437,7 +437,9 @@ def decode(data: bytes | bytearray | memoryview, secret: bytes, *, limits: Limit
     """Verify and parse one frame; raise :class:`WireError` (and nothing else) on any defect.
 
     ``expected_shapes`` (name -> (dtype name, shape)) must match the tensor table exactly
-    (same names, dtypes and shapes) or the frame is ``wrong_shape``.
+    (same names, dtypes and shapes) or the frame is ``wrong_shape``. Raw tensors come back
+    as read-only views over ``data`` (no copy), so they are only as stable as ``data``:
+    decode ``bytes`` (what the buses deliver), or copy what must outlive a reused buffer.
     """
     try:
         return _decode(data, secret, limits, expected_run, expected_shapes, allow_non_finite)
@@ -506,10 +508,10 @@ def _decode(data: Any, secret: bytes, limits: Limits, expected_run: str | None,
 
 
 # A stretch of the payload holding only raw tensors of one float dtype and their (zero)
-# padding: (dtype, start byte in the frame, end byte, names). Zero bytes are +0.0 in every
+# padding: [dtype, start byte in the frame, end byte, names]. Zero bytes are +0.0 in every
 # float format, so one finiteness pass over the stretch checks all its tensors at once.
 # start = -1: one decoded sparse tensor (a dense array of its own), checked by itself.
-_FloatRun = tuple[np.dtype, int, int, list[str]]
+_FloatRun = list[Any]  # [np.dtype, int, int, list[str]]
 
 
 def _check_finite(view: memoryview, float_runs: list[_FloatRun], tensors: dict[str, np.ndarray]) -> None:
@@ -562,12 +564,11 @@ def _tensors(view: memoryview, payload_start: int, payload_len: int, table: list
                 raise WireError("malformed", f"{name}: nbytes {nbytes} != {count} x {dtype.itemsize}")
             tensors[name] = np.ndarray(shape, dtype, view, start)  # a read-only view, one call
             if dtype_name in FLOAT_DTYPES:
-                if run is not None and run[0] is dtype and run[2] == start:
-                    run = (dtype, run[1], payload_start + pad_end, run[3])
-                    float_runs[-1] = run
+                if run is not None and run[0] is dtype and run[2] == start:  # extends the stretch
+                    run[2] = payload_start + pad_end
                     run[3].append(name)
                 else:
-                    run = (dtype, start, payload_start + pad_end, [name])
+                    run = [dtype, start, payload_start + pad_end, [name]]
                     float_runs.append(run)
         else:
             if codec != "stc" or dtype_name not in FLOAT_DTYPES or type(enc) is not list \
@@ -582,7 +583,7 @@ def _tensors(view: memoryview, payload_start: int, payload_len: int, table: list
             except ValueError as exc:
                 raise WireError("malformed", f"{name}: {exc}") from None
             run = None
-            float_runs.append((dtype, -1, -1, [name]))
+            float_runs.append([dtype, -1, -1, [name]])
         expected_offset = pad_end
     if expected_offset != payload_len:
         raise WireError("malformed", "the tensor table does not cover the payload")
