@@ -46,13 +46,21 @@ def synth(
     silos: Optional[int] = typer.Option(None, help="Number of silos (vehicles); default from the preset."),
     per_silo: Optional[int] = typer.Option(None, "--per-silo", help="Train frames per silo."),
     seed: int = typer.Option(0, help="Seed: the same seed gives byte-identical arrays."),
-    iid: bool = typer.Option(False, "--iid", help="Deal the same frames evenly across silos (IID variant)."),
+    heterogeneity: Optional[float] = typer.Option(
+        None, "--heterogeneity", "-H", min=0.0, max=1.0,
+        help="0 deals the fleet's frames IID over the silos, 1 gives every silo its own vehicle's frames "
+             "alone (every axis at its strongest); default: the tables' non-IID set, "
+             "HETEROGENEITY_DEFAULT in silo/data/synth.py."),
+    iid: bool = typer.Option(False, "--iid", help="Same as --heterogeneity 0."),
+    axes: Optional[str] = typer.Option(
+        None, "--axes", help="Comma-separated heterogeneity axes to switch on (default all): calibration, "
+                             "mount, traffic, conditions, label_skew, quantity."),
     image_size: Optional[int] = typer.Option(None, "--image-size", help="Square frame size in pixels."),
     test_size: Optional[int] = typer.Option(None, "--test-size", help="Frames in the shared test split."),
     val_fraction: Optional[float] = typer.Option(None, "--val-fraction", help="Held-out frames per silo / per_silo."),
     overwrite: bool = typer.Option(False, help="Replace an existing cache folder."),
 ) -> None:
-    """Render a synthetic non-IID (or --iid) driving cache."""
+    """Render a synthetic driving cache at heterogeneity H (see silo/data/synth.py)."""
     import time
 
     from silo.data import DataError, synthesize_preset
@@ -60,8 +68,9 @@ def synth(
     started = time.perf_counter()
     try:
         path = synthesize_preset(out, preset.value, silos=silos, per_silo=per_silo, seed=seed, iid=iid,
-                                 image_size=image_size, test_size=test_size, val_fraction=val_fraction,
-                                 overwrite=overwrite)
+                                 heterogeneity=heterogeneity, image_size=image_size, test_size=test_size,
+                                 val_fraction=val_fraction, overwrite=overwrite,
+                                 axes=tuple(a.strip() for a in axes.split(",") if a.strip()) if axes else None)
     except (DataError, FileExistsError) as error:
         _fail(str(error))
     from silo.data import open_dataset
@@ -70,7 +79,8 @@ def synth(
     counts = dataset.manifest["counts"]
     seconds = time.perf_counter() - started
     frames = counts["train_total"] + counts["val_total"] + counts["test_total"]
-    typer.echo(f"wrote {path}: {dataset.num_silos} silos, {counts['train_total']} train, {counts['val_total']} val, "
+    typer.echo(f"wrote {path}: heterogeneity {dataset.manifest['heterogeneity']:g}, "
+               f"{dataset.num_silos} silos, {counts['train_total']} train, {counts['val_total']} val, "
                f"{counts['test_total']} test frames of {dataset.image_size}x{dataset.image_size} "
                f"in {seconds:.1f} s ({frames / seconds:.0f} frames/s)")
 
@@ -118,19 +128,23 @@ def inspect(
     verify: bool = typer.Option(False, help="Also check the sha256 of the image files."),
     pictures: bool = typer.Option(True, help="Write data_samples.png and data_histograms.png."),
 ) -> None:
-    """Per-silo table (count, steering mean/std, brightness), a non-IID score, sample frames and histograms."""
+    """Per-silo table (count, steering mean/std, brightness), non-IID scores per axis, sample frames and histograms."""
+    import numpy as np
     from rich.console import Console
     from rich.table import Table
 
     from silo.data import DataError, open_dataset
-    from silo.data.inspect import non_iid_score, silo_distributions, silo_stats, write_histograms, write_sample_frames
+    from silo.data.inspect import (AXIS_MEASURES, heterogeneity_scores, non_iid_score, silo_distributions, silo_stats,
+                                   write_histograms, write_sample_frames)
 
     try:
         dataset = open_dataset(directory, verify=verify)
     except DataError as error:
         _fail(str(error))
     distributions = silo_distributions(dataset)
-    table = Table(title=f"{directory} — {dataset.source}, {'IID' if dataset.iid else 'non-IID'}, "
+    h = dataset.manifest.get("heterogeneity")
+    kind = f"heterogeneity {h:g}" if h is not None else ("IID" if dataset.iid else "non-IID")
+    table = Table(title=f"{directory} — {dataset.source}, {kind}, "
                         f"{dataset.image_size}x{dataset.image_size}, test {len(dataset.test())} frames")
     for name in ("silo", "train", "val", "steering mean", "steering std", "brightness"):
         table.add_column(name, justify="right")
@@ -139,10 +153,26 @@ def inspect(
                       f"{row.steering_std:.3f}", f"{row.brightness_mean:.3f}")
     console = Console(width=100)
     console.print(table)
+    scores = heterogeneity_scores(dataset, distributions)
+    axes = Table(title="non-IID scores (mean over silo pairs; IID floor: the same frames dealt evenly)")
+    for name in ("axis", "score", "IID floor", "ratio", "measure"):
+        axes.add_column(name, justify="left" if name in ("axis", "measure") else "right")
+    measures = dict(AXIS_MEASURES, brightness="W1 of frame brightness (pixels; not in overall)",
+                    overall="mean of the axes scored")
+    if dataset.factors("train") is None:
+        measures["label_skew"] = "W1 of labels / 2 (no true steering in this cache)"
+    for axis, measure in measures.items():
+        if axis not in scores:
+            axes.add_row(axis, "-", "-", "-", "no per-frame factors in this cache")
+            continue
+        value = scores[axis]
+        ratio = f"{value['ratio']:.1f}x" if np.isfinite(value["ratio"]) else "-"
+        axes.add_row(axis, f"{value['score']:.4f}", f"{value['iid_floor']:.4f}", ratio, measure)
+    console.print(axes)
     score = non_iid_score(distributions)
-    console.print(f"non-IID score {score['score']:.4f} = steering W1 {score['steering_w1']:.4f} + brightness W1 "
-                  f"{score['brightness_w1']:.4f} (mean over silo pairs); IID floor {score['iid_floor']:.4f}; "
-                  f"ratio {score['ratio']:.1f}x")
+    console.print(f"non-IID score {scores['overall']['score']:.4f} (overall); v1 score {score['score']:.4f} = "
+                  f"steering W1 {score['steering_w1']:.4f} + brightness W1 {score['brightness_w1']:.4f}, "
+                  f"IID floor {score['iid_floor']:.4f}")
     if pictures:
         target = out or directory
         samples = write_sample_frames(dataset, Path(target) / "data_samples.png")

@@ -60,10 +60,12 @@ def default_dataset(silos: int, image_size: int, seed: int = 0) -> Path:
     """The built-in synthetic non-IID set for ``silos`` silos, generated once into the cache."""
     from coordinator.cli import default_cache_dir
     from silo.data import SYNTH_PRESETS, synthesize
+    from silo.data.synth import GENERATOR_VERSION, HETEROGENEITY_DEFAULT
 
     preset = dict(SYNTH_PRESETS["small"])
     preset.update({"silos": silos, "image_size": image_size, "seed": seed})
-    path = default_cache_dir() / f"synthetic-small-{silos}silos-{image_size}px-seed{seed}"
+    path = default_cache_dir() / (f"synthetic-small-{silos}silos-{image_size}px"
+                                  f"-h{HETEROGENEITY_DEFAULT:g}-g{GENERATOR_VERSION}-seed{seed}")
     if not (path / "manifest.json").exists():
         console.print(f"[cyan]generating the built-in synthetic driving set[/] -> {path}")
         synthesize(path, **preset)

@@ -6,7 +6,8 @@ An experiment file (``experiments/*.toml``)::
     [scale.<s>]  rounds, image_size, data_preset, per_silo, test_size, batch_size, lr,
                  local_steps, eval_every, deadline_s, bus (optional: forces every row's bus)
     [[row]]      name, method, scheme, mode, algo, model, topology, overlay, codec, bus,
-                 data (noniid | iid), mu, beta, baseline (random | constant: no run, read from
+                 data (noniid | iid), heterogeneity (H in [0, 1] of the synthetic set: iid is 0,
+                 noniid the default of silo/data/synth.py unless given), mu, beta, baseline (random | constant: no run, read from
                  the summaries), paper_params, reported = {rmse = [...], mae = [...], cycle_ms = ...}
                  (the paper's numbers, in the order Udacity+, Gazebo, Carla)
     [row.<s>]    per-scale overrides of the scale's keys for that row (e.g. fewer VGG-16 rounds)
@@ -47,7 +48,7 @@ SCALE_KEYS = {"rounds": int, "image_size": int, "data_preset": str, "per_silo": 
               "batch_size": int, "lr": float, "local_steps": int, "eval_every": int, "deadline_s": float,
               "bus": str}
 ROW_KEYS = {"name", "method", "scheme", "mode", "algo", "model", "topology", "overlay", "codec", "bus", "data",
-            "mu", "beta", "baseline", "paper_params", "reported", "matcha_budget", "stc_sparsity", *SCALES}
+            "heterogeneity", "mu", "beta", "baseline", "paper_params", "reported", "matcha_budget", "stc_sparsity", *SCALES}
 DATA_SEED = 0  # the synthetic set is the same for every seed; seeds vary initialisation and sampling
 
 
@@ -68,6 +69,7 @@ class Row:
     codec: str = "raw"
     bus: str = "memory"
     data: str = "noniid"
+    heterogeneity: float | None = None  # None: 0 for iid, the generator's default for noniid
     mu: float = 0.01
     beta: float = 0.5
     matcha_budget: float = 0.5
@@ -150,6 +152,13 @@ def load_table(path: str | Path) -> Table:
             raise TableError(f"{where}: {err}") from None
         if row.data not in DATA_VARIANTS:
             raise TableError(f"{where} data: {row.data!r} is not one of {list(DATA_VARIANTS)}")
+        if row.heterogeneity is not None:
+            h = row.heterogeneity
+            if isinstance(h, bool) or not isinstance(h, (int, float)) or not 0 <= h <= 1:
+                raise TableError(f"{where} heterogeneity: expected a number in [0, 1], got {h!r}")
+            if row.data == "iid" and h != 0:
+                raise TableError(f"{where} heterogeneity: data = \"iid\" is heterogeneity 0, got {h!r}")
+            row = dataclasses.replace(row, heterogeneity=float(h))
         if row.baseline and row.baseline not in BASELINES:
             raise TableError(f"{where} baseline: {row.baseline!r} is not one of {list(BASELINES)}")
         rows.append(row)
@@ -168,9 +177,23 @@ def topology_silos(topology: str) -> int:
     return load_underlay(topology).num_silos
 
 
-def dataset_name(preset: str, silos: int, image_size: int, variant: str, settings: dict[str, Any]) -> str:
+def row_heterogeneity(row: Row) -> float:
+    """H of the row's synthetic set: 0 for iid rows, else the row's or the generator's default."""
+    from silo.data.synth import HETEROGENEITY_DEFAULT
+
+    if row.data == "iid":
+        return 0.0
+    return HETEROGENEITY_DEFAULT if row.heterogeneity is None else row.heterogeneity
+
+
+def dataset_name(preset: str, silos: int, image_size: int, heterogeneity: float, settings: dict[str, Any]) -> str:
+    """The synthetic set's folder name: every setting it depends on, the generator version included
+    (so a cache from an older generator is never reused)."""
+    from silo.data.synth import GENERATOR_VERSION
+
     extra = "".join(f"-{k}{settings[k]}" for k in ("per_silo", "test_size") if k in settings)
-    return f"synthetic-{preset}-{silos}silos-{image_size}px-{variant}{extra}-seed{DATA_SEED}"
+    return (f"synthetic-{preset}-{silos}silos-{image_size}px-h{heterogeneity:g}{extra}"
+            f"-g{GENERATOR_VERSION}-seed{DATA_SEED}")
 
 
 def run_id_for(table: Table, row: Row, scale: str, seed: int) -> str:
@@ -212,12 +235,13 @@ def ensure_dataset(table: Table, row: Row, scale: str, cache_dir: Path, data: Pa
     preset = settings.get("data_preset", "tiny")
     kwargs = dict(SYNTH_PRESETS[preset])
     silos = topology_silos(row.topology)
+    heterogeneity = row_heterogeneity(row)
     kwargs.update({"silos": silos, "image_size": settings.get("image_size", kwargs["image_size"]),
-                   "seed": DATA_SEED, "iid": row.data == "iid"})
+                   "seed": DATA_SEED, "heterogeneity": heterogeneity})
     for key in ("per_silo", "test_size"):
         if key in settings:
             kwargs[key] = settings[key]
-    path = cache_dir / dataset_name(preset, silos, kwargs["image_size"], row.data, settings)
+    path = cache_dir / dataset_name(preset, silos, kwargs["image_size"], heterogeneity, settings)
     if build and not (path / "manifest.json").exists():
         synthesize(path, preset=preset, **kwargs)
     return path

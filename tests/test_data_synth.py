@@ -1,4 +1,6 @@
-"""Synthetic caches: layout, reproducibility, IID deal, non-IID-ness and learnability."""
+"""Synthetic caches: layout, reproducibility, IID deal, non-IID-ness and learnability.
+
+The heterogeneity dial's axes have their own tests in test_data_heterogeneity.py."""
 
 from __future__ import annotations
 
@@ -10,6 +12,8 @@ import pytest
 
 from silo.data import SYNTH_PRESETS, DataError, open_dataset, synthesize
 from silo.data.cache import sha256_file
+from silo.data.scenes import AXES
+from silo.data.synth import HETEROGENEITY_DEFAULT
 
 
 @pytest.fixture(scope="module")
@@ -22,12 +26,15 @@ def test_layout_shapes_and_memmap_sharing(tiny):
     preset = SYNTH_PRESETS["tiny"]
     assert ds.num_silos == preset["silos"] and ds.image_size == preset["image_size"]
     assert ds.manifest["source"] == "synthetic" and ds.manifest["seed"] == 3 and ds.manifest["iid"] is False
+    assert ds.manifest["heterogeneity"] == HETEROGENEITY_DEFAULT
+    counts = ds.manifest["counts"]["train"]
+    assert sum(counts) == preset["silos"] * preset["per_silo"] and len(set(counts)) > 1  # quantity skew
     for name in ("train_images.u8", "train_labels.npy", "val_images.u8", "test_labels.npy"):
         assert ds.manifest["sha256"][name] == sha256_file(tiny / name)
     union = ds.union_train()
     for silo in range(ds.num_silos):
         split = ds.train(silo)
-        assert len(split) == preset["per_silo"]
+        assert len(split) == counts[silo]
         assert split.images.dtype == np.uint8 and split.images.shape[1:] == (1, 64, 64)
         assert split.labels.dtype == np.float32 and split.labels.shape == (len(split),)
         assert np.shares_memory(split.images, union.images)  # a slice of the one memmap
@@ -109,7 +116,9 @@ def _cross_silo_mse(ds) -> np.ndarray:
 def non_iid_pair(tmp_path_factory):
     root = tmp_path_factory.mktemp("pair")
     kwargs = dict(silos=4, per_silo=400, image_size=64, test_size=32, val_fraction=0.25, seed=0)
-    return (open_dataset(synthesize(root / "non", **kwargs)),
+    # content shifts only: with quantity skew a big silo's model would win everywhere by its size
+    return (open_dataset(synthesize(root / "non", heterogeneity=1.0, axes=[a for a in AXES if a != "quantity"],
+                                    **kwargs)),
             open_dataset(synthesize(root / "iid", iid=True, **kwargs)))
 
 

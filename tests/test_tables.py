@@ -84,6 +84,29 @@ def test_bad_experiment_files_name_the_problem(tmp_path):
     assert parse_seeds("0,1,2") == [0, 1, 2]
 
 
+def test_rows_pick_the_heterogeneity_of_their_synthetic_set(tmp_path):
+    from coordinator.tables import ensure_dataset
+    from runs_support import triangle_gml
+    from silo.data import open_dataset
+    from silo.data.synth import HETEROGENEITY_DEFAULT
+
+    spec = tmp_path / "h.toml"
+    head = ('[table]\nname = "h"\ntopology = "{}"\n[scale.smoke]\ndata_preset = "tiny"\nimage_size = 16\n'
+            'per_silo = 6\ntest_size = 6\n')
+    spec.write_text(head.format(tmp_path / "tri.gml") + '[[row]]\nname = "a"\nmethod = "A"\nheterogeneity = 1\n'
+                    '[[row]]\nname = "b"\nmethod = "B"\n[[row]]\nname = "c"\nmethod = "C"\ndata = "iid"\n')
+    (tmp_path / "tri.gml").write_text(triangle_gml(100.0, 200.0, 250.0))
+    table = load_table(spec)
+    paths = [ensure_dataset(table, row, "smoke", tmp_path / "cache") for row in table.rows]
+    assert [open_dataset(p).manifest["heterogeneity"] for p in paths] == [1.0, HETEROGENEITY_DEFAULT, 0.0]
+    assert len(set(paths)) == 3 and all(p.name.endswith("-g2-seed0") for p in paths)
+    for bad, message in (('heterogeneity = 1.5', "heterogeneity"), ('heterogeneity = "high"', "heterogeneity"),
+                         ('data = "iid"\nheterogeneity = 0.5', "iid")):
+        spec.write_text(head.format("gaia") + f'[[row]]\nname = "x"\nmethod = "X"\n{bad}\n')
+        with pytest.raises(TableError, match=f"row 0 .*{message}"):
+            load_table(spec)
+
+
 def test_matcha_matrices_vary_by_round_in_a_real_run(tmp_path, toy_dataset):
     from silo.process import build_run_overlay
 

@@ -9,6 +9,8 @@ Layout of a cache folder (written once, atomically, by `CacheBuilder`):
     val_labels.npy
     test_images.u8       uint8 (n_test, 1, S, S), the shared test set (mixes all profiles)
     test_labels.npy
+    <split>_factors.npy  optional float32 (n, F): per-frame facts of a synthetic cache (which
+                         vehicle, true steering, ...), columns named by manifest["factors"]
 
 Images are raw C-order uint8 so `np.memmap(mode="r")` maps them with no header parsing;
 silo i's train split is the slice [offset_i, offset_i + count_i) of one memmap, so N silo
@@ -104,6 +106,7 @@ class Dataset:
         self.source = str(manifest["source"])
         self._images: dict[str, np.ndarray] = {}
         self._labels: dict[str, np.ndarray] = {}
+        self._factors: dict[str, np.ndarray] = {}
         for split in SPLITS:
             n = int(manifest["counts"][split + "_total"])
             shape = (n, 1, self.image_size, self.image_size)
@@ -140,6 +143,26 @@ class Dataset:
     def union_val(self) -> Split:
         return Split(self._images["val"], self._labels["val"])
 
+    def factors(self, split: str, silo: int | None = None) -> dict[str, np.ndarray] | None:
+        """Per-frame facts of `split` (one silo's frames, or the whole split), column name ->
+        float32 array; None when the cache has none (imported data)."""
+        names = self.manifest.get("factors")
+        if not names:
+            return None
+        if split not in self._factors:
+            self._factors[split] = _readonly(_load_factors(self.root / f"{split}_factors.npy",
+                                                           int(self.manifest["counts"][split + "_total"]),
+                                                           len(names)))
+        table = self._factors[split]
+        if silo is not None:
+            if split not in PER_SILO_SPLITS:
+                raise ValueError(f"split {split!r} is not per silo")
+            if not 0 <= silo < self.num_silos:
+                raise IndexError(f"silo {silo} out of range: {self.root} has {self.num_silos} silos")
+            start = int(self.manifest["offsets"][split][silo])
+            table = table[start:start + int(self.manifest["counts"][split][silo])]
+        return {name: table[:, column] for column, name in enumerate(names)}
+
     def __repr__(self) -> str:
         counts = self.manifest["counts"]
         return (f"Dataset({str(self.root)!r}, source={self.source!r}, silos={self.num_silos}, "
@@ -157,6 +180,17 @@ def _load_labels(path: Path, n: int) -> np.ndarray:
     if len(bad):
         raise DataError(f"{path}: non-finite label at index {int(bad[0])}")
     return labels
+
+
+def _load_factors(path: Path, n: int, columns: int) -> np.ndarray:
+    try:
+        table = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as error:
+        raise DataError(f"{path}: cannot read factors ({error})") from None
+    if table.dtype != np.float32 or table.shape != (n, columns):
+        raise DataError(f"{path}: expected float32 factors of shape ({n}, {columns}), "
+                        f"found {table.dtype} {table.shape}")
+    return table
 
 
 def sha256_file(path: Path, chunk_bytes: int = 8 << 20) -> str:
@@ -213,6 +247,10 @@ def open_dataset(path: str | os.PathLike, *, verify: bool = False) -> Dataset:
         if not label_path.is_file():
             raise DataError(f"{label_path}: missing")
         names = [label_path.name] + ([image_path.name] if verify else [])
+        if manifest.get("factors"):
+            names.append(f"{split}_factors.npy")
+            if not (root / names[-1]).is_file():
+                raise DataError(f"{root / names[-1]}: missing")
         for name in names:
             recorded = manifest["sha256"].get(name)
             if recorded is None:
@@ -238,6 +276,8 @@ class CacheBuilder:
         self._labels: dict[str, list[np.ndarray]] = {split: [] for split in SPLITS}
         self._allocated: dict[str, np.memmap] = {}
         self._allocated_labels: dict[str, np.ndarray] = {}
+        self._factors: dict[str, np.ndarray] = {}
+        self._factor_names: tuple[str, ...] = ()
 
     def _check(self, images: np.ndarray, labels: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
         size = self.image_size
@@ -285,6 +325,14 @@ class CacheBuilder:
         self._allocated_labels[split] = labels
         return images, labels
 
+    def allocate_factors(self, names: tuple[str, ...] | list[str]) -> dict[str, np.ndarray]:
+        """Per-frame factor tables (n, len(names)) float32 of every allocated split, to fill by
+        index like the images; `finish` writes them as <split>_factors.npy."""
+        self._factor_names = tuple(names)
+        for split, labels in self._allocated_labels.items():
+            self._factors[split] = np.full((len(labels), len(names)), np.nan, np.float32)
+        return dict(self._factors)
+
     def finish(self, manifest: dict[str, Any]) -> dict[str, Any]:
         """Flush and fsync every array file, hash it, and write manifest.json; returns the manifest."""
         sha: dict[str, str] = {}
@@ -316,6 +364,14 @@ class CacheBuilder:
             atomic_write_bytes(self.directory / f"{split}_labels.npy", buffer.getvalue())
             sha[image_path.name] = sha256_file(image_path)
             sha[f"{split}_labels.npy"] = hashlib.sha256(buffer.getvalue()).hexdigest()
+            if self._factor_names:
+                table = self._factors.get(split)
+                if table is None or not np.all(np.isfinite(table)):
+                    raise DataError(f"{split}: factors were never filled or are not finite")
+                buffer = io.BytesIO()
+                np.save(buffer, table, allow_pickle=False)
+                atomic_write_bytes(self.directory / f"{split}_factors.npy", buffer.getvalue())
+                sha[f"{split}_factors.npy"] = hashlib.sha256(buffer.getvalue()).hexdigest()
             counts[split + "_total"] = int(len(labels))
             if split in PER_SILO_SPLITS:
                 per_silo = list(self._counts[split]) + [0] * (self.num_silos - len(self._counts[split]))
@@ -326,6 +382,8 @@ class CacheBuilder:
         manifest = dict(manifest)
         manifest.update(format=CACHE_FORMAT, sha256=sha, counts=counts, offsets=offsets,
                         image_size=self.image_size, num_silos=self.num_silos)
+        if self._factor_names:
+            manifest["factors"] = list(self._factor_names)
         atomic_write_json(self.directory / "manifest.json", manifest)
         return manifest
 

@@ -1,11 +1,22 @@
-"""Per-silo statistics, a non-IID score and the pictures `fedcdl data inspect` writes.
+"""Per-silo statistics, non-IID scores (one per heterogeneity axis) and `fedcdl data inspect`'s pictures.
 
-Non-IID score: for each pair of silos, the 1-Wasserstein distance between their steering
-label distributions and between their per-frame brightness distributions (both on [0, 1]
-scales: steering/2, brightness/255), averaged over pairs. W1 in one dimension is the mean
-absolute gap between the two quantile functions; 0 means identical distributions. The
-same score computed after dealing the very same frames IID across the silos is the
-sampling-noise floor; the ratio score / floor says how far from IID the partition is.
+Every score is a mean over pairs of silos of a distance between their train frames, 0 for
+identical distributions, on a [0, 1] scale:
+
+- per axis of scenes.AXES, from the per-frame factors a synthetic cache stores:
+  calibration = 1-Wasserstein (W1) of (label - true steering) / 2; mount = W1 of the
+  steering the camera mount fakes / 2; traffic = W1 of the mirrored-world flag (the gap
+  in left-hand shares); conditions = total variation of the light x weather histograms;
+  label skew = W1 of true steering / 2 (of the labels for imported data); quantity = the
+  Gini coefficient of the train counts (the mean pairwise gap over twice the mean);
+- overall: the mean of the axes that could be scored (imported data, with no factors,
+  has label skew and quantity only);
+- brightness: W1 of per-frame mean brightness, a check on conditions from the pixels;
+- the v1 score of earlier releases: steering W1 (labels / 2) + brightness W1.
+
+W1 in one dimension is the mean absolute gap between the two quantile functions. The
+same score computed after dealing the very same frames IID (equal shares) across the
+silos is the sampling-noise floor; score / floor says how far from IID the partition is.
 """
 
 from __future__ import annotations
@@ -91,6 +102,85 @@ def non_iid_score(distributions: list[tuple[np.ndarray, np.ndarray]]) -> dict[st
     score, floor = steering + light, floor_steering + floor_light
     return dict(steering_w1=steering, brightness_w1=light, score=score,
                 iid_floor=floor, ratio=score / floor if floor > 0 else float("inf"))
+
+
+AXIS_MEASURES = {
+    "calibration": "W1 of (label - true steering) / 2",
+    "mount": "W1 of the steering the camera mount fakes / 2",
+    "traffic": "W1 of the mirrored-world flag",
+    "conditions": "total variation of light x weather",
+    "label_skew": "W1 of true steering / 2",
+    "quantity": "Gini coefficient of train counts",
+}
+
+
+def _pairwise_w1(groups: list[np.ndarray]) -> float:
+    quantiles = np.array([np.quantile(g, QUANTILES) for g in groups if len(g)])
+    if len(quantiles) < 2:
+        return 0.0
+    gaps = np.abs(quantiles[:, None, :] - quantiles[None, :, :]).mean(axis=2)
+    return float(gaps[np.triu_indices(len(quantiles), 1)].mean())
+
+
+def _pairwise_tv(groups: list[np.ndarray], categories: int) -> float:
+    histograms = np.array([np.bincount(g.astype(np.int64), minlength=categories) / len(g) for g in groups if len(g)])
+    if len(histograms) < 2:
+        return 0.0
+    gaps = 0.5 * np.abs(histograms[:, None, :] - histograms[None, :, :]).sum(axis=2)
+    return float(gaps[np.triu_indices(len(histograms), 1)].mean())
+
+
+def gini(counts: list[int] | np.ndarray) -> float:
+    """Gini coefficient: sum over all ordered pairs |n_i - n_j| / (2 K^2 mean); 0 for equal counts."""
+    counts = np.asarray(counts, np.float64)
+    if len(counts) == 0 or counts.sum() == 0:
+        return 0.0
+    return float(np.abs(counts[:, None] - counts[None, :]).sum() / (2 * len(counts) ** 2 * counts.mean()))
+
+
+def _iid_deal(groups: list[np.ndarray], rng: np.random.Generator) -> list[np.ndarray]:
+    return np.array_split(rng.permutation(np.concatenate(groups)), len(groups))
+
+
+def heterogeneity_scores(dataset: Dataset, distributions=None) -> dict[str, dict[str, float]]:
+    """{axis: {score, iid_floor, ratio}} for each scenes.AXES axis that can be scored, plus
+    "brightness" and "overall" (the mean over the scored axes); see the module docstring."""
+    distributions = distributions or silo_distributions(dataset)
+    rng = np.random.default_rng(0)
+    labels = [d[0] for d in distributions]
+    per_silo = [dataset.factors("train", silo) for silo in range(dataset.num_silos)]
+    has_factors = per_silo and per_silo[0] is not None
+    continuous: dict[str, list[np.ndarray]] = {}
+    if has_factors:
+        continuous["calibration"] = [(labels[i] - f["steering_true"]) / 2 for i, f in enumerate(per_silo)]
+        continuous["mount"] = [f["mount_steering"] / 2 for f in per_silo]
+        continuous["traffic"] = [f["mirrored"] for f in per_silo]
+        continuous["label_skew"] = [f["steering_true"] / 2 for f in per_silo]
+    else:
+        continuous["label_skew"] = [label / 2 for label in labels]
+    out: dict[str, dict[str, float]] = {}
+
+    def put(axis: str, score: float, floor: float) -> None:
+        out[axis] = dict(score=score, iid_floor=floor, ratio=score / floor if floor > 0 else float("inf"))
+
+    from silo.data.scenes import AXES, LIGHTS
+
+    for axis in AXES:
+        if axis in continuous:
+            put(axis, _pairwise_w1(continuous[axis]), _pairwise_w1(_iid_deal(continuous[axis], rng)))
+        elif axis == "conditions" and has_factors:
+            cells = [f["light"] * 3 + f["weather"] for f in per_silo]
+            put(axis, _pairwise_tv(cells, 3 * len(LIGHTS)), _pairwise_tv(_iid_deal(cells, rng), 3 * len(LIGHTS)))
+        elif axis == "quantity":
+            put(axis, gini([len(label) for label in labels]), 0.0)
+    scored = [out[axis]["score"] for axis in AXES if axis in out]
+    lights = [d[1] for d in distributions]
+    put("brightness", _pairwise_w1(lights), _pairwise_w1(_iid_deal(lights, rng)))
+    out["overall"] = dict(score=float(np.mean(scored)), iid_floor=float(np.mean(
+        [out[axis]["iid_floor"] for axis in AXES if axis in out])), ratio=float("nan"))
+    floor = out["overall"]["iid_floor"]
+    out["overall"]["ratio"] = out["overall"]["score"] / floor if floor > 0 else float("inf")
+    return out
 
 
 def _png(figure) -> bytes:

@@ -1,22 +1,35 @@
 """Procedural first-person road scenes and the steering a pure-pursuit driver needs for them.
 
-Each silo is one vehicle with a `VehicleProfile`: the region it drives in (road surface,
-roadside, skyline, roadside objects), the roads it meets (share of straights, arcs and
-S-bends, how tight, which way), its weather and light mix, its camera (height, pitch,
-field of view, roll/pitch jitter, blur, sensor noise) and its driving style (lookahead,
-wheelbase, lane keeping). Profiles shift both the pictures and the steering labels, so a
-federation of profiles is non-IID by construction.
+Each silo's home is one vehicle with a `VehicleProfile`: the region it drives in (road
+surface, roadside, skyline, roadside objects), its camera intrinsics (height, pitch, field
+of view, roll/pitch jitter, blur, sensor noise) and its driving style (lookahead,
+wheelbase, lane keeping), plus the fleet shifts real vehicles have, one axis each
+(`AXES`), at their strongest here; synth.py's heterogeneity dial H decides how much of a
+silo's data comes from its own vehicle and how much from the whole fleet:
+
+- calibration: the vehicle's steering sensor reads gain * true + offset (labels only);
+- mount: the camera sits `camera_x_m` to the right of the vehicle's axis and is yawed
+  `camera_yaw_rad` to the right (images only: the label is the vehicle's steering);
+- traffic: left-hand-traffic vehicles live in a mirrored world (the image flipped left to
+  right and the true steering negated: the two stay consistent);
+- conditions: every vehicle drives one condition only (clear day, night, rain or fog);
+- label skew: every vehicle drives one road class (highway: straights and gentle arcs;
+  mountain: tight arcs and S-bends);
+- quantity: the vehicle's share of the fleet's frames (a Zipf law over the fleet, drawn
+  in synth.py from `frame_share`).
 
 Geometry (vehicle frame, metres; x to the right, z ahead, camera at height h):
 the road centreline is the cubic x_c(z) = x0 + psi z + k0 z^2 / 2 + k1 z^3 / 6 (lateral
 offset x0, relative heading psi, curvature k0 changing at rate k1: k1 = 0 is an arc or a
 straight, k1 of the opposite sign to k0 an S-bend). A ground pixel at row offset v' below
-the horizon and column offset u' (after camera roll) sees z = h f / v', x = u' z / f.
+the horizon and column offset u' (after camera roll) sees z = h f / v', x = u' z / f. A
+camera mounted dx to the right and yawed by a sees, to first order, x0 - dx and psi - a.
 
 Label (pure pursuit, Coulter 1992): the driver aims at the centre of its lane at the
 lookahead distance L, lateral offset y_t; the arc through it has curvature
 kappa = 2 y_t / L^2 and the Ackermann front-wheel angle is delta = atan(wheelbase kappa).
-The label is delta / MAX_STEERING_RAD clipped to [-1, 1]; positive steers right.
+The true steering is delta / MAX_STEERING_RAD clipped to [-1, 1]; positive steers right.
+The recorded label is the calibrated one, clip(gain * true + offset, -1, 1).
 
 Speed: frames are rendered in batches, vectorised over the batch at half resolution, then
 upscaled with OpenCV; textures, skylines and noise are precomputed once per profile.
@@ -64,13 +77,35 @@ REGIONS: dict[str, dict] = {
 MARKING_STYLES = ("dashed", "solid", "none")
 WEATHERS = ("clear", "rain", "fog")
 LIGHTS = ("day", "dusk", "night", "glare")
+CONDITIONS = ("day", "night", "rain", "fog")
+ROAD_CLASSES = ("highway", "mountain")
+
+AXES = ("calibration", "mount", "traffic", "conditions", "label_skew", "quantity")
+"""The fleet shifts, each its own axis, scored one by one by `fedcdl data inspect`."""
+
+# The axes at their strongest (H = 1); the fleet's vehicles are spread evenly over these ranges.
+CALIBRATION_OFFSET_MAX = 0.15
+"""Largest steering-sensor offset, label units (0.15 of MAX_STEERING_RAD is 3 degrees of wheel angle)."""
+CALIBRATION_GAIN_MAX = 1.3
+"""Steering-sensor gains span [1 / CALIBRATION_GAIN_MAX, CALIBRATION_GAIN_MAX] (log-evenly)."""
+MOUNT_OFFSET_MAX_M = 0.4
+"""Largest lateral offset of the camera from the vehicle's axis [m]."""
+MOUNT_YAW_MAX_RAD = 0.05
+"""Largest camera yaw [rad] (2.9 degrees)."""
+QUANTITY_ZIPF_EXPONENT = 1.0
+"""Frame shares follow rank ** -exponent over the fleet (the largest logger has rank 1)."""
+
+_ROAD_CLASS_MIX = {  # shares of straight, arc, S-bend; largest curvature [1/m] (low, high)
+    "highway": ((0.55, 0.45, 0.0), (0.010, 0.016)),
+    "mountain": ((0.05, 0.35, 0.60), (0.050, 0.062)),
+}
 
 
 @dataclass(frozen=True)
 class VehicleProfile:
-    """One vehicle (silo): where it drives, in what conditions, with what camera, how."""
+    """One vehicle: where it drives, in what conditions, with what camera and sensor, how."""
 
-    silo: int
+    silo: int  # the silo this vehicle is the home of
     region: str
     # roads: probabilities of straight, arc, S-bend; largest curvature [1/m]; right-turn odds
     road_mix: tuple[float, float, float]
@@ -96,28 +131,83 @@ class VehicleProfile:
     lateral_error_m: float
     heading_error_rad: float
     steering_noise: float
+    # fleet axes (AXES)
+    calibration_offset: float = 0.0
+    calibration_gain: float = 1.0
+    camera_x_m: float = 0.0  # camera to the right of the vehicle's axis
+    camera_yaw_rad: float = 0.0  # camera turned to the right
+    left_hand_traffic: bool = False
+    condition: str = "day"
+    road_class: str = "highway"
+    frame_share: float = 0.0  # this vehicle's share of the fleet's train frames
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
-def make_profiles(num_silos: int, seed: int) -> list[VehicleProfile]:
-    """Deterministic per-silo profiles: regions cycle, everything else is drawn per silo."""
+def _evenly(rng: np.random.Generator, n: int, low: float, high: float) -> np.ndarray:
+    """n values evenly spaced over [low, high], in a seeded random order over the vehicles."""
+    values = np.linspace(low, high, n) if n > 1 else np.full(1, (low + high) / 2)
+    return values[rng.permutation(n)]
+
+
+def make_profiles(num_silos: int, seed: int, axes: tuple[str, ...] | list[str] = AXES) -> list[VehicleProfile]:
+    """The fleet: one vehicle per silo, the named axes at their strongest; deterministic in
+    (num_silos, seed). An axis left out of `axes` is neutral for every vehicle (no
+    calibration error, centred camera, right-hand traffic, the fleet's average condition and
+    road mixes, equal frame shares) and changes nothing else: the other draws stay the same.
+
+    Regions cycle; camera intrinsics and driving style are drawn per vehicle. The axes are
+    spread evenly over the fleet, each in its own seeded order (so they are not confounded):
+    calibration offsets over [-CALIBRATION_OFFSET_MAX, +max] and gains log-evenly over
+    [1/CALIBRATION_GAIN_MAX, max], both re-centred so that the frame-weighted fleet has
+    mean offset 0 and mean gain 1 (no fleet-wide bias, only per-vehicle ones); camera
+    offsets over [-MOUNT_OFFSET_MAX_M, +max] and yaws over [-MOUNT_YAW_MAX_RAD, +max];
+    floor(n/2) vehicles in left-hand traffic; conditions cycle day, night, rain, fog;
+    road classes alternate highway, mountain; frame shares are Zipf over a random ranking.
+    """
+    unknown = set(axes) - set(AXES)
+    if unknown:
+        raise ValueError(f"unknown heterogeneity axes {sorted(unknown)}; known: {', '.join(AXES)}")
     region_names = list(REGIONS)
     offset = int(np.random.default_rng([seed, 1]).integers(len(region_names)))
+    n = num_silos
+    fleet = np.random.default_rng([seed, 4])
+    ranks = fleet.permutation(n) + 1
+    share = ranks.astype(np.float64) ** -QUANTITY_ZIPF_EXPONENT if "quantity" in axes else np.ones(n)
+    share /= share.sum()
+    offsets = _evenly(fleet, n, -CALIBRATION_OFFSET_MAX, CALIBRATION_OFFSET_MAX)
+    offsets -= float(share @ offsets)
+    gains = np.exp(_evenly(fleet, n, -np.log(CALIBRATION_GAIN_MAX), np.log(CALIBRATION_GAIN_MAX)))
+    gains /= float(share @ gains)
+    camera_x = _evenly(fleet, n, -MOUNT_OFFSET_MAX_M, MOUNT_OFFSET_MAX_M)
+    camera_yaw = _evenly(fleet, n, -MOUNT_YAW_MAX_RAD, MOUNT_YAW_MAX_RAD)
+    left_hand = np.zeros(n, bool)
+    left_hand[fleet.permutation(n)[: n // 2]] = True
+    condition = [CONDITIONS[i % len(CONDITIONS)] for i in fleet.permutation(n)]
+    road_class = [ROAD_CLASSES[i % len(ROAD_CLASSES)] for i in fleet.permutation(n)]
     profiles = []
-    for silo in range(num_silos):
+    for silo in range(n):
         rng = np.random.default_rng([seed, 2, silo])
         region = region_names[(silo + offset) % len(region_names)]
         spec = REGIONS[region]
-        # road types: highway-like vehicles see gentle arcs, mountain ones tight S-bends
-        tightness = rng.uniform(0.0, 1.0)
-        road_mix = rng.dirichlet([3.0 - 2.0 * tightness, 2.0, 0.5 + 2.5 * tightness])
-        curvature_max = 0.012 + 0.05 * tightness
+        if "label_skew" in axes:
+            road_mix, (curvature_low, curvature_high) = _ROAD_CLASS_MIX[road_class[silo]]
+        else:  # the fleet's average road mix, every curvature
+            road_mix = tuple(np.mean([mix for mix, _ in _ROAD_CLASS_MIX.values()], axis=0))
+            curvature_low = min(low for _, (low, _high) in _ROAD_CLASS_MIX.values())
+            curvature_high = max(high for _, (_low, high) in _ROAD_CLASS_MIX.values())
+        curvature_max = rng.uniform(curvature_low, curvature_high)
         right_turn_prob = float(np.clip(rng.beta(2.0, 2.0), 0.15, 0.85))
-        weather = rng.dirichlet([4.0, 1.0 + 3.0 * (region in ("temperate", "coastal", "forest")),
-                                 1.0 + 3.0 * (region in ("alpine", "coastal"))])
-        light = rng.dirichlet([5.0, 1.5, 0.5 + 3.0 * rng.uniform(), 0.5 + 2.0 * (region == "desert")])
+        # one condition per vehicle: disjoint cells of the light x weather grid
+        day, dusk, glare = rng.dirichlet([5.0, 1.5, 1.0 + (region == "desert")])
+        if condition[silo] == "day":  # clear weather, day / dusk / low sun
+            weather, light = (1.0, 0.0, 0.0), (day, dusk, 0.0, glare)
+        elif condition[silo] == "night":  # clear nights, headlights only
+            weather, light = (1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0)
+        else:  # rain-only or fog-only, by day or dusk
+            weather = (0.0, 1.0, 0.0) if condition[silo] == "rain" else (0.0, 0.0, 1.0)
+            light = (day / (day + dusk), dusk / (day + dusk), 0.0, 0.0)
         truck = rng.uniform() < 0.3
         profiles.append(VehicleProfile(
             silo=silo, region=region,
@@ -141,8 +231,29 @@ def make_profiles(num_silos: int, seed: int) -> list[VehicleProfile]:
             lateral_error_m=float(rng.uniform(0.1, 0.5)),
             heading_error_rad=float(rng.uniform(0.005, 0.03)),
             steering_noise=float(rng.uniform(0.0, 0.03)),
+            calibration_offset=float(offsets[silo]),
+            calibration_gain=float(gains[silo]),
+            camera_x_m=float(camera_x[silo]),
+            camera_yaw_rad=float(camera_yaw[silo]),
+            left_hand_traffic=bool(left_hand[silo]),
+            condition=condition[silo],
+            road_class=road_class[silo],
+            frame_share=float(share[silo]),
         ))
-    return profiles
+    neutral: dict = {}
+    if "calibration" not in axes:
+        neutral.update(calibration_offset=0.0, calibration_gain=1.0)
+    if "mount" not in axes:
+        neutral.update(camera_x_m=0.0, camera_yaw_rad=0.0)
+    if "traffic" not in axes:
+        neutral.update(left_hand_traffic=False)
+    if "conditions" not in axes:
+        neutral.update(condition="mixed",
+                       weather_mix=tuple(float(v) for v in np.mean([q.weather_mix for q in profiles], axis=0)),
+                       light_mix=tuple(float(v) for v in np.mean([q.light_mix for q in profiles], axis=0)))
+    if "label_skew" not in axes:
+        neutral.update(road_class="mixed")
+    return [dataclasses.replace(profile, **neutral) for profile in profiles]
 
 
 def _fractal_noise(rng: np.random.Generator, size: int, octaves: int = 4, stripes: float = 0.0) -> np.ndarray:
@@ -171,10 +282,10 @@ class _ProfileAssets:
 
     road_texture: np.ndarray  # flat (T*T,) float32
     side_texture: np.ndarray
-    skyline: np.ndarray  # (SKYLINE_SIZE,) float32, height in render pixels
+    skyline_down: np.ndarray  # (SKYLINE_SIZE,) float32, minus the skyline height in render pixels
     skyline_texture: np.ndarray  # (SKYLINE_SIZE,) intensity offsets
     noise: np.ndarray  # (NOISE_BANK, r, r) float32 sensor noise, already scaled by noise_sigma
-    rain: np.ndarray  # (r2, r2) float32 streak layer, r2 = 2 r
+    rain: np.ndarray  # (r2, r2) float32 streak layer, r2 = 2 r (read flat with np.take)
 
 
 def _make_assets(profile: VehicleProfile, seed: int, render_size: int) -> _ProfileAssets:
@@ -208,11 +319,17 @@ def _make_assets(profile: VehicleProfile, seed: int, render_size: int) -> _Profi
         length = rng.uniform(0.03, 0.09) * rain_size
         cv2.line(rain, (int(x0), int(y0)), (int(x0 + slant * length), int(y0 + length)),
                  float(rng.uniform(0.3, 1.0)), 1, cv2.LINE_AA)
-    return _ProfileAssets(road.ravel(), side.ravel(), skyline, skyline_texture, noise, rain)
+    return _ProfileAssets(road.ravel(), side.ravel(), -skyline, skyline_texture, noise, rain)
 
 
 def sample_frame_parameters(profile: VehicleProfile, rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
-    """Draw the per-frame scene, condition and camera parameters for n frames of one profile."""
+    """Draw the per-frame scene, condition and camera parameters for n frames of one profile.
+
+    x0 and heading are the road as the camera sees it (its mount applied); the labels come
+    from the vehicle's frame: steering_true (mirrored for left-hand traffic), steering (the
+    calibrated sensor's reading, the training label), mount_steering (how much steering the
+    mount fakes to a driver that trusted the camera), mirrored (flip the image left to right).
+    """
     p = profile
     spec = REGIONS[p.region]
     road_type = rng.choice(3, size=n, p=np.asarray(p.road_mix))
@@ -252,18 +369,34 @@ def sample_frame_parameters(profile: VehicleProfile, rng: np.random.Generator, n
         steering_noise=rng.normal(0.0, p.steering_noise, n),
         exposure=p.exposure_gain * rng.uniform(0.9, 1.1, n),
     )
-    params["steering"] = steering_label(params, p)
+    # labels in the vehicle's frame; then the road as the (mounted) camera sees it
+    world = -1.0 if p.left_hand_traffic else 1.0  # left-hand traffic: the rendered world is mirrored
+    camera_x_m, camera_yaw_rad = world * p.camera_x_m, world * p.camera_yaw_rad  # in the rendered world
+    true_steering = steering_label(params, p)
+    params["steering_true"] = (world * true_steering).astype(np.float32)
+    params["steering"] = np.clip(p.calibration_gain * params["steering_true"] + p.calibration_offset,
+                                 -1.0, 1.0).astype(np.float32)
+    unmounted = _wheel_angle_rad(params, p)
+    params["x0"] = x0 - camera_x_m
+    params["heading"] = heading - camera_yaw_rad
+    params["mount_steering"] = (world * (_wheel_angle_rad(params, p) - unmounted) / MAX_STEERING_RAD).astype(np.float32)
+    params["mirrored"] = np.full(n, p.left_hand_traffic)
     return params
 
 
-def steering_label(params: dict[str, np.ndarray], profile: VehicleProfile) -> np.ndarray:
-    """Pure-pursuit steering towards the lane centre at the lookahead distance, in [-1, 1]."""
+def _wheel_angle_rad(params: dict[str, np.ndarray], profile: VehicleProfile) -> np.ndarray:
+    """Pure-pursuit front-wheel angle towards the lane centre at the lookahead distance."""
     look = params["lookahead"]
     target_lateral_m = (params["x0"] + profile.lane_position * params["width"] + params["heading"] * look
                         + params["k0"] * look ** 2 / 2 + params["k1"] * look ** 3 / 6)
     curvature = 2.0 * target_lateral_m / look ** 2
-    delta = np.arctan(profile.wheelbase_m * curvature)
-    label = delta / MAX_STEERING_RAD + params["steering_noise"]
+    return np.arctan(profile.wheelbase_m * curvature)
+
+
+def steering_label(params: dict[str, np.ndarray], profile: VehicleProfile) -> np.ndarray:
+    """True steering in the rendered (right-hand) world: the pure-pursuit wheel angle over
+    MAX_STEERING_RAD plus the driver's own noise, in [-1, 1]; params in the vehicle's frame."""
+    label = _wheel_angle_rad(params, profile) / MAX_STEERING_RAD + params["steering_noise"]
     return np.clip(label, -1.0, 1.0).astype(np.float32)
 
 
@@ -278,6 +411,14 @@ def _coverage(distance: np.ndarray, half_width, inverse_pixel_m: np.ndarray, out
     out += np.float32(0.5)
     return np.clip(out, 0.0, 1.0, out=out)
 
+
+
+def _frames(mask: np.ndarray) -> slice | np.ndarray | None:
+    """The frames of a batch where mask holds: None for none, a slice for all (so that the
+    caller works on views, in place), else their indices."""
+    if not mask.any():
+        return None
+    return slice(None) if mask.all() else np.nonzero(mask)[0]
 
 
 class SceneRenderer:
@@ -341,11 +482,11 @@ class SceneRenderer:
         fade = z * f32(1 / 40.0)
         fade += 1
         np.reciprocal(fade, out=fade)
-        road = self.assets.road_texture[road_col]
+        road = np.take(self.assets.road_texture, road_col, mode="clip")  # in range; "clip" is numpy's fast gather
         road *= fade
         road *= f32(spec["road"] * spec["road_tex"])
         road += f32(spec["road"])
-        image = self.assets.side_texture[side_col]
+        image = np.take(self.assets.side_texture, side_col, mode="clip")
         image *= fade
         image *= f32(spec["side"] * spec["side_tex"])
         image += f32(spec["side"])
@@ -382,8 +523,8 @@ class SceneRenderer:
         idx = u_rot.astype(np.int32)
         idx += (params["skyline_offset"] + (params["heading"] * focal).astype(np.int32))[:, None, None]
         idx &= SKYLINE_SIZE - 1
-        band = -v_rot < self.assets.skyline[idx]
-        band_int = self.assets.skyline_texture[idx]
+        band = np.take(self.assets.skyline_down, idx, mode="clip") < v_rot
+        band_int = np.take(self.assets.skyline_texture, idx, mode="clip")
         band_int += 1
         band_int *= f32(spec["band_int"])
         np.copyto(sky, band_int, where=band)
@@ -397,27 +538,46 @@ class SceneRenderer:
         # light: ambient level, headlights at night, sun glare; exposure
         ambient = np.array([1.0, 0.62, 0.12, 0.95], f32)[light][:, None, None]
         image *= ambient * col("exposure")
-        night = np.nonzero(light == 2)[0]
-        if len(night):  # headlights light the ground (x 8.5 at the bumper, falling off with range)
-            spread = f32(1.5) + f32(0.3) * z[night]
-            headlight = np.exp(-z[night] * f32(1 / 25.0) - np.square(x[night] / spread)) * f32(7.5)
+        # (a vehicle drives one condition, so these usually take the whole batch: in place, no copies)
+        night = _frames(light == 2)
+        if night is not None:  # headlights light the ground (x 8.5 at the bumper, falling off with range)
+            spread = f32(0.3) * z[night]
+            spread += f32(1.5)
+            headlight = np.divide(x[night], spread, out=spread)
+            np.square(headlight, out=headlight)
+            headlight += z[night] * f32(1 / 25.0)
+            np.negative(headlight, out=headlight)
+            np.exp(headlight, out=headlight)
+            headlight *= f32(7.5)
             headlight *= ground[night]
             headlight += 1
             image[night] *= headlight
-        fog = np.nonzero(params["fog_m"] < 1e8)[0]
+        fog = _frames(params["fog_m"] < 1e8)
         light_fog = np.array([0.75, 0.50, 0.10, 0.80], f32)[light]
-        if len(fog):
-            transmission = np.exp(-z[fog] / col("fog_m")[fog])
+        if fog is not None:
+            transmission = np.divide(z[fog], -col("fog_m")[fog])
+            np.exp(transmission, out=transmission)
             veil = light_fog[fog][:, None, None]
-            image[fog] = (image[fog] - veil) * transmission + veil
-        rain_idx = np.nonzero(params["rain"] > 0)[0]
-        if len(rain_idx):
+            foggy = image[fog]
+            foggy -= veil
+            foggy *= transmission
+            foggy += veil
+            image[fog] = foggy
+        rain_at = _frames(params["rain"] > 0)
+        if rain_at is not None:
             rain = self.assets.rain
-            rows = (params["rain_offset"][rain_idx, 0, None] + np.arange(r)) % rain.shape[0]
-            cols = (params["rain_offset"][rain_idx, 1, None] + np.arange(r)) % rain.shape[1]
-            strength = params["rain"][rain_idx].astype(f32)[:, None, None]
-            streaks = rain[rows[:, :, None], cols[:, None, :]]
-            image[rain_idx] = image[rain_idx] * (1 - 0.3 * strength) + strength * (0.15 + 0.35 * streaks)
+            offsets = params["rain_offset"][rain_at]
+            rows = (offsets[:, 0, None] + np.arange(r)) % rain.shape[0]
+            cols = (offsets[:, 1, None] + np.arange(r)) % rain.shape[1]
+            strength = params["rain"][rain_at].astype(f32)[:, None, None]
+            streaks = np.take(rain, rows[:, :, None] * rain.shape[1] + cols[:, None, :], mode="clip")
+            streaks *= f32(0.35)
+            streaks += f32(0.15)
+            streaks *= strength
+            rainy = image[rain_at]
+            rainy *= 1 - f32(0.3) * strength
+            rainy += streaks
+            image[rain_at] = rainy
         glare_idx = np.nonzero(params["glare"] > 0)[0]
         if len(glare_idx):
             sun_u = (params["sun_u"][glare_idx].astype(f32) - 0.5) * r
@@ -425,7 +585,7 @@ class SceneRenderer:
             dist2 = (np.square(self._u - sun_u[:, None, None]) + np.square(self._v - sun_v)) / f32((0.18 * r) ** 2)
             strength = params["glare"][glare_idx].astype(f32)[:, None, None]
             image[glare_idx] += strength * (np.exp(-dist2) * f32(0.8) + f32(0.12))
-        image += self.assets.noise[params["noise_index"]]
+        image += self.assets.noise[params["noise_index"]]  # whole frames: a cheap block gather
         image *= f32(255.0)
         image += f32(0.5)
         np.clip(image, 0.0, 255.0, out=image)
@@ -439,6 +599,9 @@ class SceneRenderer:
                 out[i, 0] = frame
             else:
                 cv2.resize(frame, (size, size), dst=out[i, 0], interpolation=cv2.INTER_LINEAR)
+        mirrored = np.nonzero(params["mirrored"])[0] if "mirrored" in params else ()
+        for i in mirrored:  # left-hand traffic: the world seen in a mirror (labels already negated)
+            out[i, 0] = out[i, 0, :, ::-1].copy()
 
     def _draw_objects(self, params, image: np.ndarray, depth: np.ndarray, horizon: np.ndarray, focal: float) -> None:
         kinds = REGIONS[self.profile.region]["objects"]
@@ -482,13 +645,25 @@ class SceneRenderer:
                                   0.35, -1)
 
 
+FACTORS = ("vehicle", "steering_true", "mount_steering", "mirrored", "light", "weather", "road_type")
+"""Per-frame facts the generator stores beside each split (`<split>_factors.npy`, float32 columns
+in this order) so that `fedcdl data inspect` can score every axis from the frames themselves:
+the vehicle that recorded the frame, its true steering (labels minus calibration), the steering
+its camera mount fakes, whether its world is mirrored, and its light, weather and road type
+(indices into LIGHTS, WEATHERS, and straight / arc / S-bend)."""
+
+
 def render_frames(profile: VehicleProfile, renderer: SceneRenderer, rng: np.random.Generator,
-                  n: int) -> tuple[np.ndarray, np.ndarray]:
-    """n frames (n, 1, S, S) uint8 and their steering labels (n,) float32."""
+                  n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """n frames (n, 1, S, S) uint8, their calibrated steering labels (n,) float32 and their
+    FACTORS (n, len(FACTORS)) float32."""
     params = sample_frame_parameters(profile, rng, n)
     images = np.empty((n, 1, renderer.image_size, renderer.image_size), np.uint8)
     renderer.render(params, images)
-    return images, params["steering"]
+    factors = np.stack([np.full(n, profile.silo), params["steering_true"], params["mount_steering"],
+                        params["mirrored"], params["light"], params["weather"], params["road_type"]],
+                       axis=1).astype(np.float32)
+    return images, params["steering"], factors
 
 
 def brightness(images: np.ndarray) -> np.ndarray:
