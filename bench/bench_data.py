@@ -2,7 +2,8 @@
 
 Run:  python bench/bench_data.py [--frames 2000] [--silos 11]
 Prints, measured in this one run: scene-generator frames/s at 200x200 on one core
-(target >= 1,000), memmap loader samples/s for shuffled batches of 32 converted to float
+(target >= 1,000; every vehicle of the fleet in turn, so every condition: a vehicle's frames
+do not depend on the heterogeneity H, which only deals them), memmap loader samples/s for shuffled batches of 32 converted to float
 torch tensors, and the time of one Adam step of a ResNet-8 (DroNet trunk, defined inline)
 at batch 32 on 1x200x200 — so the ratio says whether data can keep up with training.
 """
@@ -74,7 +75,8 @@ def main() -> None:
     step_s = (time.perf_counter() - started) / steps
 
     print(f"generator:      {generator_fps:8.0f} frames/s   (200x200, one core, {count} frames; target >= 1000)")
-    print(f"synthesize():   {(args.silos * 220 + 220) / synth_seconds:8.0f} frames/s   (cache build incl. writes, hashing)")
+    print(f"synthesize():   {(args.silos * 220 + 220) / synth_seconds:8.0f} frames/s   (cache build incl. the deal, "
+          f"writes, hashing)")
     print(f"loader:         {loader_sps:8.0f} samples/s  (memmap, shuffled batch 32 -> float torch tensor)")
     print(f"train step:     {step_s * 1000:8.1f} ms         (ResNet-8, {sum(p.numel() for p in net.parameters()):,} "
           f"params, Adam, batch 32, one thread) = {32 / step_s:.0f} samples/s")

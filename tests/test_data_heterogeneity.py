@@ -64,7 +64,7 @@ def test_manifest_records_h_axes_and_every_silos_parameters(fleet, tmp_path):
 def test_calibration_offset_and_gain_shift_a_silos_labels(fleet):
     ds, plain = fleet["all"], fleet["no_calibration"]
     offsets = [p["calibration_offset"] for p in profiles(ds)]
-    assert max(offsets) - min(offsets) > 0.2  # the fleet spreads over about +-0.15
+    assert max(offsets) - min(offsets) > 0.08  # the fleet spreads over about +-0.05
     for silo, profile in enumerate(profiles(ds)):
         true = ds.factors("train", silo)["steering_true"]
         expected = np.clip(profile["calibration_gain"] * true + profile["calibration_offset"], -1, 1)

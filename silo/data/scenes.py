@@ -84,9 +84,11 @@ AXES = ("calibration", "mount", "traffic", "conditions", "label_skew", "quantity
 """The fleet shifts, each its own axis, scored one by one by `fedcdl data inspect`."""
 
 # The axes at their strongest (H = 1); the fleet's vehicles are spread evenly over these ranges.
-CALIBRATION_OFFSET_MAX = 0.15
-"""Largest steering-sensor offset, label units (0.15 of MAX_STEERING_RAD is 3 degrees of wheel angle)."""
-CALIBRATION_GAIN_MAX = 1.3
+CALIBRATION_OFFSET_MAX = 0.05
+"""Largest steering-sensor offset, label units (0.05 of MAX_STEERING_RAD is 1 degree of wheel angle).
+Kept small on purpose: a vehicle is recognisable from its pictures, so a model learns its bias
+however the frames are dealt (measured: at 0.15 the IID deal's error was mostly these biases)."""
+CALIBRATION_GAIN_MAX = 1.1
 """Steering-sensor gains span [1 / CALIBRATION_GAIN_MAX, CALIBRATION_GAIN_MAX] (log-evenly)."""
 MOUNT_OFFSET_MAX_M = 0.4
 """Largest lateral offset of the camera from the vehicle's axis [m]."""

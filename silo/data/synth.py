@@ -49,9 +49,9 @@ HETEROGENEITY_DEFAULT = 0.7
 """The H of `fedcdl data synth` and of the tables' non-IID rows when none is given: where the
 generator before the dial (version 1) sits on it. Its one non-IID score, steering W1 +
 brightness W1 (inspect.non_iid_score), was 0.194 (0.059 + 0.135) on the small preset at
-64 px; this generator scores 0.140 at H = 0.5, 0.160 at 0.6, 0.191 (0.062 + 0.129) at 0.7
-and 0.306 at 1. Version 1 had no calibration, mount, traffic or quantity axes: at 0.7 those
-come on top."""
+64 px; this generator scores 0.137 at H = 0.5, 0.161 at 0.6, 0.188 (0.059 + 0.129) at 0.7,
+0.221 at 0.8 and 0.304 at 1. Version 1 had no calibration, mount, traffic or quantity
+axes: at 0.7 those come on top."""
 
 SYNTH_PRESETS: dict[str, dict] = {
     # unit tests: small images, few frames (renders in about a second)
