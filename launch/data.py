@@ -25,25 +25,35 @@ def topology_silos(topology: str) -> int:
     return load_underlay(topology).num_silos
 
 
-def synthetic_name(preset: str, silos: int, image_size: int, iid: bool = False, seed: int = DATA_SEED,
+def synthetic_name(preset: str, silos: int, image_size: int, heterogeneity: float, seed: int = DATA_SEED,
                    **overrides: Any) -> str:
+    """Every parameter the set depends on, the generator version included (so a cache from an
+    older generator is never reused)."""
+    from silo.data.synth import GENERATOR_VERSION
+
     extra = "".join(f"-{key}{overrides[key]}" for key in sorted(overrides))
-    return f"synthetic-{preset}-{silos}silos-{image_size}px-{'iid' if iid else 'noniid'}{extra}-seed{seed}"
+    return (f"synthetic-{preset}-{silos}silos-{image_size}px-h{heterogeneity:g}{extra}"
+            f"-g{GENERATOR_VERSION}-seed{seed}")
 
 
-def synthetic_dataset(preset: str, silos: int, image_size: int | None = None, iid: bool = False,
+def synthetic_dataset(preset: str, silos: int, image_size: int | None = None, heterogeneity: float | None = None,
                       seed: int = DATA_SEED, cache_dir: Path | None = None, build: bool = True,
                       announce: Callable[[str], None] | None = None, **overrides: Any) -> Path:
-    """The built-in synthetic driving set of ``preset`` for ``silos`` silos, generated into the
-    cache on first use (``build=False``: only its path). ``overrides``: per_silo, test_size, ..."""
+    """The built-in synthetic driving set of ``preset`` for ``silos`` silos at heterogeneity H
+    (None: the generator's default; 0 is the IID deal), generated into the cache on first use
+    (``build=False``: only its path). ``overrides``: per_silo, test_size, ..."""
     from silo.data import SYNTH_PRESETS, synthesize
+    from silo.data.synth import HETEROGENEITY_DEFAULT
 
     if preset not in SYNTH_PRESETS:
         raise ValueError(f"unknown synthetic preset {preset!r}; known: {', '.join(SYNTH_PRESETS)}")
     kwargs = dict(SYNTH_PRESETS[preset])
     image_size = kwargs["image_size"] if image_size is None else image_size
-    kwargs.update(overrides, silos=silos, image_size=image_size, seed=seed, iid=iid)
-    path = (cache_dir or default_cache_dir()) / synthetic_name(preset, silos, image_size, iid, seed, **overrides)
+    heterogeneity = HETEROGENEITY_DEFAULT if heterogeneity is None else float(heterogeneity)
+    kwargs.update(overrides, silos=silos, image_size=image_size, seed=seed, heterogeneity=heterogeneity)
+    kwargs.pop("iid", None)
+    path = (cache_dir or default_cache_dir()) / synthetic_name(preset, silos, image_size, heterogeneity, seed,
+                                                               **overrides)
     if build and not (path / "manifest.json").exists():
         if announce is not None:
             announce(f"generating the built-in synthetic driving set -> {path}")

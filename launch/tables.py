@@ -5,7 +5,9 @@ An experiment file (``experiments/*.toml``)::
     [table]      name, title, note, and run settings every row shares (topology, algo, ...)
     [scale.<s>]  the data set (data_preset, image_size, per_silo, test_size) and run settings
                  (rounds, batch_size, lr, local_steps, eval_every, deadline_s, bus, ...)
-    [[row]]      name, method, scheme, data (noniid | iid), baseline (random | constant: no
+    [[row]]      name, method, scheme, data (noniid | iid), heterogeneity (H in [0, 1] of the
+                 synthetic set: iid is 0, noniid the generator's default unless given),
+                 baseline (random | constant: no
                  run, read from the summaries), paper_params, reported = {rmse = [...],
                  mae = [...], cycle_ms = ...} (the paper's numbers: Udacity+, Gazebo, Carla),
                  and the row's run settings (mode, algo, model, overlay, codec, mu, beta, ...)
@@ -51,7 +53,7 @@ SCALES = ("smoke", "small", "paper")
 DATA_VARIANTS = ("noniid", "iid")
 BASELINES = ("random", "constant")
 DATA_KEYS = {"data_preset": str, "image_size": int, "per_silo": int, "test_size": int}
-ROW_KEYS = {"name", "method", "scheme", "data", "baseline", "paper_params", "reported"}
+ROW_KEYS = {"name", "method", "scheme", "data", "heterogeneity", "baseline", "paper_params", "reported"}
 TABLE_KEYS = {"name", "title", "note"}
 SETTING_ALIASES = {"mu": "fedprox_mu", "bus": "bus.kind"}
 
@@ -96,6 +98,7 @@ class Row:
     method: str
     scheme: str = "-"
     data: str = "noniid"
+    heterogeneity: float | None = None  # None: 0 for iid, the generator's default for noniid
     baseline: str = ""
     paper_params: int | None = None
     reported: dict[str, Any] = field(default_factory=dict)  # the paper's numbers: rmse/mae per dataset, cycle_ms
@@ -164,6 +167,13 @@ def load_table(path: str | Path) -> Table:
         row = Row(**own, settings=row_settings, overrides=overrides)
         if row.data not in DATA_VARIANTS:
             raise TableError(f"{where} data: {row.data!r} is not one of {list(DATA_VARIANTS)}")
+        if row.heterogeneity is not None:
+            h = row.heterogeneity
+            if isinstance(h, bool) or not isinstance(h, (int, float)) or not 0 <= h <= 1:
+                raise TableError(f"{where} heterogeneity: expected a number in [0, 1], got {h!r}")
+            if row.data == "iid" and h != 0:
+                raise TableError(f"{where} heterogeneity: data = \"iid\" is heterogeneity 0, got {h!r}")
+            row = dataclasses.replace(row, heterogeneity=float(h))
         if row.baseline and row.baseline not in BASELINES:
             raise TableError(f"{where} baseline: {row.baseline!r} is not one of {list(BASELINES)}")
         rows.append(row)
@@ -214,8 +224,13 @@ def ensure_dataset(table: Table, row: Row, scale: str, cache_dir: Path, data: Pa
     settings = table.scale(row, scale)
     extra = {key: settings[key] for key in ("per_silo", "test_size") if key in settings}
     return synthetic_dataset(settings.get("data_preset", "tiny"), topology_silos(table.base(row).topology),
-                             settings.get("image_size"), iid=row.data == "iid", seed=DATA_SEED,
+                             settings.get("image_size"), heterogeneity=row_heterogeneity(row), seed=DATA_SEED,
                              cache_dir=cache_dir, build=build, **extra)
+
+
+def row_heterogeneity(row: Row) -> float | None:
+    """H of the row's synthetic set: 0 for iid rows, else the row's (None: the generator's default)."""
+    return 0.0 if row.data == "iid" else row.heterogeneity
 
 
 # --------------------------------------------------------------------------- running
