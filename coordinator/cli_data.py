@@ -1,4 +1,4 @@
-"""`fedcdl data ...`: build, import and inspect driving-data caches.
+"""`fedcdl data ...`: build, import, export and inspect driving-data caches.
 
 Heavy modules (numpy, OpenCV, matplotlib) are imported inside the commands so that
 `fedcdl --help` stays fast. Bad input exits non-zero with the DataError message, which
@@ -109,6 +109,30 @@ def import_(
                f"skipped {len(report.skipped)} bad frames")
     for line in report.skipped[:5]:
         typer.echo(f"  skipped {line}")
+
+
+class ExportFormat(str, Enum):
+    aioz = "aioz"
+
+
+@app.command()
+def export(
+    cache: Path = typer.Argument(..., help="Cache folder to export (200x200 frames)."),
+    format: ExportFormat = typer.Option(..., "--format", help="aioz: Gazebo/Carla file_names layout + PNGs."),
+    out: Path = typer.Option(..., "--out", help="Folder to create (new or empty)."),
+    dataset: str = typer.Option("synthetic", help="Dataset folder name under --out."),
+    network: Optional[str] = typer.Option(None, help="Network folder name; default from the silo count."),
+) -> None:
+    """Write a cache in the AIOZ layout that `data import --format aioz` and the reference code read."""
+    from silo.data import DataError
+    from silo.data.export import export_aioz
+
+    try:
+        written = export_aioz(cache, out, dataset_name=dataset, network=network)
+    except DataError as error:
+        _fail(str(error))
+    typer.echo(f"wrote {written} (file_names relative to {out}); read back with "
+               f"`fedcdl data import --format aioz --root {out} --dataset {dataset}`")
 
 
 @app.command()
