@@ -62,8 +62,15 @@ def run(
     image_size: int = opts.IMAGE_SIZE,
     checkpoint_every: int = typer.Option(5, min=0, help="silos checkpoint every K rounds (0: never)"),
     resume: Optional[Path] = typer.Option(None, help="continue the stopped Zenoh run in this run directory"),
+    input_norm: Optional[str] = typer.Option(None, help="unit: x/255 | reference: ReLU((x/255-0.5)/0.5) [config]"),
+    conv_init: Optional[str] = typer.Option(None, help="kaiming | default: PyTorch's U(+-1/sqrt(fan_in)) [config]"),
+    head_init: Optional[str] = typer.Option(None, help="zero | default: nn.Linear's own [config]"),
+    conv_padding: Optional[str] = typer.Option(None, help="symmetric | same (TensorFlow 'same') [config]"),
+    label_step: Optional[float] = typer.Option(None, help="round training labels to multiples of this; 0: off [config]"),
 ) -> None:
-    """Train one configuration and write its run directory."""
+    """Train one configuration and write its run directory.
+
+    Flags marked [config] default to the config file's value, else to silo/config.py's."""
     from coordinator.runner import RunRequest, execute
 
     request = RunRequest(mode=mode, algo=algo, model=model, topology=topology, overlay=overlay, rounds=rounds,
@@ -71,7 +78,11 @@ def run(
                          lr=lr, beta=beta, beta_schedule=beta_schedule, mu=mu, eval_every=eval_every,
                          deadline=deadline, codec=codec, zenoh_mode=zenoh_mode, routers=tuple(router),
                          emulate_wan=emulate_wan, matcha_budget=matcha_budget, config=config,
-                         image_size=image_size, checkpoint_every=checkpoint_every, resume=resume)
+                         image_size=image_size, checkpoint_every=checkpoint_every, resume=resume,
+                         recipe={key: value for key, value in (("input_norm", input_norm), ("conv_init", conv_init),
+                                                               ("head_init", head_init),
+                                                               ("conv_padding", conv_padding),
+                                                               ("label_step", label_step)) if value is not None})
     try:
         code = execute(request)
     except (ValueError, FileNotFoundError, PermissionError) as err:

@@ -48,7 +48,7 @@ def load_global_backbone(run_dir: Path) -> tuple[torch.nn.Module, dict[str, Any]
     from safetensors.numpy import load_file
 
     from silo.config import RunConfig
-    from silo.learner import init_model, load_state_arrays
+    from silo.learner import init_model, load_state_arrays, model_recipe
     from silo.rundir import RunDir
 
     layout = RunDir(Path(run_dir))
@@ -60,11 +60,11 @@ def load_global_backbone(run_dir: Path) -> tuple[torch.nn.Module, dict[str, Any]
     with safe_open(str(layout.global_backbone), framework="numpy") as handle:
         metadata = handle.metadata() or {}
     image_size = int(metadata.get("image_size", 200))
-    model = init_model(config.model, image_size, config.seed)
+    model = init_model(config.model, image_size, config.seed, model_recipe(config.train))
     load_state_arrays(model, load_file(str(layout.global_backbone)))
     model.eval()
     facts = {"model": config.model, "image_size": image_size, "run_id": config.run_id, "mode": config.mode,
-             "algo": config.algo}
+             "algo": config.algo, "input_norm": config.train.input_norm}
     if layout.summary.exists():
         summary = json.loads(layout.summary.read_text())
         facts.update(rmse=summary.get("rmse"), mae=summary.get("mae"))
@@ -94,7 +94,8 @@ def export_run(run_dir: str | Path, out: str | Path) -> dict[str, Path]:
         "format": "fedcdl-steering", "format_version": FORMAT_VERSION,
         "architecture": facts["model"], "image_size": [size, size],
         "input": {"layout": "NCHW", "shape": [None, 1, size, size], "dtype": "uint8", "channels": "grayscale",
-                  "normalisation": "x / 255.0 (done inside the model: feed raw uint8 pixels)",
+                  "normalisation": ("max(0, (x / 255.0 - 0.5) / 0.5)" if facts.get("input_norm") == "reference"
+                                    else "x / 255.0") + " (done inside the model: feed raw uint8 pixels)",
                   "frame_rule": FRAME_RULE},
         "output": {"shape": [None], "dtype": "float32", "meaning": "steering (the training labels' units)"},
         "torchscript": out.name, "weights": weights_path(out).name,

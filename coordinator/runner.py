@@ -48,6 +48,7 @@ class RunRequest:
     image_size: int = 200
     checkpoint_every: int = 5
     resume: Path | None = None
+    recipe: dict[str, Any] = dataclasses.field(default_factory=dict)  # [train] model-recipe keys given as flags
 
 
 def topology_silos(topology: str) -> int:
@@ -80,7 +81,8 @@ def build_config(request: RunRequest) -> RunConfig:
         data = default_dataset(silos, request.image_size)
     train = dataclasses.replace(base.train, batch_size=request.batch_size, lr=request.lr,
                                 local_steps=request.local_steps, beta=request.beta,
-                                beta_schedule=request.beta_schedule, fedprox_mu=request.mu, codec=request.codec)
+                                beta_schedule=request.beta_schedule, fedprox_mu=request.mu, codec=request.codec,
+                                **request.recipe)
     bus = dataclasses.replace(base.bus, kind=request.bus, zenoh_mode=request.zenoh_mode,
                               routers=tuple(request.routers), deadline_s=request.deadline,
                               emulate_wan=request.emulate_wan)

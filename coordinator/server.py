@@ -26,7 +26,7 @@ from silo.aggregate import average, fedavg, state_hash
 from silo.compression import StarServer, parameter_names, stc_wire_specs
 from silo.config import RunConfig
 from silo.evaluate import evaluate_state, predict, scores
-from silo.learner import ArraySplit, init_model, state_arrays, tensor_specs
+from silo.learner import ArraySplit, init_model, model_recipe, state_arrays, tensor_specs
 from silo.node import Liveness, alive_silos, hold_wan, star_transit_ms
 
 
@@ -110,7 +110,7 @@ class Coordinator:
         self.on_record = on_record
         self.clock = clock
         self.num_silos = config.silos
-        self.model = init_model(config.model, image_size, config.seed)
+        self.model = init_model(config.model, image_size, config.seed, model_recipe(config.train))
         specs = tensor_specs(self.model)
         window = max(2, config.silos)
         if config.mode == "sfl" and config.train.codec == "stc":

@@ -42,6 +42,12 @@ class TrainConfig:
     fedprox_mu: float = 0.01
     codec: str = "raw"
     stc_sparsity: float = 0.0025
+    # How DroNet/FADNet are built (silo.models.dronet.Recipe; docs/REFERENCE.md has the evidence)
+    input_norm: str = "unit"          # unit: x/255 | reference: ReLU((x/255 - 0.5)/0.5), as aioz-ai/CDL
+    conv_init: str = "kaiming"        # kaiming: He-normal, zero bias | default: PyTorch's U(+-1/sqrt(fan_in))
+    head_init: str = "zero"           # zero | default: nn.Linear's own
+    conv_padding: str = "symmetric"   # symmetric | same: TensorFlow 'same' (odd pixel at the bottom/right)
+    label_step: float = 0.0           # round training labels to multiples of this (aioz-ai/CDL: 0.01); 0: off
 
     def validate(self) -> None:
         _positive(self, "batch_size", "local_steps", "lr")
@@ -49,6 +55,11 @@ class TrainConfig:
         _choice(self, "regression_loss", ("mse", "mae"))
         _choice(self, "beta_schedule", ("constant", "linear", "exp"))
         _choice(self, "codec", CODECS)
+        _choice(self, "input_norm", ("unit", "reference"))
+        _choice(self, "conv_init", ("kaiming", "default"))
+        _choice(self, "head_init", ("zero", "default"))
+        _choice(self, "conv_padding", ("symmetric", "same"))
+        _non_negative(self, "label_step")
         for name in ("beta", "beta_final"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"[train] {name}: must lie in [0, 1], got {getattr(self, name)!r}")

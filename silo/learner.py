@@ -23,7 +23,7 @@ from torch import nn
 
 from silo.cdl import BetaSchedule, cdl_losses, regression_loss
 from silo.config import RunConfig, TrainConfig
-from silo.models import build_model
+from silo.models import Recipe, build_model
 
 OBJECTIVES = ("plain", "fedprox", "cdl")
 
@@ -55,11 +55,24 @@ def configure_torch() -> None:
     warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
 
 
-def init_model(model: str, image_size: int, seed: int) -> nn.Module:
+def model_recipe(train: TrainConfig) -> Recipe:
+    """The [train] keys that say how DroNet/FADNet are built (input normalisation, init, padding)."""
+    return Recipe(input_norm=train.input_norm, conv_init=train.conv_init, head_init=train.head_init,
+                  conv_padding=train.conv_padding)
+
+
+def init_model(model: str, image_size: int, seed: int, recipe: Recipe | None = None) -> nn.Module:
     """The shared initial model: every silo and the server build the same one from ``seed``."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return build_model(model, image_size)
+        return build_model(model, image_size, recipe)
+
+
+def round_labels(labels: np.ndarray, step: float) -> np.ndarray:
+    """Labels rounded to multiples of ``step`` (half to even, as torch.round); step 0 leaves them as they are."""
+    if step <= 0:
+        return labels
+    return (np.round(labels.astype(np.float64) / step) * step).astype(np.float32)
 
 
 def exchanged_names(module: nn.Module) -> list[str]:
@@ -138,7 +151,7 @@ class LocalLearner:
         self.silo_id = silo_id
         self.split = train_split
         self.samples = len(train_split.labels)
-        self.backbone = init_model(config.model, image_size, config.seed)
+        self.backbone = init_model(config.model, image_size, config.seed, model_recipe(self.train_cfg))
         self.sub_network = copy.deepcopy(self.backbone) if self.algo == "cdl" else None
         self.backbone_opt = self._adam(self.backbone)
         self.sub_opt = self._adam(self.sub_network) if self.sub_network is not None else None
@@ -168,7 +181,7 @@ class LocalLearner:
         labels = np.asarray(self.split.labels[idx], dtype=np.float32)
         if not np.all(np.isfinite(labels)):
             raise ValueError(f"silo {self.silo_id}: non-finite steering label in batch {idx.tolist()[:8]}")
-        return images, torch.from_numpy(labels)
+        return images, torch.from_numpy(round_labels(labels, self.train_cfg.label_step))
 
     def begin_round(self) -> None:
         """Fix FedProx's anchor to the weights the round starts from (after mixing or download)."""

@@ -1,7 +1,7 @@
 """Write a cache back out in the AIOZ Gazebo/Carla `file_names` layout (the inverse of the importer).
 
     <out>/<dataset>/<network>/train/{0..N-1}.npz   one per silo: file_names, ground_truths
-    <out>/<dataset>/<network>/train.npz            the union of the silos' files
+    <out>/<dataset>/<network>/train/train.npz      the union of the silos' files (the reference reads it)
     <out>/<dataset>/<network>/test/test.npz
     <out>/<dataset>/images/{train/<silo>,test}/<index>.png
 
@@ -116,7 +116,7 @@ def export_aioz(cache: str | os.PathLike, out: str | os.PathLike, *, dataset_nam
                 names, truths = write(f"train/{silo:03d}", images, labels, network_dir / "train" / f"{silo}.npz")
                 all_names += names
                 all_labels.append(truths)
-            np.savez(network_dir / "train.npz", file_names=np.asarray(all_names),
+            np.savez(network_dir / "train" / "train.npz", file_names=np.asarray(all_names),
                      ground_truths=np.concatenate(all_labels) if all_labels else np.zeros(0, np.float32))
             test = dataset.test()
             write("test", test.images, test.labels, network_dir / "test" / "test.npz")

@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 from torch import nn
 
-from silo.models.dronet import DRONET_PARAMS_200, FADNET_PARAMS_PAPER, DroNet, FADNet
+from silo.models.dronet import DRONET_PARAMS_200, FADNET_PARAMS_PAPER, DroNet, FADNet, Recipe
 from silo.models.inception import INCEPTION_V3_PARAMS_PAPER, InceptionV3
 from silo.models.mobilenet import MOBILENET_V2_PARAMS_PAPER, MobileNetV2
 from silo.models.vgg import VGG16, VGG16_PARAMS_PAPER
@@ -32,11 +32,19 @@ PAPER_PARAMS: dict[str, int] = {
 }
 
 
-def build_model(name: str, image_size: int = 200) -> nn.Module:
+RECIPE_MODELS = ("dronet", "fadnet")
+"""Models built from a :class:`Recipe` (input normalisation, init, padding); the others take none."""
+
+
+def build_model(name: str, image_size: int = 200, recipe: Recipe | None = None) -> nn.Module:
     try:
         factory = MODELS[name]
     except KeyError:
         raise ValueError(f"unknown model {name!r}; choose one of {sorted(MODELS)}") from None
+    if name in RECIPE_MODELS:
+        return factory(image_size, recipe=recipe or Recipe())
+    if recipe is not None and recipe != Recipe():
+        raise ValueError(f"model {name!r} has no recipe options ({recipe}); they apply to {list(RECIPE_MODELS)}")
     return factory(image_size)
 
 
@@ -44,4 +52,5 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-__all__ = ["MODELS", "PAPER_PARAMS", "build_model", "count_parameters", "DroNet", "FADNet"]
+__all__ = ["MODELS", "PAPER_PARAMS", "RECIPE_MODELS", "build_model", "count_parameters", "DroNet", "FADNet",
+           "Recipe"]

@@ -8,11 +8,70 @@ Linear(., 1). At 200x200 the flattened features are 128x7x7 = 6272 and the model
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 DRONET_PARAMS_200 = 314_657
 FADNET_PARAMS_PAPER = 317_729
+
+INPUT_NORMS = ("unit", "reference")
+CONV_INITS = ("kaiming", "default")
+HEAD_INITS = ("zero", "default")
+CONV_PADDINGS = ("symmetric", "same")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How the ResNet-8 family is built; none of it changes a parameter's name or shape.
+
+    The defaults are fedcdl's; ``REFERENCE_RECIPE`` is what the paper's code (aioz-ai/CDL) does:
+    - input_norm: "unit" x/255; "reference" ReLU((x/255 - 0.5) / 0.5), pixels below mid-grey become 0.
+    - conv_init: "kaiming" He-normal weights, zero biases; "default" PyTorch's own Conv2d init,
+      U(+-1/sqrt(fan_in)) for weights and biases, which is the reference's custom init.
+    - head_init: "zero" (the untrained model predicts 0); "default" nn.Linear's own init.
+    - conv_padding: "symmetric" (k // 2 on every side); "same" TensorFlow/Keras 'same', the odd
+      extra row and column at the bottom/right (at 200x200 only the stem differs).
+    """
+
+    input_norm: str = "unit"
+    conv_init: str = "kaiming"
+    head_init: str = "zero"
+    conv_padding: str = "symmetric"
+
+    def __post_init__(self) -> None:
+        for name, options in (("input_norm", INPUT_NORMS), ("conv_init", CONV_INITS), ("head_init", HEAD_INITS),
+                              ("conv_padding", CONV_PADDINGS)):
+            if getattr(self, name) not in options:
+                raise ValueError(f"{name}: {getattr(self, name)!r} is not one of {list(options)}")
+
+
+REFERENCE_RECIPE = Recipe(input_norm="reference", conv_init="default", head_init="default", conv_padding="same")
+
+
+class SameConv2d(nn.Conv2d):
+    """Conv2d with TensorFlow 'same' padding: output ceil(in / stride), the odd pixel padded last."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        pads = []
+        for size, kernel, stride in zip(reversed(x.shape[-2:]), reversed(self.kernel_size), reversed(self.stride)):
+            total = max((-(-size // stride) - 1) * stride + kernel - size, 0)
+            pads += [total // 2, total - total // 2]
+        return super().forward(F.pad(x, pads))
+
+
+def conv(in_channels: int, out_channels: int, kernel: int, stride: int, recipe: Recipe) -> nn.Conv2d:
+    """One trunk convolution: padded per the recipe and initialised per the recipe."""
+    if recipe.conv_padding == "same":
+        layer: nn.Conv2d = SameConv2d(in_channels, out_channels, kernel, stride=stride, padding=0)
+    else:
+        layer = nn.Conv2d(in_channels, out_channels, kernel, stride=stride, padding=kernel // 2)
+    if recipe.conv_init == "kaiming":
+        nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+        nn.init.zeros_(layer.bias)
+    return layer
 
 
 def _stage_out(size: int) -> int:
@@ -41,16 +100,13 @@ def trunk_sizes(image_size: int) -> list[int]:
 class ResidualStage(nn.Module):
     """BN-ReLU-conv3x3/2-BN-ReLU-conv3x3 with a 1x1/2 shortcut (DroNet's residual block)."""
 
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+    def __init__(self, in_channels: int, out_channels: int, recipe: Recipe = Recipe()) -> None:
         super().__init__()
         self.bn1 = nn.BatchNorm2d(in_channels)
-        self.conv1 = nn.Conv2d(in_channels, out_channels, 3, stride=2, padding=1)
+        self.conv1 = conv(in_channels, out_channels, 3, 2, recipe)
         self.bn2 = nn.BatchNorm2d(out_channels)
-        self.conv2 = nn.Conv2d(out_channels, out_channels, 3, stride=1, padding=1)
-        self.shortcut = nn.Conv2d(in_channels, out_channels, 1, stride=2)
-        for conv in (self.conv1, self.conv2, self.shortcut):
-            nn.init.kaiming_normal_(conv.weight, nonlinearity="relu")
-            nn.init.zeros_(conv.bias)
+        self.conv2 = conv(out_channels, out_channels, 3, 1, recipe)
+        self.shortcut = conv(in_channels, out_channels, 1, 2, recipe)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.conv1(torch.relu(self.bn1(x)))
@@ -58,38 +114,40 @@ class ResidualStage(nn.Module):
         return y + self.shortcut(x)
 
 
-def normalise(images: torch.Tensor) -> torch.Tensor:
-    """uint8 [0, 255] -> float [0, 1]; float input is taken as already normalised."""
-    if images.dtype == torch.uint8:
-        return images.float().mul_(1.0 / 255.0)
-    return images
+def normalise(images: torch.Tensor, input_norm: str = "unit") -> torch.Tensor:
+    """uint8 [0, 255] -> float [0, 1] (see Recipe.input_norm); float input is taken as already normalised."""
+    if images.dtype != torch.uint8:
+        return images
+    if input_norm == "reference":
+        return torch.relu(images.float().mul_(2.0 / 255.0).sub_(1.0))
+    return images.float().mul_(1.0 / 255.0)
 
 
 class DroNet(nn.Module):
     """ResNet-8 steering regressor; ``forward`` returns shape (batch,) raw steering."""
 
-    def __init__(self, image_size: int = 200, dropout: float = 0.5) -> None:
+    def __init__(self, image_size: int = 200, dropout: float = 0.5, recipe: Recipe = Recipe()) -> None:
         super().__init__()
         self.image_size = image_size
+        self.recipe = recipe
         sizes = trunk_sizes(image_size)
-        self.stem = nn.Conv2d(1, 32, 5, stride=2, padding=2)
-        nn.init.kaiming_normal_(self.stem.weight, nonlinearity="relu")
-        nn.init.zeros_(self.stem.bias)
+        self.stem = conv(1, 32, 5, 2, recipe)
         self.pool = nn.MaxPool2d(3, stride=2)
-        self.stage1 = ResidualStage(32, 32)
-        self.stage2 = ResidualStage(32, 64)
-        self.stage3 = ResidualStage(64, 128)
+        self.stage1 = ResidualStage(32, 32, recipe)
+        self.stage2 = ResidualStage(32, 64, recipe)
+        self.stage3 = ResidualStage(64, 128, recipe)
         self.feature_size = 128 * sizes[-1] * sizes[-1]
         self.dropout = nn.Dropout(dropout)
         self.head = nn.Linear(self.feature_size, 1)
-        # Zero-initialised regression head: the untrained model predicts 0 (straight ahead)
-        # instead of outputs of several units from 6272 un-normalised features; measured here
-        # it reaches the Constant baseline in ~20 steps instead of ~60 (CLL, 200x200, batch 32).
-        nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)
+        if recipe.head_init == "zero":
+            # Zero-initialised regression head: the untrained model predicts 0 (straight ahead)
+            # instead of outputs of several units from 6272 un-normalised features; measured here
+            # it reaches the Constant baseline in ~20 steps instead of ~60 (CLL, 200x200, batch 32).
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
-        x = self.pool(self.stem(normalise(images)))
+        x = self.pool(self.stem(normalise(images, self.recipe.input_norm)))
         return self.stage3(self.stage2(self.stage1(x)))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -107,8 +165,8 @@ class FADNet(DroNet):
     table, and none of the released code versions matches that figure.
     """
 
-    def __init__(self, image_size: int = 200, dropout: float = 0.5) -> None:
-        super().__init__(image_size, dropout)
+    def __init__(self, image_size: int = 200, dropout: float = 0.5, recipe: Recipe = Recipe()) -> None:
+        super().__init__(image_size, dropout, recipe)
         stem, pooled, s1, s2, s3 = trunk_sizes(image_size)
         self.support_stem = nn.Conv2d(32, 128, 1, stride=_stride_to(pooled, s3))
         self.support_stage1 = nn.Conv2d(32, 128, 1, stride=_stride_to(s1, s3))
@@ -116,7 +174,7 @@ class FADNet(DroNet):
         self._target = s3
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
-        x0 = self.pool(self.stem(normalise(images)))
+        x0 = self.pool(self.stem(normalise(images, self.recipe.input_norm)))
         x1 = self.stage1(x0)
         x2 = self.stage2(x1)
         x3 = self.stage3(x2)
