@@ -94,3 +94,22 @@ def test_the_observer_evaluates_with_the_silos_recipe(tmp_path, toy_dataset):
     same = evaluate_state(init_model("dronet", 32, 0, model_recipe(config.train)), state, ds.test())
     other = evaluate_state(init_model("dronet", 32, 0), state, ds.test())
     assert same.rmse == pytest.approx(summary["rmse"], abs=1e-6) and abs(other.rmse - same.rmse) > 1e-6
+
+
+def test_run_flags_reach_the_run_config(tmp_path, gaia_tiny):
+    from typer.testing import CliRunner
+
+    from coordinator.cli import app
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["run", "--mode", "dfl", "--algo", "plain", "--bus", "memory", "--rounds", "1",
+                                      "--batch-size", "4", "--data", str(gaia_tiny), "--out", str(out),
+                                      "--input-norm", "reference", "--conv-init", "default", "--head-init", "default",
+                                      "--conv-padding", "same", "--label-step", "0.01"])
+    assert result.exit_code == 0, result.output
+    train = RunConfig.load(out / "config.toml").train
+    assert (train.input_norm, train.conv_init, train.head_init, train.conv_padding, train.label_step) == \
+        ("reference", "default", "default", "same", 0.01)
+    bad = CliRunner().invoke(app, ["run", "--bus", "memory", "--rounds", "1", "--data", str(gaia_tiny),
+                                   "--out", str(tmp_path / "bad"), "--input-norm", "imagenet"])
+    assert bad.exit_code != 0 and "input_norm" in bad.output
