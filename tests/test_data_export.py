@@ -36,7 +36,7 @@ def test_export_then_import_round_trips(cache_200, tmp_path):
         assert sorted(archive.files) == ["file_names", "ground_truths"]
         assert archive["ground_truths"].dtype == np.float32 and len(archive["file_names"]) == 6 + 3
         assert (tmp_path / "aioz" / str(archive["file_names"][0])).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    with np.load(network_dir / "train.npz", allow_pickle=False) as archive:
+    with np.load(network_dir / "train" / "train.npz", allow_pickle=False) as archive:
         assert len(archive["file_names"]) == 11 * 9
     source = open_dataset(cache_200)
 
