@@ -52,7 +52,8 @@ SETTING_OF_FLAG = {
     "eval_every": "eval_every", "eval_frames": "eval_frames", "deadline": "deadline_s", "codec": "codec",
     "zenoh_mode": "zenoh_mode", "router": "routers", "emulate_wan": "emulate_wan",
     "matcha_budget": "matcha_budget", "checkpoint_every": "checkpoint_every",
-    "precision": "precision", "memory_format": "memory_format",
+    "precision": "precision", "memory_format": "memory_format", "input_norm": "input_norm",
+    "conv_init": "conv_init", "head_init": "head_init", "conv_padding": "conv_padding", "label_step": "label_step",
 }
 
 

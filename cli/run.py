@@ -48,6 +48,15 @@ def run(
         "precision", "fp32 | bf16: forward pass in bf16 autocast (weights, loss, Adam, wire stay fp32)")),
     memory_format: Optional[str] = typer.Option(None, help=setting_help(
         "memory_format", "channels_last | contiguous layout of conv models and batches")),
+    input_norm: Optional[str] = typer.Option(None, help=setting_help(
+        "input_norm", "unit: x/255 | reference: ReLU((x/255-0.5)/0.5)")),
+    conv_init: Optional[str] = typer.Option(None, help=setting_help(
+        "conv_init", "kaiming | default: PyTorch's U(+-1/sqrt(fan_in))")),
+    head_init: Optional[str] = typer.Option(None, help=setting_help("head_init", "zero | default: nn.Linear's own")),
+    conv_padding: Optional[str] = typer.Option(None, help=setting_help(
+        "conv_padding", "symmetric | same (TensorFlow 'same')")),
+    label_step: Optional[float] = typer.Option(None, help=setting_help(
+        "label_step", "round training labels to multiples of this; 0: off")),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE (e.g. "
                                                                  "train.weight_decay=0, bus.mac=blake3); repeatable"),
     config: Optional[Path] = typer.Option(None, help="start from this config.toml: its values are kept, only the "

@@ -24,7 +24,7 @@ from torch import nn
 
 from runtime.settings import RunConfig, TrainConfig
 from silo import precision
-from silo.models import build_model
+from silo.models import Recipe, build_model
 from silo.objectives import Objective, objective_class
 
 
@@ -55,11 +55,24 @@ def configure_torch() -> None:
     warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
 
 
-def init_model(model: str, image_size: int, seed: int) -> nn.Module:
+def model_recipe(train: TrainConfig) -> Recipe:
+    """The [train] keys that say how DroNet/FADNet are built (input normalisation, init, padding)."""
+    return Recipe(input_norm=train.input_norm, conv_init=train.conv_init, head_init=train.head_init,
+                  conv_padding=train.conv_padding)
+
+
+def init_model(model: str, image_size: int, seed: int, recipe: Recipe | None = None) -> nn.Module:
     """The shared initial model: every silo and the server build the same one from ``seed``."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return build_model(model, image_size)
+        return build_model(model, image_size, recipe)
+
+
+def round_labels(labels: np.ndarray, step: float) -> np.ndarray:
+    """Labels rounded to multiples of ``step`` (half to even, as torch.round); step 0 leaves them as they are."""
+    if step <= 0:
+        return labels
+    return (np.round(labels.astype(np.float64) / step) * step).astype(np.float32)
 
 
 def exchanged_names(module: nn.Module) -> list[str]:
@@ -139,7 +152,7 @@ class LocalLearner:
         self.silo_id = silo_id
         self.split = train_split
         self.samples = len(train_split.labels)
-        self.backbone = init_model(config.model, image_size, config.seed)
+        self.backbone = init_model(config.model, image_size, config.seed, model_recipe(self.train_cfg))
         # precision hook (silo/precision.py): refuse what this device cannot run, lay out the model.
         self._device = precision.module_device(self.backbone)
         precision.check_precision(self.train_cfg.precision, self._device)
@@ -172,6 +185,7 @@ class LocalLearner:
         labels = np.asarray(self.split.labels[idx], dtype=np.float32)
         if not np.all(np.isfinite(labels)):
             raise ValueError(f"silo {self.silo_id}: non-finite steering label in batch {idx.tolist()[:8]}")
+        labels = round_labels(labels, self.train_cfg.label_step)
         return precision.prepare_batch(images, self._batch_format), torch.from_numpy(labels)  # precision hook
 
     def forward(self, module: nn.Module, images: torch.Tensor) -> torch.Tensor:

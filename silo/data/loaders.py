@@ -304,8 +304,8 @@ def partition(labels: np.ndarray, sources: np.ndarray, num_silos: int, method: s
               alpha: float = 0.5) -> list[np.ndarray]:
     """Indices (sorted) of each silo's frames.
 
-    source: whole sources per silo (more sources than silos: largest first onto the
-    emptiest silo); quantile: steering split into num_silos quantile bins, each bin dealt
+    source: whole sources per silo (as many sources as silos: source k is silo k; more
+    sources than silos: largest first onto the emptiest silo); quantile: steering split into num_silos quantile bins, each bin dealt
     to silos by Dirichlet(alpha) proportions (smaller alpha, more skew); iid: even deal.
     """
     n = len(labels)
@@ -314,12 +314,15 @@ def partition(labels: np.ndarray, sources: np.ndarray, num_silos: int, method: s
         unique, counts = np.unique(sources, return_counts=True)
         if len(unique) < num_silos:
             raise DataError(f"only {len(unique)} sources for {num_silos} silos; use --partition quantile or iid")
-        load = np.zeros(num_silos, np.int64)
-        owner = {}
-        for index in sorted(range(len(unique)), key=lambda k: (-counts[k], k)):
-            silo = int(np.argmin(load))
-            owner[int(unique[index])] = silo
-            load[silo] += counts[index]
+        if len(unique) == num_silos:  # one source a silo (AIOZ's <k>.npz): source k stays silo k
+            owner = {int(source): silo for silo, source in enumerate(unique)}
+        else:
+            load = np.zeros(num_silos, np.int64)
+            owner = {}
+            for index in sorted(range(len(unique)), key=lambda k: (-counts[k], k)):
+                silo = int(np.argmin(load))
+                owner[int(unique[index])] = silo
+                load[silo] += counts[index]
         silo_of = np.array([owner[int(s)] for s in sources], np.int64)
         return [np.nonzero(silo_of == silo)[0] for silo in range(num_silos)]
     if method == "iid":
