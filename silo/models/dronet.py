@@ -63,15 +63,19 @@ class SameConv2d(nn.Conv2d):
 
 
 def conv(in_channels: int, out_channels: int, kernel: int, stride: int, recipe: Recipe) -> nn.Conv2d:
-    """One trunk convolution: padded per the recipe and initialised per the recipe."""
+    """One trunk convolution, padded per the recipe (PyTorch's own init; see init_convs)."""
     if recipe.conv_padding == "same":
-        layer: nn.Conv2d = SameConv2d(in_channels, out_channels, kernel, stride=stride, padding=0)
-    else:
-        layer = nn.Conv2d(in_channels, out_channels, kernel, stride=stride, padding=kernel // 2)
+        return SameConv2d(in_channels, out_channels, kernel, stride=stride, padding=0)
+    return nn.Conv2d(in_channels, out_channels, kernel, stride=stride, padding=kernel // 2)
+
+
+def init_convs(recipe: Recipe, *layers: nn.Conv2d) -> None:
+    """Initialise per the recipe, after the layers are built: the RNG is drawn in the order it
+    always was, so a seed gives the weights it gave before the recipe existed."""
     if recipe.conv_init == "kaiming":
-        nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
-        nn.init.zeros_(layer.bias)
-    return layer
+        for layer in layers:
+            nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+            nn.init.zeros_(layer.bias)
 
 
 def _stage_out(size: int) -> int:
@@ -107,6 +111,7 @@ class ResidualStage(nn.Module):
         self.bn2 = nn.BatchNorm2d(out_channels)
         self.conv2 = conv(out_channels, out_channels, 3, 1, recipe)
         self.shortcut = conv(in_channels, out_channels, 1, 2, recipe)
+        init_convs(recipe, self.conv1, self.conv2, self.shortcut)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.conv1(torch.relu(self.bn1(x)))
@@ -132,6 +137,7 @@ class DroNet(nn.Module):
         self.recipe = recipe
         sizes = trunk_sizes(image_size)
         self.stem = conv(1, 32, 5, 2, recipe)
+        init_convs(recipe, self.stem)
         self.pool = nn.MaxPool2d(3, stride=2)
         self.stage1 = ResidualStage(32, 32, recipe)
         self.stage2 = ResidualStage(32, 64, recipe)
