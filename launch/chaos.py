@@ -34,7 +34,6 @@ from pathlib import Path
 from typing import Any
 
 from launch.launcher import FEDCDL
-from runtime.records import read_jsonl
 from runtime.rundir import RunDir
 
 
@@ -84,11 +83,8 @@ class Run:
             return {}
 
     def rows(self, name: str) -> list[dict]:
-        path = self.layout.records / f"{name}.jsonl"
-        try:
-            return read_jsonl(path)
-        except (FileNotFoundError, ValueError):
-            return []
+        """The record lines of ``name`` that parse (a torn line is counted by _measure)."""
+        return [row for row in map(_parse, _lines(self.layout.records / f"{name}.jsonl")) if row is not None]
 
     def rounds_done(self, name: str) -> int:
         return len(self.rows(name))
@@ -102,6 +98,21 @@ class Run:
             return True
         except ProcessLookupError:
             return False
+
+
+def _lines(path: Path) -> list[str]:
+    try:
+        return [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    except FileNotFoundError:
+        return []
+
+
+def _parse(line: str) -> dict | None:
+    try:
+        row = json.loads(line)
+    except ValueError:
+        return None
+    return row if isinstance(row, dict) and isinstance(row.get("round"), int) else None
 
 
 def _wait(predicate: Callable[[], bool], timeout_s: float, stop: threading.Event) -> bool:
@@ -284,14 +295,7 @@ def _measure(run: Run, silos: int, outcome: Outcome) -> None:
     outcome.survivors_finished = all(counts[i] == run.rounds for i in survivors)
     waits = [float(r.get("t_wait", 0.0)) for i in range(silos) for r in run.rows(f"silo-{i}")]
     outcome.longest_wait_s = max(waits, default=0.0)
-    lost = 0
-    for path in run.layout.records.glob("*.jsonl"):
-        lines = [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
-        for line in lines:
-            try:
-                json.loads(line)
-            except ValueError:
-                lost += 1
+    lost = sum(_parse(line) is None for path in run.layout.records.glob("*.jsonl") for line in _lines(path))
     recorded = {i: {r["round"] for r in run.rows(f"silo-{i}")} for i in range(silos)}
     for row in run.rows("coordinator"):
         lost += sum(1 for i in row.get("reported", []) if row["round"] not in recorded.get(i, set()))
