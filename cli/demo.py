@@ -16,9 +16,10 @@ from cli.common import console, one_line_errors, run_settings
 from cli.run import execute_and_report
 
 # 64 px frames make a local step ~10x cheaper than 200 px on this CPU, so 11 silo processes on
-# two cores can take enough steps in a few minutes to learn visibly (see the README's demo).
+# two cores take 100 rounds of u = 2 in about four minutes: enough to reach ~60 % of the
+# Constant baseline's RMSE (measured: README, "The two commands").
 DEMO = {"mode": "dfl", "algo": "cdl", "model": "dronet", "topology": "gaia", "overlay": "ring",
-        "bus.kind": "zenoh", "rounds": 120, "local_steps": 2, "eval_every": 10, "seed": 0}
+        "bus.kind": "zenoh", "rounds": 100, "local_steps": 2, "eval_every": 10, "seed": 0}
 DEMO_IMAGE_SIZE = 64
 PAPER = {**DEMO, "rounds": 40, "local_steps": 1, "eval_every": 5}
 PAPER_IMAGE_SIZE = 200
@@ -60,9 +61,11 @@ def print_cycle_lines(summary_path: Path) -> None:
     simulated = summary.get("cycle_time_ms_simulated")
     constant = (summary.get("baselines") or {}).get("constant", {}).get("rmse")
     if measured is not None:
-        console.print(f"cycle time, measured: {measured:,.1f} ms a round (mean over rounds) = per silo "
-                      f"compute {parts.get('compute_ms') or 0:,.1f} ms + communication "
-                      f"{parts.get('communication_ms') or 0:,.1f} ms + waiting {parts.get('waiting_ms') or 0:,.1f} ms")
+        compute, comm, wait = (parts.get(key) or 0.0 for key in ("compute_ms", "communication_ms", "waiting_ms"))
+        console.print(f"cycle time, measured: {measured:,.1f} ms a round (mean over rounds); per silo, mean: "
+                      f"compute {compute:,.1f} ms + communication {comm:,.1f} ms + waiting {wait:,.1f} ms, "
+                      f"and {measured - compute - comm - wait:,.1f} ms the silos are out of step (mixing, "
+                      f"records, checkpoints, the slowest silo's lag)")
     if simulated is not None:
         console.print(f"cycle time, simulated (delay model, Gaia ring, measured compute and message size): "
                       f"{simulated:,.1f} ms")
