@@ -171,7 +171,7 @@ class Coordinator:
         self.weights_inbox = self._weights_inbox()
         self.metrics_inbox = self.channel.inbox(keys.metrics_all(run), "metrics", expected_shapes={},
                                                 window_rounds=max(2, self.num_silos, self.config.rounds + 1))
-        self.liveness = Liveness(self.bus, run, self.num_silos)
+        self.liveness = Liveness(self.bus, run, self.num_silos, refresh_after_s=self.config.bus.lease_ms / 1e3)
         listen(self.channel, self.config.rounds, lambda roster: None, self._on_status)
         self.bus.declare_alive(keys.alive(run, "coordinator", "0"))
         self.bus.alive(keys.alive_all(run))  # start tracking every token of the run now

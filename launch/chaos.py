@@ -200,6 +200,7 @@ def run_scenario(scenario: Scenario, out: Path, data: Path, topology: str = "gai
     stop = threading.Event()
     started = time.monotonic()
     settings = _settings(topology, rounds, seed, data, scenario.settings)
+    out.parent.mkdir(parents=True, exist_ok=True)
     if scenario.by_hand:
         outcome.exit_status = _coordinator_restart(run, settings, rng, stop, timeout_s, outcome)
     else:

@@ -152,6 +152,7 @@ class Channel:
         start = self.clock()
         if isinstance(alive, Liveness):
             senders = set(senders) - alive.settled_dead()
+            alive = alive.polled()
         messages = inbox.wait(round_k, senders, deadline_s, alive=alive)
         held = self.hold_wan(messages.values()) if hold else 0.0
         return Gathered(messages, self.clock() - start, held, sum(m.nbytes for m in messages.values()))

@@ -29,7 +29,7 @@ class Liveness:
 
     def __init__(self, bus: Bus, run_id: str, silos: int,
                  on_return: Callable[[set[str]], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, refresh_after_s: float = 3.0) -> None:
         self.bus = bus
         self.run_id = run_id
         self.everyone = {keys.silo_name(i) for i in range(silos)}
@@ -38,6 +38,7 @@ class Liveness:
         self.out: dict[str, str] = {}  # declared out of the run: name -> why (absent | diverged)
         self.on_return = on_return  # called with the silos whose token came back since the last look
         self.clock = clock
+        self.refresh_after_s = refresh_after_s  # the lease: no live session's token is gone longer
         self._gone_since: dict[str, float] = {}
 
     def __call__(self) -> set[str]:
@@ -53,6 +54,21 @@ class Liveness:
         if returned and self.on_return is not None:
             self.on_return(returned)
         return current | (self.everyone - self.seen - set(self.out))
+
+    def polled(self) -> Callable[[], set[str]]:
+        """``self`` for one long wait: once the wait has lasted a lease, and every lease after,
+        the token view is re-read from the network first. A going-away event lost under load
+        (or a stale reply that put a token back) then costs a lease, not the whole deadline;
+        a live session's token is never missing from a fresh view, so nobody live is dropped."""
+        next_at = self.clock() + self.refresh_after_s
+
+        def poll() -> set[str]:
+            nonlocal next_at
+            if self.clock() >= next_at:
+                self.bus.refresh_alive(keys.alive_all(self.run_id), timeout_s=1.0)
+                next_at = self.clock() + self.refresh_after_s
+            return self()
+        return poll
 
     def declare_out(self, names: Iterable[str], why: str) -> None:
         """The run says these silos take no further part: never wait for them again."""

@@ -122,7 +122,8 @@ class SiloRole:
         """Subscribe first, then declare liveliness: a peer that sees our token can publish to us."""
         assert self.bus is not None, "connect() a bus before join()"
         run = self.config.run_id
-        self.liveness = Liveness(self.bus, run, self.config.silos, on_return=self._peers_returned)
+        self.liveness = Liveness(self.bus, run, self.config.silos, on_return=self._peers_returned,
+                                 refresh_after_s=self.config.bus.lease_ms / 1e3)
         self._subscribe()
         listen(self.channel, self.config.rounds, self._on_roster, self._on_status)
         self.bus.declare_alive(keys.alive(run, "silo", str(self.silo_id)))

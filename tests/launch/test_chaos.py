@@ -16,12 +16,12 @@ pytestmark = pytest.mark.process
 def test_kill_of_two_of_three_silos_leaves_the_survivor_finishing_every_round(triangle, tmp_path):
     gml, data = triangle
     scenario = Scenario("kill67", {"deadline_s": 20.0}, kill_share(0.67))
-    outcome = run_scenario(scenario, tmp_path / "run", data, str(gml), rounds=6, seed=1, timeout_s=240)
+    outcome = run_scenario(scenario, tmp_path / "chaos" / "run", data, str(gml), rounds=6, seed=1, timeout_s=240)  # parent made
     assert len(outcome.killed) == 2, outcome
     assert outcome.survivors_finished and outcome.survivor_rounds_min == 6, outcome
     assert outcome.lost_records == 0 and outcome.orphans == 0 and not outcome.timed_out, outcome
     assert outcome.passed
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    summary = json.loads((tmp_path / "chaos" / "run" / "summary.json").read_text())
     assert summary["status"] in ("degraded", "failed")  # two silos were killed: never "complete"
 
 

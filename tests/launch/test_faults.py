@@ -27,6 +27,24 @@ from proto.wire import Message, encode
 from runs_support import Processes, fedcdl, records, tiny_config, wait_for
 
 
+@contextlib.contextmanager
+def _launched(args: list[str]):
+    """`fedcdl ARGS` as a launcher process with its output captured; killed at the end if still running."""
+    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        yield launcher
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+
+
+def _plain_triangle(gml, data, out, rounds: int, *extra: str) -> list[str]:
+    return ["run", "--mode", "dfl", "--algo", "plain", "--topology", str(gml), "--rounds", str(rounds),
+            "--batch-size", "8", "--data", str(data), "--bus", "zenoh", *extra, "--out", str(out)]
+
+
 def _memory_hashes(config, tmp_path: Path) -> dict:
     """The same run on the in-memory bus: the clean reference."""
     import dataclasses
@@ -51,16 +69,12 @@ def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(gai
     args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", "gaia", "--overlay", "ring", "--rounds",
             str(rounds), "--batch-size", "8", "--data", str(gaia_tiny), "--bus", "zenoh", "--deadline", "20",
             "--out", str(out)]
-    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
+    with _launched(args) as launcher:
         wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
         pid = json.loads((out / "pids.json").read_text())[f"silo-{victim}"]
         wait_for(lambda: len(records(out, f"silo-{victim}")) >= kill_round, 180, f"round {kill_round}")
         os.kill(pid, signal.SIGKILL)
         output, _ = launcher.communicate(timeout=240)
-    finally:
-        launcher.kill()
     assert launcher.returncode != 0 and f"silo-{victim}" in output, seed_note  # the launcher names who failed
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failed"] == {f"silo-{victim}": "killed (signal 9)"}, seed_note
@@ -112,17 +126,11 @@ def test_a_silo_killed_during_start_up_is_absent_and_the_run_finishes(triangle, 
     longer sit in start-up for 10 minutes: the run finishes with it absent."""
     gml, data = triangle
     out = tmp_path / "run"
-    args = ["run", "--mode", "dfl", "--algo", "plain", "--topology", str(gml), "--rounds", "3", "--batch-size", "8",
-            "--data", str(data), "--bus", "zenoh", "--deadline", "30", "--set", "bus.join_deadline_s=600",
-            "--out", str(out)]
-    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True)
-    try:
+    with _launched(_plain_triangle(gml, data, out, 3, "--deadline", "30", "--set", "bus.join_deadline_s=600")) \
+            as launcher:
         wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
         os.kill(json.loads((out / "pids.json").read_text())["silo-2"], signal.SIGKILL)
         output, _ = launcher.communicate(timeout=240)
-    finally:
-        launcher.kill()
     summary = json.loads((out / "summary.json").read_text())
     assert launcher.returncode == 1 and "silo-2" in output, output
     assert summary["absent"] == [2] and summary["processes"]["silo-2"] == "killed (signal 9)"
@@ -136,17 +144,10 @@ def test_a_silo_stopped_for_good_is_stopped_as_hung_and_the_run_ends(triangle, t
     process and the run ends non-zero with a summary that says hung."""
     gml, data = triangle
     out = tmp_path / "run"
-    args = ["run", "--mode", "dfl", "--algo", "plain", "--topology", str(gml), "--rounds", "8", "--batch-size", "8",
-            "--data", str(data), "--bus", "zenoh", "--deadline", "4", "--set", "bus.lease_ms=1000",
-            "--out", str(out)]
-    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True)
-    try:
+    with _launched(_plain_triangle(gml, data, out, 8, "--deadline", "4", "--set", "bus.lease_ms=1000")) as launcher:
         wait_for(lambda: len(records(out, "silo-1")) >= 2, 180, "two rounds")
         os.kill(json.loads((out / "pids.json").read_text())["silo-1"], signal.SIGSTOP)
         output, _ = launcher.communicate(timeout=240)
-    finally:
-        launcher.kill()
     summary = json.loads((out / "summary.json").read_text())
     assert launcher.returncode == 1 and "silo-1: hung" in output, output
     assert summary["processes"]["silo-1"] == "hung" and summary["failed"]["silo-1"] == "hung"

@@ -114,6 +114,41 @@ def test_a_dead_peer_costs_its_grace_once():
     assert waited[-1] == set() and liveness.out == {"silo-2": "diverged"}
 
 
+
+class _StaleView:
+    """A bus whose token view missed a going-away event until it is re-read (as Zenoh's can
+    under load)."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.view, self.refreshes = inner, None, 0
+
+    def alive(self, key_expr: str) -> set[str]:
+        if self.view is None:
+            self.view = self.inner.alive(key_expr)
+        return set(self.view)
+
+    def refresh_alive(self, key_expr: str, timeout_s: float = 1.0) -> None:
+        self.refreshes += 1
+        self.view = self.inner.alive(key_expr)
+
+
+def test_a_lost_going_away_event_costs_a_lease_not_the_deadline():
+    hub = MemoryHub()
+    peer = hub.endpoint()
+    peer.declare_alive(keys.alive(RUN, "silo", "1"))
+    stale, clock = _StaleView(hub.endpoint()), FakeClock()
+    liveness = Liveness(stale, RUN, 2, clock=clock, refresh_after_s=3.0)
+    assert "silo-1" in liveness()
+    peer.close()  # gone; the view does not know
+    poll = liveness.polled()
+    clock.now += 2.9
+    assert "silo-1" in poll() and stale.refreshes == 0  # within a lease the view is trusted
+    clock.now += 0.1
+    assert "silo-1" not in poll() and stale.refreshes == 1 and "silo-1" in liveness.dead()
+    clock.now += 1.0
+    poll()
+    assert stale.refreshes == 1  # then once a lease, not at every poll
+
 def test_roster_and_status_travel_signed_on_the_control_stream():
     hub = MemoryHub()
     coordinator = Channel(hub.endpoint(), SECRET, RUN, keys.COORDINATOR)
