@@ -42,16 +42,18 @@ def chaos(
                                    timeout)
             outcomes.append(outcome)
             console.print(f"  {'[green]ok[/]' if outcome.passed else '[red]FAILED[/]'}: survivors "
-                          f"{outcome.survivor_rounds_min}-{outcome.survivor_rounds_max}/{rounds} rounds, longest "
+                          f"{outcome.survivor_rounds_min}-{outcome.survivor_rounds_max}/{rounds} rounds "
+                          f"({outcome.skipped_rounds} skipped), longest "
                           f"wait {outcome.longest_wait_s:.1f} s, lost records {outcome.lost_records}, exit "
                           f"{outcome.exit_status}, {outcome.wall_s:.0f} s")
         atomic_write_json(out / "chaos.json", [o.as_row() for o in outcomes])
     table = Table(title=f"chaos: DFL ring on {topology}, {rounds} rounds, seed {seed}")
-    for column in ("scenario", "killed", "survivors' rounds", "every survivor finished", "longest wait s",
+    for column in ("scenario", "killed", "survivors' rounds", "skipped", "every survivor finished", "longest wait s",
                    "lost records", "exit", "status", "orphans", "wall s", "verdict"):
         table.add_column(column)
     for o in outcomes:
         table.add_row(o.scenario, str(len(o.killed)), f"{o.survivor_rounds_min}-{o.survivor_rounds_max}",
+                      str(o.skipped_rounds),
                       "yes" if o.survivors_finished else "no", f"{o.longest_wait_s:.1f}", str(o.lost_records),
                       str(o.exit_status), o.status, str(o.orphans), f"{o.wall_s:.0f}",
                       "ok" if o.passed else "FAILED")

@@ -5,7 +5,8 @@ Each scenario starts a DFL run on the ring (Gaia by default, the built-in synthe
 in time. What it reports, from the run directory alone:
 
 - rounds completed: the fewest and the most rounds a surviving silo recorded (survivors:
-  silos not killed by the scenario), and whether every survivor recorded every round;
+  silos not killed by the scenario), whether every survivor reached the last round, and how
+  many rounds survivors skipped (a stopped silo that is continued jumps to its peers' round);
 - longest wait: the largest ``t_wait`` any silo recorded (s);
 - lost records: lines of any record file that do not parse (a torn write), plus every
   round the coordinator heard a silo report that the silo's own file lacks; must be 0;
@@ -48,7 +49,8 @@ class Outcome:
     killed: list[int] = field(default_factory=list)
     survivor_rounds_min: int = 0
     survivor_rounds_max: int = 0
-    survivors_finished: bool = False
+    survivors_finished: bool = False   # every survivor recorded the last round
+    skipped_rounds: int = 0            # rounds survivors did not record (stopped, then caught up)
     longest_wait_s: float = 0.0
     lost_records: int = 0
     exit_status: int | None = None
@@ -293,7 +295,8 @@ def _measure(run: Run, silos: int, outcome: Outcome) -> None:
     counts = {i: len({r["round"] for r in run.rows(f"silo-{i}")}) for i in range(silos)}
     done = [counts[i] for i in survivors] or [0]
     outcome.survivor_rounds_min, outcome.survivor_rounds_max = min(done), max(done)
-    outcome.survivors_finished = all(counts[i] == run.rounds for i in survivors)
+    outcome.survivors_finished = all(run.rounds - 1 in {r["round"] for r in run.rows(f"silo-{i}")} for i in survivors)
+    outcome.skipped_rounds = sum(run.rounds - counts[i] for i in survivors)
     waits = [float(r.get("t_wait", 0.0)) for i in range(silos) for r in run.rows(f"silo-{i}")]
     outcome.longest_wait_s = max(waits, default=0.0)
     lost = sum(_parse(line) is None for path in run.layout.records.glob("*.jsonl") for line in _lines(path))

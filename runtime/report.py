@@ -77,8 +77,13 @@ def run_status(finished_normally: bool, summary: dict[str, Any], failures: dict,
 
 
 def process_outcomes(config: RunConfig, failures: dict[str, dict[str, Any]], membership: dict[str, Any],
-                     completed: dict[str, int], finished_normally: bool) -> dict[str, str]:
-    """Every process of the run and how it ended: finished, absent, diverged, hung, killed, ..."""
+                     completed: dict[str, int], finished_normally: bool,
+                     last_round: dict[str, int] | None = None) -> dict[str, str]:
+    """Every process of the run and how it ended: finished, absent, diverged, hung, killed, ...
+
+    A silo that recorded the last round but not every round was away (stopped, or waiting out
+    lost messages) and caught up with its peers: it finished, with rounds skipped."""
+    last_round = last_round or {}
     out = {f"silo-{silo}": why for silo, why in (membership.get("out") or {}).items()}
     names = ["coordinator"] + [f"silo-{i}" for i in range(config.silos)] if config.mode != "cll" else ["trainer"]
     outcomes = {}
@@ -88,7 +93,10 @@ def process_outcomes(config: RunConfig, failures: dict[str, dict[str, Any]], mem
         elif name in out:
             outcomes[name] = out[name]
         elif name.startswith("silo-") and completed.get(name.split("-")[1], 0) < config.rounds:
-            outcomes[name] = f"stopped after {completed.get(name.split('-')[1], 0)} of {config.rounds} rounds"
+            done = completed.get(name.split("-")[1], 0)
+            outcomes[name] = (f"finished, {config.rounds - done} of {config.rounds} rounds skipped (caught up)"
+                              if last_round.get(name.split("-")[1]) == config.rounds - 1
+                              else f"stopped after {done} of {config.rounds} rounds")
         else:
             outcomes[name] = "finished" if finished_normally else "unknown"
     return outcomes
@@ -157,8 +165,9 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         "codec": config.train.codec,
         "bytes_per_round": bytes_per_round(coord_rows, silo_rows),
     }
+    last_round = {str(i): max((int(r["round"]) for r in rows), default=-1) for i, rows in silo_rows.items()}
     summary["processes"] = process_outcomes(config, failures, membership, summary["rounds_completed"],
-                                            finished_normally)
+                                            finished_normally, last_round)
     summary["status"] = run_status(finished_normally, summary, failures, membership)
     summary.update(meta.get("extra", {}))
     write_summary(run_dir, summary)

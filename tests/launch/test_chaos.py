@@ -18,7 +18,7 @@ def test_kill_of_two_of_three_silos_leaves_the_survivor_finishing_every_round(tr
     scenario = Scenario("kill67", {"deadline_s": 20.0}, kill_share(0.67))
     outcome = run_scenario(scenario, tmp_path / "chaos" / "run", data, str(gml), rounds=6, seed=1, timeout_s=240)  # parent made
     assert len(outcome.killed) == 2, outcome
-    assert outcome.survivors_finished and outcome.survivor_rounds_min == 6, outcome
+    assert outcome.survivors_finished and outcome.survivor_rounds_min == 6 and outcome.skipped_rounds == 0, outcome
     assert outcome.lost_records == 0 and outcome.orphans == 0 and not outcome.timed_out, outcome
     assert outcome.passed
     summary = json.loads((tmp_path / "chaos" / "run" / "summary.json").read_text())
@@ -48,4 +48,4 @@ def test_lost_records_are_counted(triangle, tmp_path):
     outcome = Outcome("probe", 0, 2, 2)
     _measure(Run(run_dir, 2), 2, outcome)
     assert outcome.lost_records == 2  # the torn line, and round 1 of silo 0
-    assert outcome.longest_wait_s == 0.5 and not outcome.survivors_finished
+    assert outcome.longest_wait_s == 0.5 and not outcome.survivors_finished and outcome.skipped_rounds == 1
