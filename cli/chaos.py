@@ -42,7 +42,7 @@ def chaos(
                                    timeout)
             outcomes.append(outcome)
             console.print(f"  {'[green]ok[/]' if outcome.passed else '[red]FAILED[/]'}: survivors "
-                          f"{outcome.survivor_rounds_min}-{outcome.survivor_rounds_max}/{rounds} rounds "
+                          f"{outcome.survivor_rounds_min}-{outcome.survivor_rounds_max}/{outcome.rounds} rounds "
                           f"({outcome.skipped_rounds} skipped), longest "
                           f"wait {outcome.longest_wait_s:.1f} s, lost records {outcome.lost_records}, exit "
                           f"{outcome.exit_status}, {outcome.wall_s:.0f} s")

@@ -164,6 +164,7 @@ class Scenario:
     settings: dict[str, Any] = field(default_factory=dict)   # run settings the scenario needs
     inject: Callable[..., None] | None = None
     by_hand: bool = False                                      # run the processes itself (no launcher)
+    min_rounds: int = 0    # a run at least this long, so the fault lands while the silos still train
 
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
@@ -172,7 +173,7 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("loss10", {"emulate_wan": True, "wan_loss": 0.1, "deadline_s": 3.0}),
     Scenario("loss50", {"emulate_wan": True, "wan_loss": 0.5, "deadline_s": 3.0}),
     Scenario("latency5s", {"emulate_wan": True, "wan_extra_latency_ms": 5000.0, "deadline_s": 30.0}),
-    Scenario("coordinator-restart", {"deadline_s": 20.0}, by_hand=True),
+    Scenario("coordinator-restart", {"deadline_s": 20.0}, by_hand=True, min_rounds=120),
     Scenario("kill-launcher", {"deadline_s": 20.0}, kill_launcher),
 )}
 
@@ -196,6 +197,7 @@ def run_scenario(scenario: Scenario, out: Path, data: Path, topology: str = "gai
     from launch.data import topology_silos
 
     silos = topology_silos(topology)
+    rounds = max(rounds, scenario.min_rounds)
     outcome = Outcome(scenario.name, seed, silos, rounds)
     run = Run(out, rounds)
     rng = random.Random(f"{scenario.name}/{seed}")
@@ -254,7 +256,7 @@ def _coordinator_restart(run: Run, settings: dict[str, Any], rng: random.Random,
     for i in range(topology_silos(settings["topology"])):
         start(f"silo-{i}", "silo", "--id", str(i))
     end = time.monotonic() + timeout_s
-    at_round = rng.randrange(1, max(2, run.rounds - 2))
+    at_round = rng.randrange(1, max(2, run.rounds // 12))  # early: the restart (~20 s) lands mid-run
     if _wait(lambda: run.rounds_done("coordinator") >= at_round, timeout_s, stop):
         run.procs["coordinator"].kill()
         run.procs["coordinator"].wait(timeout=10)
@@ -274,7 +276,9 @@ def _coordinator_restart(run: Run, settings: dict[str, Any], rng: random.Random,
 
 def _reap_orphans(run: Run) -> int:
     """Processes of the run still alive once it is over (killed here, counted)."""
-    time.sleep(1.0)  # PR_SET_PDEATHSIG and SIGTERM take a moment
+    from runtime.session import STOP_GRACE_S
+
+    time.sleep(STOP_GRACE_S + 1.0)  # PR_SET_PDEATHSIG's SIGTERM, then at most the stop grace
     alive = 0
     for name, pid in run.pids().items():
         if name == "launcher":

@@ -71,9 +71,19 @@ def build_run_overlay(config: RunConfig, exchanged_floats: int | None = None) ->
     return build_overlay(config.topology, name, **kwargs)
 
 
+STOP_GRACE_S = 4.0  # after SIGTERM, the most a process spends in its finally blocks
+
+
 def exit_on_sigterm() -> None:
-    """Turn SIGTERM into SystemExit, so every ``finally`` (closing the Zenoh session) runs."""
+    """Turn SIGTERM into SystemExit, so every ``finally`` (closing the Zenoh session) runs,
+    and exit hard if that has not ended the process within STOP_GRACE_S: a session close
+    stuck on peers that are going down too must not leave the process behind (after a killed
+    launcher nobody else would stop it)."""
     def stop(signum, _frame):
+        # The kernel's SIGALRM (default action: terminate) needs no Python thread and no GIL,
+        # which a close blocked inside the Zenoh binding may be holding.
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.alarm(int(STOP_GRACE_S))
         raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, stop)

@@ -183,6 +183,7 @@ def test_run_flags_override_the_config_file_and_default_to_it(tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
 
 
+@pytest.mark.slow  # ~40 s each; the bus is covered by test_zenoh_runs, the arithmetic by the memory runs above
 @pytest.mark.parametrize("precision_,memory_format", [("fp32", "contiguous"), ("bf16", "channels_last")])
 def test_zenoh_run_matches_the_in_memory_run_for_the_non_default_settings(triangle, tmp_path, precision_,
                                                                            memory_format):
