@@ -11,11 +11,13 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from coordinator.base import val_splits_of, write_run_facts
 from proto import keys
 from proto.bus import Bus
+from proto.control import closed_key, send_closed
 from proto.liveness import alive_silos
 from runtime.driver import drive
 from runtime.records import JsonlWriter, truncate_records
@@ -104,7 +106,9 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
               progress=lambda k, record: log.info("round %d: rmse %s cycle %.1f ms", k,
                                                   record.rmse if record.rmse is not None else record.curve_rmse,
                                                   record.cycle_time_ms))
-        await_silos_leaving(bus, config.run_id, config.bus.deadline_s + config.bus.lease_ms / 1e3 + LEAVE_MARGIN_S)
+        send_closed(coordinator.channel, config.rounds - 1)  # the silos may close their sessions now
+        await_silos_leaving(bus, config.run_id, config.bus.deadline_s + config.bus.lease_ms / 1e3 + LEAVE_MARGIN_S,
+                            resend=lambda: coordinator.channel.republish([closed_key(config.run_id)]))
         write_run_facts(layout, config, coordinator.model, dataset, time.perf_counter() - started,
                         backbone_hashes(layout, config.silos), coordinator.global_state)
         summary = finalize(layout)
@@ -119,15 +123,16 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
         bus.close()
 
 
-def await_silos_leaving(bus: Bus, run_id: str, timeout_s: float) -> None:
+def await_silos_leaving(bus: Bus, run_id: str, timeout_s: float, resend: Callable[[], None] = lambda: None) -> None:
     """Stay until every silo has closed its session (an SFL silo is then done with the final
-    global model). The token view is re-read every second, so one lost going-away event does
-    not keep us here for the whole timeout."""
+    global model). Every second the token view is re-read, so one lost going-away event does
+    not keep us here for the whole timeout, and ``resend`` runs (the closed word again)."""
     end = time.monotonic() + timeout_s
     next_refresh = time.monotonic() + 1.0
     while alive_silos(bus, run_id) and time.monotonic() < end:
         time.sleep(0.05)
         if time.monotonic() >= next_refresh:
+            resend()
             bus.refresh_alive(keys.alive_all(run_id), timeout_s=1.0)
             next_refresh = time.monotonic() + 1.0
 

@@ -11,6 +11,7 @@ to a :class:`proto.bus.Bus` through a :class:`proto.channel.Channel`. The DFL ro
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -110,6 +111,8 @@ class SiloRole:
         self.channel: Channel | None = None
         self.liveness: Liveness | None = None
         self.roster: Roster | None = None
+        self._closed_round = -1                # the coordinator's word: it has closed this round
+        self._closed = threading.Condition()
 
     # -- lifecycle -------------------------------------------------------------------------
     def connect(self, bus: Bus) -> None:
@@ -125,7 +128,7 @@ class SiloRole:
         self.liveness = Liveness(self.bus, run, self.config.silos, on_return=self._peers_returned,
                                  refresh_after_s=self.config.bus.lease_ms / 1e3)
         self._subscribe()
-        listen(self.channel, self.config.rounds, self._on_roster, self._on_status)
+        listen(self.channel, self.config.rounds, self._on_roster, self._on_status, self._on_closed)
         self.bus.declare_alive(keys.alive(run, "silo", str(self.silo_id)))
         self.bus.alive(keys.alive_all(run))  # start tracking every token of the run now, not mid-round
 
@@ -188,6 +191,25 @@ class SiloRole:
     def _on_roster(self, roster: Roster) -> None:
         self.roster = roster
         self.liveness.declare_out(roster.absent - {self.name}, "absent")
+
+    def _on_closed(self, round_k: int) -> None:
+        with self._closed:
+            self._closed_round = max(self._closed_round, round_k)
+            self._closed.notify_all()
+
+    def await_coordinator(self, last_round: int, timeout_s: float) -> bool:
+        """Before closing the session: wait until the coordinator says it closed ``last_round``
+        (it then holds our last weights and metrics), while its token is held, at most
+        ``timeout_s``. False when it never said so (gone, never there, or too slow)."""
+        token = keys.alive(self.config.run_id, "coordinator", "0")
+        end = time.monotonic() + timeout_s
+        with self._closed:
+            while self._closed_round < last_round:
+                remaining = end - time.monotonic()
+                if remaining <= 0 or token not in self.bus.alive(keys.alive_all(self.config.run_id)):
+                    return False
+                self._closed.wait(min(0.05, remaining))
+        return True
 
     def _on_status(self, sender: str, state: str, round_k: int) -> None:
         if sender != self.name:

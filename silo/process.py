@@ -28,6 +28,9 @@ log = logging.getLogger("fedcdl.silo")
 PREBUILT_OVERLAYS: dict[str, object] = {}
 
 
+COORDINATOR_CLOSE_MARGIN_S = 30.0  # past the last round's waits: the coordinator's final evaluation
+
+
 class StartupFailed(RuntimeError):
     """The silo could not join its run (config, data, session or peers); nothing was trained."""
 
@@ -125,6 +128,10 @@ def _run(role, bus, layout: RunDir, start_round: int, resume: bool) -> int:
         unfinished = role.leave(config.rounds - 1)
         if unfinished:
             log.warning("silo %d leaves before %s finished the last round", silo_id, sorted(unfinished))
+        # the coordinator's final evaluation needs our last messages: they may still be in flight
+        if not role.await_coordinator(config.rounds - 1, 2 * config.bus.deadline_s + config.bus.lease_ms / 1e3
+                                      + COORDINATOR_CLOSE_MARGIN_S):
+            log.info("silo %d leaves without the coordinator's word that the run is closed", silo_id)
         return 0
     finally:
         if writer is not None:
