@@ -165,3 +165,19 @@ def test_roster_and_status_travel_signed_on_the_control_stream():
     assert statuses == [("silo-2", "diverged", 3)]
     with pytest.raises(ValueError, match="unknown silo state"):
         send_status(silo, "tired", 1)
+
+
+def test_the_coordinators_closed_word_reaches_the_silos_and_nobody_else_can_send_it():
+    from proto.control import closed_key, send_closed
+
+    hub = MemoryHub()
+    coordinator = Channel(hub.endpoint(), SECRET, RUN, keys.COORDINATOR)
+    silo = Channel(hub.endpoint(), SECRET, RUN, "silo-2")
+    closed = []
+    listen(silo, 10, lambda roster: None, lambda *args: None, closed.append)
+    impostor = Channel(hub.endpoint(), SECRET, RUN, "silo-5")
+    impostor.send(closed_key(RUN), "ctl", 9, {}, meta={"topic": "closed"})
+    assert closed == []
+    send_closed(coordinator, 9)
+    coordinator.republish([closed_key(RUN)])  # re-sent while silos linger: harmless
+    assert closed == [9, 9]
