@@ -26,7 +26,6 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -250,10 +249,8 @@ def _coordinator_restart(run: Run, settings: dict[str, Any], rng: random.Random,
         run.procs[name] = subprocess.Popen([*FEDCDL, *args, "--run-dir", str(run.root)], stdout=log,
                                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
-    from launch.data import topology_silos
-
     start("coordinator", "coordinator")
-    for i in range(topology_silos(settings["topology"])):
+    for i in range(outcome.silos):
         start(f"silo-{i}", "silo", "--id", str(i))
     end = time.monotonic() + timeout_s
     at_round = rng.randrange(1, max(2, run.rounds // 12))  # early: the restart (~20 s) lands mid-run
@@ -296,15 +293,14 @@ def _reap_orphans(run: Run) -> int:
 
 def _measure(run: Run, silos: int, outcome: Outcome) -> None:
     survivors = [i for i in range(silos) if i not in outcome.killed]
-    counts = {i: len({r["round"] for r in run.rows(f"silo-{i}")}) for i in range(silos)}
-    done = [counts[i] for i in survivors] or [0]
+    rows = {i: run.rows(f"silo-{i}") for i in range(silos)}  # each record file read once
+    recorded = {i: {r["round"] for r in rows[i]} for i in range(silos)}
+    done = [len(recorded[i]) for i in survivors] or [0]
     outcome.survivor_rounds_min, outcome.survivor_rounds_max = min(done), max(done)
-    outcome.survivors_finished = all(run.rounds - 1 in {r["round"] for r in run.rows(f"silo-{i}")} for i in survivors)
-    outcome.skipped_rounds = sum(run.rounds - counts[i] for i in survivors)
-    waits = [float(r.get("t_wait", 0.0)) for i in range(silos) for r in run.rows(f"silo-{i}")]
-    outcome.longest_wait_s = max(waits, default=0.0)
+    outcome.survivors_finished = all(run.rounds - 1 in recorded[i] for i in survivors)
+    outcome.skipped_rounds = sum(run.rounds - len(recorded[i]) for i in survivors)
+    outcome.longest_wait_s = max((float(r.get("t_wait", 0.0)) for i in range(silos) for r in rows[i]), default=0.0)
     lost = sum(_parse(line) is None for path in run.layout.records.glob("*.jsonl") for line in _lines(path))
-    recorded = {i: {r["round"] for r in run.rows(f"silo-{i}")} for i in range(silos)}
     for row in run.rows("coordinator"):
         lost += sum(1 for i in row.get("reported", []) if row["round"] not in recorded.get(i, set()))
     outcome.lost_records = lost
