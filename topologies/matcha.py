@@ -13,7 +13,6 @@ scalar minimisation of a convex function, both deterministic.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 
 def misra_gries_colouring(num_nodes: int, edges: list[tuple[int, int]]) -> list[int]:
@@ -191,5 +190,7 @@ def mixing_weight(num_nodes: int, matchings: list[list[tuple[int, int]]], p: np.
     largest = float(np.max(np.linalg.eigvalsh(mean_laplacian)))
     if largest <= 0:
         return 0.0, rho(0.0)
+    from scipy.optimize import minimize_scalar  # here, not at import: it costs every process ~0.7 s of CPU
+
     result = minimize_scalar(rho, bounds=(0.0, 2.0 / largest), method="bounded", options={"xatol": 1e-10})
     return float(result.x), float(result.fun)
