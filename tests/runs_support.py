@@ -36,6 +36,20 @@ def summary_of(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
+def memory_twin(run: Path, twin: Path) -> dict:
+    """The run recorded in ``run`` (its config.toml, same run id and seed) again on the in-memory
+    bus, in this process; returns the twin's summary. In-process because pytest already holds
+    torch: a subprocess would pay its import again for nothing the comparison needs."""
+    from launch.runner import execute
+    from runtime.rundir import RunDir
+    from runtime.settings import RunConfig
+
+    config = RunConfig.load(run / "config.toml").with_overrides(**{"bus.kind": "memory", "bus.emulate_wan": False})
+    code, summary = execute(config, RunDir(twin), say=lambda *_: None)
+    assert code == 0, f"the in-memory twin of {run} exited {code}"
+    return summary
+
+
 def wait_for(predicate, timeout: float, what: str) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:

@@ -18,53 +18,64 @@ import psutil
 import pytest
 
 from proto.zenoh_bus import free_tcp_port
-from runs_support import ROUNDS, fedcdl, run_args, summary_of, triangle_gml, wait_for
+from runs_support import ROUNDS, fedcdl, memory_twin, run_args, summary_of, triangle_gml, wait_for
 
 
 
-def test_dfl_over_zenoh_matches_the_in_memory_run(gaia_tiny, tmp_path):
-    zenoh_run = fedcdl(*run_args(gaia_tiny, tmp_path / "zenoh", "dfl", "zenoh"))
+def _triangle_args(triangle, out: Path, mode: str, *extra: str) -> list[str]:
+    gml, data = triangle
+    args = run_args(data, out, mode, "zenoh", *extra)
+    args[args.index("--topology") + 1] = str(gml)
+    return args
+
+
+def _records(out: Path, name: str) -> list[dict]:
+    return [json.loads(line) for line in (out / "records" / f"{name}.jsonl").read_text().splitlines()]
+
+
+def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
+    """Peer mode, one process per silo: the same seed ends on the in-memory run's weights. Three
+    silos say what eleven would (the 11-silo Gaia run over Zenoh is test_compose's run-local)."""
+    zenoh_run = fedcdl(*_triangle_args(triangle, tmp_path / "zenoh", "dfl"))
     assert zenoh_run.returncode == 0, zenoh_run.stdout + zenoh_run.stderr
-    memory_run = fedcdl(*run_args(gaia_tiny, tmp_path / "memory", "dfl", "memory"))
-    assert memory_run.returncode == 0, memory_run.stdout + memory_run.stderr
-    z, m = summary_of(tmp_path / "zenoh"), summary_of(tmp_path / "memory")
+    z = summary_of(tmp_path / "zenoh")
+    m = memory_twin(tmp_path / "zenoh", tmp_path / "memory")
     assert z["bus"] == "zenoh" and m["bus"] == "memory"
-    assert len(z["backbone_hashes"]) == 11
+    assert len(z["backbone_hashes"]) == 3 and len(set(z["backbone_hashes"].values())) == 3
     assert z["backbone_hashes"] == m["backbone_hashes"]
     assert z["rmse"] == m["rmse"]
     assert z["missed_rounds_by_silo"] == {}
-    # every silo process wrote a record per round, with real bytes on the wire
-    for i in range(11):
-        rows = [json.loads(line) for line in (tmp_path / "zenoh" / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
+    # every silo process wrote a record per round, with real bytes on the wire from its ring predecessor
+    for i in range(3):
+        rows = _records(tmp_path / "zenoh", f"silo-{i}")
         assert [r["round"] for r in rows] == list(range(ROUNDS))
         assert all(r["bytes_tx"] > 100_000 and r["bytes_rx"] > 100_000 and len(r["heard"]) == 1 for r in rows)
     pids = json.loads((tmp_path / "zenoh" / "pids.json").read_text())
-    assert len({pid for name, pid in pids.items() if name != "launcher"}) == 12
+    assert len({pid for name, pid in pids.items() if name != "launcher"}) == 4
     measured = z["cycle_time_ms_measured"]
     assert measured["count"] == ROUNDS and measured["mean"] > 0
     assert z["cycle_time_ms_simulated"] > 0
     assert set(z["cycle_time_breakdown_ms"]) == {"compute_ms", "communication_ms", "waiting_ms"}
 
 
-def test_sfl_through_a_router_matches_the_in_memory_run(gaia_tiny, tmp_path):
+def test_sfl_through_a_router_matches_the_in_memory_run(triangle, tmp_path):
     port = free_tcp_port()
     router = subprocess.Popen([sys.executable, "-m", "cli", "router", "--listen",
                                f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        zenoh_run = fedcdl(*run_args(gaia_tiny, tmp_path / "zenoh", "sfl", "zenoh", "--zenoh-mode", "client",
-                                     "--router", f"tcp/127.0.0.1:{port}"))
+        zenoh_run = fedcdl(*_triangle_args(triangle, tmp_path / "zenoh", "sfl", "--zenoh-mode", "client",
+                                           "--router", f"tcp/127.0.0.1:{port}"))
         assert zenoh_run.returncode == 0, zenoh_run.stdout + zenoh_run.stderr
     finally:
         router.terminate()
         router.wait(timeout=10)
-    memory_run = fedcdl(*run_args(gaia_tiny, tmp_path / "memory", "sfl", "memory"))
-    assert memory_run.returncode == 0, memory_run.stdout + memory_run.stderr
-    z, m = summary_of(tmp_path / "zenoh"), summary_of(tmp_path / "memory")
+    z = summary_of(tmp_path / "zenoh")
+    m = memory_twin(tmp_path / "zenoh", tmp_path / "memory")
     assert z["backbone_hashes"] == m["backbone_hashes"]
     assert len(set(z["backbone_hashes"].values())) == 1  # every silo ends on the server's model
     assert z["global_hash"] == m["global_hash"]
-    coordinator_rows = (tmp_path / "zenoh" / "records" / "coordinator.jsonl").read_text().splitlines()
-    assert len(coordinator_rows) == ROUNDS and all(len(json.loads(r)["heard"]) == 11 for r in coordinator_rows)
+    coordinator_rows = _records(tmp_path / "zenoh", "coordinator")
+    assert len(coordinator_rows) == ROUNDS and all(len(r["heard"]) == 3 for r in coordinator_rows)
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL])
