@@ -319,7 +319,8 @@ def write_run_facts(layout: Any, config: RunConfig, model: Any, dataset: Any, wa
     save_arrays(layout.global_backbone, global_state,
                 {"model": config.model, "image_size": str(dataset.image_size), "run": config.run_id})
     write_run_meta(layout, {
-        "params": run_parameter_count(model, config.algo), "exchanged_floats": exchanged_float_count(model),
+        "params": run_parameter_count(model, config.algo),
+        "exchanged_floats": exchanged_float_count(model, config.algo),
         "wall_s": wall_s, "image_size": dataset.image_size, "test_frames": len(dataset.test().labels),
         "baselines": baselines(dataset), "backbone_hashes": backbone_hashes, "global_hash": state_hash(global_state),
     })

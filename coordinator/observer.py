@@ -10,6 +10,7 @@ from __future__ import annotations
 from coordinator.base import Coordinator, CoordinatorRecord
 from proto import keys
 from proto.inbox import Inbox
+from silo import exchange
 from silo.aggregate import average, state_hash
 from silo.learner import tensor_specs
 
@@ -17,9 +18,14 @@ from silo.learner import tensor_specs
 class DflObserver(Coordinator):
     """Decentralized FL: watches, never sends weights."""
 
+    @property
+    def _extra(self) -> dict:
+        """The extra tensors of the silos' messages (the tracker): accepted, never averaged."""
+        return exchange.extra_specs(self.config.algo, self.model)
+
     def _weights_inbox(self) -> Inbox:
         return self.channel.inbox(keys.weights_all(self.config.run_id), "weights",
-                                  expected_shapes=tensor_specs(self.model),
+                                  expected_shapes=exchange.with_extra(tensor_specs(self.model), self._extra),
                                   window_rounds=self.config.rounds + 1, admit_round=self.is_eval_round)
 
     def close_round(self, round_k: int, deadline_s: float | None = None) -> CoordinatorRecord:
@@ -35,7 +41,7 @@ class DflObserver(Coordinator):
                                       hold=False).messages
             record.bytes_rx = sum(m.nbytes for m in got.values())
             record.heard = sorted(keys.silo_id_of(s) for s in got)
-            states = {keys.silo_id_of(s): m.tensors for s, m in got.items()}
+            states = {keys.silo_id_of(s): exchange.split(m.tensors, self._extra)[0] for s, m in got.items()}
             record.t_wait = self.clock() - start
             if states:
                 start = self.clock()

@@ -71,7 +71,8 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
     try:
         overlay = None
         if config.mode == "sfl":  # the star, for --emulate-wan
-            overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0)))
+            overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0),
+                                                                      config.algo))
         coordinator = coordinator_role(config.mode)(config, bus, dataset.image_size, secret, dataset.test(),
                                                      overlay=overlay, val_splits=val_splits_of(dataset, config.silos),
                                                      checkpoints=layout.checkpoints("coordinator"))

@@ -19,6 +19,7 @@ from proto.inbox import Inbox
 from proto.wire import Message
 from silo.aggregate import state_hash
 from silo.base import robustness_of
+from silo import exchange
 from silo.compression import parameter_names, update_codec
 
 log = logging.getLogger("fedcdl.coordinator")
@@ -35,11 +36,16 @@ class SflServer(Coordinator):
         # created from global model 0, the seed-initialised one every silo holds
         self.codec = self.codec_spec.server(self.global_state, parameter_names(self.model),
                                             self.config.train.stc_sparsity, robustness_of(self.config))
+        # extra state beside the model (SCAFFOLD's c) and the server's rule for it; None: none
+        self.extra_specs = exchange.extra_specs(self.config.algo, self.model)
+        self.extra_rule = exchange.server_rule(self.config.algo, self.extra_specs, self.config.silos,
+                                               robustness_of(self.config))
         self._sent_bytes = 0
 
     def _weights_inbox(self) -> Inbox:
         return self.channel.inbox(keys.weights_all(self.config.run_id), "weights", lossy=True,
-                                  expected_shapes=self.codec_spec.wire_specs(self.model),
+                                  expected_shapes=exchange.with_extra(self.codec_spec.wire_specs(self.model),
+                                                                      self.extra_specs),
                                   window_rounds=max(2, self.num_silos), horizon_rounds=self.config.rounds + 1)
 
     def _transit_ms(self, sender: str) -> float:
@@ -65,6 +71,8 @@ class SflServer(Coordinator):
     def broadcast(self, round_k: int) -> int:
         """Publish global model ``round_k`` (through the codec: STAR sends D_k); returns its bytes."""
         tensors, meta = self.codec.broadcast_tensors(self.global_state)
+        if self.extra_rule is not None:
+            tensors = exchange.join(tensors, self.extra_rule.broadcast())
         sent = self.channel.send(keys.global_model(self.config.run_id), "global", round_k, dict(tensors),
                                  codec=self.codec_spec.name, meta=meta)
         return sent.nbytes
@@ -110,9 +118,12 @@ class SflServer(Coordinator):
         self.channel.hold_wan(got.values())
         record.t_wait = self.clock() - start
         start = self.clock()
-        updates = {keys.silo_id_of(s): m.tensors for s, m in got.items()}
+        parts = {keys.silo_id_of(s): exchange.split(m.tensors, self.extra_specs) for s, m in got.items()}
+        updates = {j: model for j, (model, _) in parts.items()}
         samples = {keys.silo_id_of(s): m.samples for s, m in got.items()}
         self.global_state = self.codec.aggregate(self.global_state, updates, samples)
+        if self.extra_rule is not None:
+            self.extra_rule.aggregate({j: extra for j, (_, extra) in parts.items()})
         record.t_aggregate = self.clock() - start
         record.bytes_rx = sum(m.nbytes for m in got.values())
         record.heard = sorted(updates)
@@ -133,7 +144,10 @@ class SflServer(Coordinator):
 
         from runtime.checkpoint import save_checkpoint
 
-        tensors = {name: torch.from_numpy(np.array(value)) for name, value in self.global_state.items()}
+        state = dict(self.global_state)
+        if self.extra_rule is not None:
+            state = exchange.join(state, self.extra_rule.state())  # SCAFFOLD: c with global model k+1
+        tensors = {name: torch.from_numpy(np.array(value)) for name, value in state.items()}
         keep = max(2, self.config.checkpoint_every + 1)  # a whole-run resume may go back to a silo checkpoint
         save_checkpoint(folder, round_k, tensors, {"role": "sfl-server", "run_id": self.config.run_id}, keep=keep)
 
@@ -148,9 +162,12 @@ class SflServer(Coordinator):
         if checkpoint is None:
             log.warning("no usable server checkpoint in %s, starting from round 0", folder)
             return 0
-        expected = set(self.global_state)
+        expected = set(self.global_state) | set(self.extra_specs if self.extra_rule is not None else ())
         if set(checkpoint.tensors) != expected:
-            raise ValueError(f"{checkpoint.path}: tensors do not match this run's model")
+            raise ValueError(f"{checkpoint.path}: tensors do not match this run's model"
+                             + (f" and {self.config.algo}'s server state" if self.extra_rule is not None else ""))
         self.global_state = {name: checkpoint.tensors[name].numpy() for name in self.global_state}
+        if self.extra_rule is not None:
+            self.extra_rule.load_state({name: checkpoint.tensors[name].numpy() for name in self.extra_specs})
         log.info("server resumed from %s", checkpoint.path)
         return checkpoint.round + 1

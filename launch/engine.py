@@ -48,7 +48,8 @@ def build_roles(config: RunConfig, dataset: Any, silo_record: Callable[[int, Any
     image_size = dataset.image_size
     secret = secrets.token_bytes(32)
     hub = MemoryHub()
-    overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, image_size, config.seed)))
+    model = init_model(config.model, image_size, config.seed)
+    overlay = build_run_overlay(config, exchanged_float_count(model, config.algo))
     silos = []
     for i in range(config.silos):
         on_record = None if silo_record is None else (lambda rec, i=i: silo_record(i, rec))

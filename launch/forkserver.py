@@ -63,7 +63,8 @@ def warm_up(run_dir: Path) -> None:
     layout = RunDir(run_dir)
     config = RunConfig.load(layout.config)
     dataset = open_dataset(config.data)
-    overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0)))
+    model = init_model(config.model, dataset.image_size, 0)
+    overlay = build_run_overlay(config, exchanged_float_count(model, config.algo))
     if overlay is not None:
         process.PREBUILT_OVERLAYS[str(layout.root)] = overlay
 

@@ -28,6 +28,7 @@ BUSES = ("memory", "zenoh")
 ZENOH_MODES = ("peer", "client")
 PRECISIONS = ("fp32", "bf16")                      # silo/precision.py runs them
 MEMORY_FORMATS = ("channels_last", "contiguous")
+OPTIMIZERS = ("adam", "sgd")                       # silo/learner.py builds them
 
 
 class ConfigError(ValueError):
@@ -60,6 +61,8 @@ class TrainConfig:
     head_init: str = "zero"           # zero | default: nn.Linear's own
     conv_padding: str = "symmetric"   # symmetric | same: TensorFlow 'same' (odd pixel at the bottom/right)
     label_step: float = 0.0           # round training labels to multiples of this (aioz-ai/CDL: 0.01); 0: off
+    # Methods against client drift (SCAFFOLD, gradient tracking: docs/METHODS.md)
+    optimizer: str = "adam"           # adam (the paper's) | sgd: plain SGD, no momentum (SCAFFOLD's, DSGT's own)
 
     def validate(self) -> None:
         _positive(self, "batch_size", "local_steps", "lr")
@@ -73,6 +76,7 @@ class TrainConfig:
         _choice(self, "head_init", ("zero", "default"))
         _choice(self, "conv_padding", ("symmetric", "same"))
         _non_negative(self, "label_step")
+        _choice(self, "optimizer", OPTIMIZERS)
         for name in ("beta", "beta_final"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"[train] {name}: must lie in [0, 1], got {getattr(self, name)!r}")

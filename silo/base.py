@@ -26,6 +26,7 @@ from proto.channel import Channel, EmulatedWan
 from proto.control import Roster, listen, send_status
 from proto.liveness import Liveness
 from runtime.settings import RunConfig
+from silo import exchange
 from silo.aggregate import Robustness, state_hash
 from silo.learner import LocalLearner, SplitLike
 
@@ -105,6 +106,7 @@ class SiloRole:
         self.clock = clock
         self.checkpoints = checkpoints  # folder of this silo's checkpoints; None: never checkpoint
         self.learner = LocalLearner(config, train_split, image_size, silo_id)
+        self.extra_specs = exchange.extra_specs(config.algo, self.learner.backbone)  # beside the backbone
         self.robustness = robustness_of(config)
         self.compute_slots: Any = None  # runtime.slots.ComputeSlots when the run caps concurrent compute
         self.bus: Bus | None = None
@@ -262,12 +264,14 @@ class SiloRole:
     def _publish_weights(self, round_k: int, record: RoundRecord,
                          encode: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None,
                          codec: str = "raw") -> None:
-        """Publish this round's backbone (through the update codec's ``encode`` where given)."""
+        """Publish this round's backbone (through the update codec's ``encode`` where given), with
+        the extra tensors the objective exchanges (silo/exchange.py) in the same message."""
         assert self.channel is not None
         start = self.clock()
         tensors = self.learner.backbone_arrays()
         if encode is not None:
             tensors = encode(tensors)
+        tensors = exchange.join(tensors, self.learner.objective.outgoing())
         prepare_s = self.clock() - start
         sent = self.channel.send(keys.weights(self.config.run_id, self.name), "weights", round_k, tensors,
                                  samples=self.learner.samples, codec=codec)

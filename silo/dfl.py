@@ -14,6 +14,7 @@ import numpy as np
 
 from proto import keys
 from proto.inbox import Inbox
+from silo import exchange
 from silo.aggregate import robust_mix
 from silo.learner import tensor_specs
 from silo.base import RoundRecord, SiloRole
@@ -59,7 +60,7 @@ class DflSilo(SiloRole):
         run, rounds = self.config.run_id, self.config.rounds
         self.weights_inbox = self.channel.inbox(
             [keys.weights(run, keys.silo_name(j)) for j in self.sources()], "weights", lossy=True,
-            expected_shapes=tensor_specs(self.learner.backbone),
+            expected_shapes=exchange.with_extra(tensor_specs(self.learner.backbone), self.extra_specs),
             window_rounds=max(2, self.config.silos), horizon_rounds=rounds + 1)  # a ring neighbour may run ahead
         self.peer_metrics = self.channel.inbox(  # out-neighbours' progress, for leave()
             [keys.metrics(run, name) for name in sorted(self._out_neighbours())], "metrics", expected_shapes={},
@@ -113,10 +114,16 @@ class DflSilo(SiloRole):
         arrived = gathered.messages
         record.t_wait = gathered.t_wait
         start = self.clock()
-        received = {keys.silo_id_of(sender): msg.tensors for sender, msg in arrived.items()}
+        parts = {keys.silo_id_of(sender): exchange.split(msg.tensors, self.extra_specs)
+                 for sender, msg in arrived.items()}
+        received = {j: model for j, (model, _) in parts.items()}
         record.bytes_rx = gathered.nbytes
         self.learner.load_backbone(robust_mix(self.silo_id, row, self.learner.backbone_arrays(), received,
                                                self.robustness))
+        if self.extra_specs:  # the tracker: the same row of A(k), the same missing-mass rule, the same aggregator
+            extras = {j: extra for j, (_, extra) in parts.items()}
+            self.learner.objective.incoming(robust_mix(self.silo_id, row, self.learner.objective.outgoing(),
+                                                       extras, self.robustness))
         record.t_mix = self.clock() - start
         alive = self.liveness() if wanted - set(arrived) else set()
         record.heard = sorted(received)

@@ -159,16 +159,21 @@ class LocalLearner:
         self._batch_format = precision.memory_format_of(
             precision.prepare_model(self.backbone, self.train_cfg.memory_format))
         self.sub_network = copy.deepcopy(self.backbone) if objective.siamese else None
-        self.backbone_opt = self._adam(self.backbone)
-        self.sub_opt = self._adam(self.sub_network) if self.sub_network is not None else None
+        self.backbone_opt = self._optimiser(self.backbone)
+        self.sub_opt = self._optimiser(self.sub_network) if self.sub_network is not None else None
         self.sampler = BatchSampler(self.samples, self.train_cfg.batch_size, (config.seed, silo_id, 17))
         gen = torch.Generator().manual_seed(int(np.random.SeedSequence([config.seed, silo_id, 29]).generate_state(1)[0]))
         self._rng_state = gen.get_state()
         self.objective: Objective = objective(self)
         self.steps_done = 0
 
-    def _adam(self, module: nn.Module) -> torch.optim.Optimizer:
-        return torch.optim.Adam(module.parameters(), lr=self.train_cfg.lr, weight_decay=self.train_cfg.weight_decay)
+    def _optimiser(self, module: nn.Module) -> torch.optim.Optimizer:
+        """Adam (the paper's), or plain SGD (``[train] optimizer = "sgd"``: no momentum, SCAFFOLD's
+        and DSGT's own setting)."""
+        cfg = self.train_cfg
+        if cfg.optimizer == "sgd":
+            return torch.optim.SGD(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        return torch.optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     @contextlib.contextmanager
     def _own_rng(self) -> Iterator[None]:
@@ -206,6 +211,7 @@ class LocalLearner:
                 images, labels = self._batch()
                 for key, value in self.objective.step(self, images, labels, round_k).items():
                     totals[key] = totals.get(key, 0.0) + value
+        self.objective.local_steps_done(self, round_k, steps)
         self.steps_done += steps
         return {key: value / max(1, steps) for key, value in totals.items()}
 
@@ -224,7 +230,9 @@ class LocalLearner:
             meta[f"{prefix}/param_groups"] = state["param_groups"]
             for index, slots in state["state"].items():
                 for slot, value in slots.items():
-                    tensors[f"{prefix}/{index}/{slot}"] = torch.as_tensor(value)
+                    if value is not None:  # SGD without momentum keeps momentum_buffer None
+                        tensors[f"{prefix}/{index}/{slot}"] = torch.as_tensor(value)
+        tensors.update({f"objective/{name}": value for name, value in self.objective.state_tensors().items()})
         return tensors, meta
 
     def restore_state(self, tensors: Mapping[str, torch.Tensor], meta: Mapping) -> None:
@@ -248,6 +256,12 @@ class LocalLearner:
                     _, index, slot = name.split("/", 2)
                     state.setdefault(int(index), {})[slot] = value
             opt.load_state_dict({"state": state, "param_groups": meta[f"{prefix}/param_groups"]})
+        own = {name[len("objective/"):]: value for name, value in tensors.items() if name.startswith("objective/")}
+        if own or self.objective.state_tensors():
+            try:
+                self.objective.load_state_tensors(own)
+            except KeyError as err:
+                raise ValueError(f"checkpoint lacks the {self.algo} objective's state {err}") from None
         self._rng_state = tensors["rng"].clone()
         self.sampler.load_state(meta["sampler"])
         self.steps_done = int(meta["steps_done"])
@@ -279,7 +293,10 @@ def run_parameter_count(model: nn.Module, algo: str) -> int:
     return per_network * (2 if objective_class(algo).siamese else 1)
 
 
-def exchanged_float_count(model: nn.Module) -> int:
-    """Floats that travel per message: parameters plus BN running statistics."""
+def exchanged_float_count(model: nn.Module, algo: str = "plain") -> int:
+    """Floats that travel per message: parameters plus BN running statistics, plus the extra
+    state the run's objective exchanges (SCAFFOLD's control variates, the tracker)."""
     state = model.state_dict()
-    return sum(int(state[name].numel()) for name in exchanged_names(model))
+    extra = objective_class(algo).extra_specs(model)
+    return sum(int(state[name].numel()) for name in exchanged_names(model)) + \
+        sum(int(np.prod(shape)) for _, shape in extra.values())

@@ -83,7 +83,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
     dataset = open_dataset(config.data)
     phase("data")
     overlay = PREBUILT_OVERLAYS.get(str(layout.root)) or \
-        build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0)))
+        build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0), config.algo))
     phase("overlay")
     role = silo_role(config.mode)(config, silo_id, dataset.train(silo_id), dataset.image_size, secret, overlay,
                                   checkpoints=layout.checkpoints(f"silo-{silo_id}"))

@@ -41,6 +41,14 @@ def check_methods(config) -> None:
     if config.train.aggregator != "mean" and config.train.codec != "raw":
         raise ConfigError(f"[train] aggregator: {config.train.aggregator!r} needs whole updates; "
                           f"codec {config.train.codec!r} sends compressed deltas")
+    # methods that exchange extra state (SCAFFOLD, gradient tracking) fit one mode and whole messages
+    objective = OBJECTIVES[config.algo]
+    if config.mode not in objective.modes:
+        raise ConfigError(f"[run] algo: {config.algo!r} runs in mode {' or '.join(objective.modes)}, "
+                          f"not {config.mode}")
+    if objective.extra_state and config.train.codec != "raw":
+        raise ConfigError(f"[train] codec: {config.train.codec!r} would ternarise {config.algo}'s "
+                          f"{objective.extra_state} tensors; use codec raw")
     if config.train.codec != "raw" and config.mode != "sfl":
         raise ConfigError(f"[train] codec: {config.train.codec!r} compresses server-based FL's updates "
                           f"(STAR): use mode sfl, not {config.mode}")

@@ -13,6 +13,7 @@ import time
 from proto import keys
 from proto.inbox import Inbox
 from proto.wire import Message
+from silo import exchange
 from silo.compression import parameter_names, update_codec
 from silo.base import RoundRecord, SiloRole
 
@@ -37,7 +38,9 @@ class SflSilo(SiloRole):
 
     def _subscribe(self) -> None:
         self.global_inbox = self.channel.inbox(keys.global_model(self.config.run_id), "global",
-                                               expected_shapes=self.codec_spec.wire_specs(self.learner.backbone),
+                                               expected_shapes=exchange.with_extra(
+                                                   self.codec_spec.wire_specs(self.learner.backbone),
+                                                   self.extra_specs),
                                                allowed_senders={keys.COORDINATOR}, sender_in_key=False,
                                                horizon_rounds=self.config.rounds + 1)
 
@@ -111,10 +114,14 @@ class SflSilo(SiloRole):
                                    f"within {max(deadline_s, STALL_S):.0f} s")
 
     def _global_from(self, message: Message):
-        """The global model a ``global`` message carries, through the run's update codec."""
+        """The global model a ``global`` message carries, through the run's update codec; its
+        extra tensors (SCAFFOLD's c) go to the objective."""
         if message.codec != self.codec_spec.name:
             raise ValueError(f"{self.name}: a {self.codec_spec.name!r} run got a {message.codec!r} global message")
-        return self.codec.receive_global(message.tensors, message.meta)
+        model, extra = exchange.split(message.tensors, self.extra_specs)
+        if extra:
+            self.learner.objective.incoming(extra)
+        return self.codec.receive_global(model, message.meta)
 
     def finish(self, rounds: int, deadline_s: float | None = None) -> None:
         """Take the last global model so the silo ends on the server's weights."""
