@@ -133,3 +133,27 @@ def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, 
     assert checked == 3 * (ROUNDS - 1)
     summary = summary_of(out)
     assert summary["cycle_time_ms_measured"]["p50"] > 1200 and summary["cycle_time_ms_simulated"] > 1200
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("mode, algo", [("sfl", "scaffold"), ("dfl", "tracking")])
+def test_methods_with_extra_state_over_zenoh_match_the_in_memory_run(triangle, tmp_path, mode, algo):
+    """SCAFFOLD's control variates and the tracker travel in the same messages over real Zenoh
+    processes: the same seed ends on the same backbones as on the memory bus, and each message
+    carries about twice the backbone's bytes."""
+    gml, data = triangle
+    summaries = {}
+    for bus in ("zenoh", "memory"):
+        args = run_args(data, tmp_path / bus, mode, bus)
+        args[args.index("--algo") + 1] = algo
+        args[args.index("--topology") + 1] = str(gml)
+        args[args.index("--rounds") + 1] = "2"
+        result = fedcdl(*args)
+        assert result.returncode == 0, result.stdout + result.stderr
+        summaries[bus] = summary_of(tmp_path / bus)
+    z, m = summaries["zenoh"], summaries["memory"]
+    assert len(z["backbone_hashes"]) == 3
+    assert z["backbone_hashes"] == m["backbone_hashes"]
+    assert z["global_hash"] == m["global_hash"] and z["rmse"] == m["rmse"]
+    assert z["missed_rounds_by_silo"] == {}
+    assert z["bytes_per_round"]["silo_tx"] > 8 * (z["exchanged_floats"] // 2 - 1000)  # model + extra, float32
