@@ -13,7 +13,8 @@ from cli.common import (RoundProgress, console, given_settings, one_line_errors,
 
 def run(
     mode: Optional[str] = typer.Option(None, help=setting_help("mode", "cll | sfl | dfl")),
-    algo: Optional[str] = typer.Option(None, help=setting_help("algo", "local objective: plain | fedprox | cdl | scaffold (sfl) | tracking (dfl)")),
+    algo: Optional[str] = typer.Option(None, help=setting_help(
+        "algo", "local objective: plain | fedprox | cdl | scaffold (sfl) | tracking (dfl)")),
     model: Optional[str] = typer.Option(None, help=setting_help("model", "backbone: dronet | fadnet | ...")),
     topology: Optional[str] = typer.Option(None, help=setting_help("topology", "underlay: gaia, amazon_us (nws), "
                                                                                "exodus, ... or a .gml path")),

@@ -294,3 +294,19 @@ def test_a_scaffold_round_sends_the_control_variates_beside_the_model(toy3, tmp_
         assert 4 * params <= extra <= 4 * params + 64 * tensors, side
     assert 1.95 < scaffold["silo_tx"] / plain["silo_tx"] < 2.0
     assert summaries["scaffold"]["exchanged_floats"] == summaries["plain"]["exchanged_floats"] + params
+
+
+def test_round_zero_of_each_method_is_its_plain_counterparts_bit_for_bit(toy3, tmp_path: Path):
+    """c = c_i = 0 and y = g_old = 0 at the start: the first round's corrections are zero."""
+    from launch.engine import run_memory
+    from runtime.rundir import RunDir
+
+    for mode, algo in (("sfl", "scaffold"), ("dfl", "tracking")):
+        hashes = []
+        for name in ("plain", algo):
+            config = RunConfig().with_overrides(run_id=name, topology="gaia", silos=3, rounds=1, seed=1,
+                                                batch_size=4, mode=mode, algo=name)
+            layout = RunDir(tmp_path / mode / name).create()
+            config.save(layout.config)
+            hashes.append(run_memory(config, layout, dataset=toy3)["backbone_hashes"])
+        assert hashes[0] == hashes[1], mode
