@@ -163,6 +163,7 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         "per_silo_rmse_std": last_scored.get("per_silo_rmse_std"),
         "per_silo_rmse_range": last_scored.get("per_silo_rmse_range"),
         "codec": config.train.codec,
+        "optimizer": config.train.optimizer,  # adam | sgd (SCAFFOLD / tracking's literal setting)
         "bytes_per_round": bytes_per_round(coord_rows, silo_rows),
     }
     last_round = {str(i): max((int(r["round"]) for r in rows), default=-1) for i, rows in silo_rows.items()}

@@ -294,6 +294,8 @@ def test_a_scaffold_round_sends_the_control_variates_beside_the_model(toy3, tmp_
         assert 4 * params <= extra <= 4 * params + 64 * tensors, side
     assert 1.95 < scaffold["silo_tx"] / plain["silo_tx"] < 2.0
     assert summaries["scaffold"]["exchanged_floats"] == summaries["plain"]["exchanged_floats"] + params
+    assert summaries["scaffold"]["optimizer"] == "adam" and summaries["scaffold"]["algo"] == "scaffold"
+    assert RunConfig.load(tmp_path / "scaffold" / "config.toml").train.optimizer == "adam"
 
 
 def test_round_zero_of_each_method_is_its_plain_counterparts_bit_for_bit(toy3, tmp_path: Path):
