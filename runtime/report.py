@@ -7,6 +7,7 @@ plots/*.png. Nothing in a summary is computed anywhere else.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ import numpy as np
 from runtime.rundir import RunDir, cycle_breakdown, percentiles, write_summary
 from runtime.settings import RunConfig
 from runtime.plots import save_png
-from runtime.storage import atomic_write_json
+from runtime.storage import atomic_write_bytes, atomic_write_json
 
 
 def run_meta_path(run_dir: RunDir) -> Path:
@@ -173,8 +174,23 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
     summary.update(meta.get("extra", {}))
     write_summary(run_dir, summary)
     if plots:
-        write_plots(run_dir, coord_rows, silo_rows, summary)
+        digest = plot_inputs_digest(coord_rows, silo_rows, summary)
+        stamp = run_dir.plots / PLOT_STAMP
+        if not (stamp.exists() and stamp.read_text().strip() == digest):
+            write_plots(run_dir, coord_rows, silo_rows, summary)
+            atomic_write_bytes(stamp, (digest + "\n").encode())
     return summary
+
+
+PLOT_STAMP = "inputs.sha256"  # plots/: the digest of what the PNGs beside it were drawn from
+
+
+def plot_inputs_digest(coord_rows: list[dict], silo_rows: dict[int, list[dict]], summary: dict[str, Any]) -> str:
+    """What the plots are drawn from: records and summary, less the process outcomes (the launcher
+    adds those after the coordinator has plotted). Same digest, same PNGs: they are not drawn twice."""
+    drawn = {k: v for k, v in summary.items() if k not in ("processes", "status")}
+    text = json.dumps([coord_rows, {str(k): v for k, v in silo_rows.items()}, drawn], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def curve_rows(coord_rows: list[dict]) -> list[dict]:

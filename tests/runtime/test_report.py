@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from runtime.report import process_outcomes, run_status
 from runtime.settings import RunConfig
 
@@ -32,3 +34,29 @@ def test_failures_and_membership_name_the_outcome_before_the_counts():
     assert run_status(True, clean, {}, {}) == "complete"
     skipped = {**clean, "processes": {**clean["processes"], "silo-1": "finished, 1 of 8 rounds skipped (caught up)"}}
     assert run_status(True, skipped, {}, {}) == "degraded"
+
+
+def test_plots_are_drawn_once_per_content_and_again_when_the_records_change(tmp_path, toy_dataset, monkeypatch):
+    """The coordinator and then the launcher finalize a run: the second call must not draw the
+    same PNGs again (seconds of CPU), but a changed record must be drawn."""
+    from launch.engine import run_memory
+    from runtime import report
+    from runtime.rundir import RunDir
+
+    layout = RunDir(tmp_path / "run").create()
+    config = RunConfig().with_overrides(run_id="plots", topology="gaia", silos=3, rounds=2, batch_size=4)
+    config.save(layout.config)
+    run_memory(config, layout, dataset=toy_dataset(silos=3, per_silo=8, size=32, test=8))
+    pngs = sorted(p.name for p in layout.plots.glob("*.png"))
+    assert pngs == ["convergence.png", "cycle_time.png", "per_silo.png"]
+    drawn = []
+    monkeypatch.setattr(report, "write_plots", lambda *args: drawn.append(args) or [])
+    report.finalize(layout)
+    assert drawn == []
+    assert json.loads(layout.summary.read_text())["status"] == "complete"  # the summary itself is rewritten
+    rows = layout.coordinator_records.read_text().splitlines()
+    first = json.loads(rows[0])
+    first["cycle_time_ms"] = 12345.0
+    layout.coordinator_records.write_text("\n".join([json.dumps(first), *rows[1:]]) + "\n")
+    report.finalize(layout)
+    assert len(drawn) == 1
