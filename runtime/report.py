@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -173,7 +174,7 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
     summary["status"] = run_status(finished_normally, summary, failures, membership)
     summary.update(meta.get("extra", {}))
     write_summary(run_dir, summary)
-    if plots:
+    if plots and os.environ.get("FEDCDL_PLOTS", "1") != "0":  # FEDCDL_PLOTS=0: no PNGs (the test suite)
         digest = plot_inputs_digest(coord_rows, silo_rows, summary)
         stamp = run_dir.plots / PLOT_STAMP
         if not (stamp.exists() and stamp.read_text().strip() == digest):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,10 @@ from runs_support import triangle_gml
 from silo.learner import ArraySplit, configure_torch
 
 configure_torch()
+# Runs in tests (and the processes they start, which inherit this) draw no PNGs: drawing costs a
+# second or two of CPU per run and the records are what tests read. tests/runtime/test_report.py
+# turns it back on where the plots are the subject.
+os.environ["FEDCDL_PLOTS"] = "0"
 
 
 def toy_split(n: int = 48, size: int = 32, seed: int = 0) -> ArraySplit:

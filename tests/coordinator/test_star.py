@@ -94,7 +94,8 @@ def test_a_seeded_star_run_is_deterministic(tmp_path, toy_dataset):
     assert a["per_silo_rmse"] == b["per_silo_rmse"]
 
 
-def test_the_per_silo_view_is_recorded(tmp_path, toy_dataset):
+def test_the_per_silo_view_is_recorded(tmp_path, toy_dataset, monkeypatch):
+    monkeypatch.setenv("FEDCDL_PLOTS", "1")  # the per-silo plot is part of the view
     ds = toy_dataset(silos=11, per_silo=16, size=32)
     run_dir, summary = _run(tmp_path, "v", _config("raw", rounds=2), ds)
     assert len(summary["per_silo_rmse"]) == 11 and all(np.isfinite(summary["per_silo_rmse"]))
