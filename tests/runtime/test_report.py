@@ -43,6 +43,7 @@ def test_plots_are_drawn_once_per_content_and_again_when_the_records_change(tmp_
     from runtime import report
     from runtime.rundir import RunDir
 
+    monkeypatch.setenv("FEDCDL_PLOTS", "1")
     layout = RunDir(tmp_path / "run").create()
     config = RunConfig().with_overrides(run_id="plots", topology="gaia", silos=3, rounds=2, batch_size=4)
     config.save(layout.config)
