@@ -146,25 +146,40 @@ def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, 
     assert summary["cycle_time_ms_measured"]["p50"] > 1200 and summary["cycle_time_ms_simulated"] > 1200
 
 
+# Each method family once through real processes, each run against its in-memory twin. Families
+# share a run where they combine (MATCHA's matchings, FADNet's model and the tracker in one DFL run;
+# STAR's codec with FedProx's objective in one SFL run): a run is ~5 interpreters of start-up.
+FAMILIES = {
+    "dfl-tracking-matcha-fadnet": ("dfl", "--algo", "tracking", "--overlay", "matcha", "--model", "fadnet"),
+    "sfl-scaffold": ("sfl", "--algo", "scaffold"),
+    "sfl-fedprox-star": ("sfl", "--algo", "fedprox", "--codec", "stc"),
+}
+
+
 @pytest.mark.process
-@pytest.mark.parametrize("mode, algo", [("sfl", "scaffold"), ("dfl", "tracking")])
-def test_methods_with_extra_state_over_zenoh_match_the_in_memory_run(triangle, tmp_path, mode, algo):
-    """SCAFFOLD's control variates and the tracker travel in the same messages over real Zenoh
-    processes: the same seed ends on the same backbones as on the memory bus, and each message
-    carries about twice the backbone's bytes."""
-    gml, data = triangle
-    summaries = {}
-    for bus in ("zenoh", "memory"):
-        args = run_args(data, tmp_path / bus, mode, bus)
-        args[args.index("--algo") + 1] = algo
-        args[args.index("--topology") + 1] = str(gml)
-        args[args.index("--rounds") + 1] = "2"
-        result = fedcdl(*args)
-        assert result.returncode == 0, result.stdout + result.stderr
-        summaries[bus] = summary_of(tmp_path / bus)
-    z, m = summaries["zenoh"], summaries["memory"]
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+def test_each_method_family_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, family):
+    """The same seed ends on the same backbones over real Zenoh processes as on the memory bus;
+    SCAFFOLD's control variates and the tracker travel in the same messages (about twice the
+    backbone's bytes)."""
+    mode, *flags = FAMILIES[family]
+    args = _triangle_args(triangle, tmp_path / "zenoh", mode)
+    for flag, value in zip(["--rounds", *flags[::2]], ["2", *flags[1::2]]):
+        if flag in args:
+            args[args.index(flag) + 1] = value
+        else:
+            args += [flag, value]
+    result = fedcdl(*args)
+    assert result.returncode == 0, result.stdout + result.stderr
+    z = summary_of(tmp_path / "zenoh")
+    m = memory_twin(tmp_path / "zenoh", tmp_path / "memory")
     assert len(z["backbone_hashes"]) == 3
     assert z["backbone_hashes"] == m["backbone_hashes"]
     assert z["global_hash"] == m["global_hash"] and z["rmse"] == m["rmse"]
     assert z["missed_rounds_by_silo"] == {}
-    assert z["bytes_per_round"]["silo_tx"] > 8 * (z["exchanged_floats"] // 2 - 1000)  # model + extra, float32
+    rows = _records(tmp_path / "zenoh", "silo-0")
+    assert [r["round"] for r in rows] == [0, 1]
+    if family in ("sfl-scaffold", "dfl-tracking-matcha-fadnet"):
+        assert z["bytes_per_round"]["silo_tx"] > 8 * (z["exchanged_floats"] // 2 - 1000)  # model + extra, float32
+    if family == "sfl-fedprox-star":  # STAR sends a sparse update: far fewer bytes than the model
+        assert z["bytes_per_round"]["silo_tx"] < z["exchanged_floats"]  # under a byte a float, raw is four
