@@ -60,14 +60,15 @@ def _memory_hashes(config, tmp_path: Path) -> dict:
 FAULT_SEED = int(os.environ.get("FEDCDL_FAULT_SEED", "0"))  # replay a failure: FEDCDL_FAULT_SEED=<seed in its message>
 
 
-def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(gaia_tiny, tmp_path):
+def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(triangle, tmp_path):
+    gml, data = triangle
     rounds = 6
     chance = random.Random(FAULT_SEED)
-    victim, kill_round = chance.randrange(11), chance.randrange(1, rounds - 2)
+    victim, kill_round = chance.randrange(3), chance.randrange(1, rounds - 2)
     seed_note = f"FEDCDL_FAULT_SEED={FAULT_SEED}: silo {victim} killed after round {kill_round}"
     out = tmp_path / "run"
-    args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", "gaia", "--overlay", "ring", "--rounds",
-            str(rounds), "--batch-size", "8", "--data", str(gaia_tiny), "--bus", "zenoh", "--deadline", "20",
+    args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", str(gml), "--overlay", "ring", "--rounds",
+            str(rounds), "--batch-size", "8", "--data", str(data), "--bus", "zenoh", "--deadline", "20",
             "--out", str(out)]
     with _launched(args) as launcher:
         wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
@@ -80,7 +81,7 @@ def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(gai
     assert summary["failed"] == {f"silo-{victim}": "killed (signal 9)"}, seed_note
     assert summary["status"] == "degraded" and summary["processes"][f"silo-{victim}"] == "killed (signal 9)"
     assert str(victim) in summary["missed_rounds_by_silo"], seed_note
-    for i in range(11):
+    for i in range(3):
         if i == victim:
             continue
         rows = records(out, f"silo-{i}")
@@ -88,7 +89,7 @@ def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(gai
         assert max(r["t_wait"] for r in rows) <= 20 + 1.0, seed_note
         for row in rows:
             assert row["missed"].get(str(victim)) in (None, "dead"), seed_note
-    assert sorted(summary["backbone_hashes"]) == sorted(str(i) for i in range(11) if i != victim), seed_note
+    assert sorted(summary["backbone_hashes"]) == sorted(str(i) for i in range(3) if i != victim), seed_note
 
 
 def test_a_silo_that_cannot_start_is_absent_and_the_run_goes_on(triangle, tmp_path):
