@@ -107,10 +107,15 @@ def test_a_silo_that_cannot_start_is_absent_and_the_run_goes_on(triangle, tmp_pa
     squatter = socket.socket()
     squatter.bind(("127.0.0.1", base + 2))  # silo 1 listens on base + 1 + 1
     squatter.listen()
+    said: list[str] = []
     try:
-        code, summary = launch(RunDir(tmp_path / "run"), config)
+        code, summary = launch(RunDir(tmp_path / "run"), config, say=said.append)
     finally:
         squatter.close()
+    # the operator is told who failed, how, and the tail of its log (the reason is in it)
+    told = "\n".join(said)
+    assert "silo-1: failed to start" in told and "(exit 3," in told, told
+    assert any(line.startswith("  silo-1| ") and "Address already in use" in line for line in said), told
     assert code == 1 and summary["status"] == "degraded"
     assert summary["absent"] == [1] and summary["processes"]["silo-1"] == "failed to start"
     assert summary["rounds_completed"] == {"0": 4, "2": 4}
@@ -319,8 +324,11 @@ def test_kill_9_of_the_sfl_server_and_a_resumed_restart_lose_no_round(triangle, 
     assert summary["backbone_hashes"] == _memory_hashes(config, tmp_path)  # as if never interrupted
 
 
-def _rogue(config, secret: bytes, stop_after_s: float) -> None:
-    """Connect to every silo and publish forged, garbage, NaN and wrong-shape weights on their keys."""
+def _rogue(config, secret: bytes, stop_after_s: float, run_root: Path | None = None,
+           ready: str | None = None) -> None:
+    """Connect to every silo and publish forged, garbage, NaN and wrong-shape weights on their keys;
+    with the insider key also weights of another run, of a round beyond the horizon, and (once
+    every silo's records are past round 1: the silos must not be in it) of round 0, now stale."""
     from proto.zenoh_bus import ZenohBus, ZenohConfig
     from silo.learner import init_model, state_arrays
 
@@ -328,8 +336,11 @@ def _rogue(config, secret: bytes, stop_after_s: float) -> None:
     nan = {k: np.full_like(v, np.nan) for k, v in good.items()}
     wrong = {k: np.zeros(v.size + 1, np.float32) for k, v in good.items()}
     endpoints = tuple(config.bus.silo_endpoint(i) for i in range(config.silos))
-    bus = ZenohBus(ZenohConfig(mode="peer", connect=endpoints, connect_timeout_ms=30000))
+    bus = ZenohBus(ZenohConfig(mode="peer", connect=endpoints, connect_timeout_ms=240_000))
     try:
+        if ready is not None:  # connected: tell the test (atomically: the file appears whole)
+            Path(ready + ".tmp").write_text("connected\n")
+            os.replace(ready + ".tmp", ready)
         end = time.monotonic() + stop_after_s
         while time.monotonic() < end:
             for i in range(config.silos):
@@ -343,33 +354,57 @@ def _rogue(config, secret: bytes, stop_after_s: float) -> None:
                     bus.publish(key, os.urandom(512))                           # garbage
                     bus.publish(key, encode(msg(nan), secret))                  # non-finite (insider key)
                     bus.publish(key, encode(msg(wrong), secret))                # wrong shape
+                far = Message(kind="weights", run=config.run_id, round=config.rounds + 10_000, sender=sender,
+                              clock_ns=time.time_ns(), samples=10**6, tensors=good)
+                bus.publish(key, encode(far, secret))                                   # far future
+                other = Message(kind="weights", run=config.run_id + "-other", round=0, sender=sender,
+                                clock_ns=time.time_ns(), samples=10**6, tensors=good)
+                bus.publish(key, encode(other, secret))                                 # another run
+                if run_root is not None and _all_past_round(run_root, config.silos, 1):
+                    stale = Message(kind="weights", run=config.run_id, round=0, sender=sender,
+                                    clock_ns=time.time_ns(), samples=10**6, tensors=good)
+                    bus.publish(key, encode(stale, secret))                             # stale
             time.sleep(0.2)
     finally:
         bus.close()
 
 
+def _all_past_round(run_root: Path, silos: int, round_k: int) -> bool:
+    return all(any(r["round"] > round_k for r in records(run_root, f"silo-{i}"))
+               for i in range(silos))
+
+
 def test_a_rogue_publisher_changes_nothing(triangle, tmp_path):
     gml, data = triangle
-    config = tiny_config(gml, data, rounds=5)
+    config = tiny_config(gml, data, rounds=6)
     run_dir = RunDir(tmp_path / "run")
     prepare(run_dir, config)
     procs = Processes(run_dir.root)
+    ready = tmp_path / "rogue.ready"
+    rogue = None
     try:
-        procs.start_run(3)
+        # The silos first, then the rogue, and the coordinator only once the rogue is connected and
+        # publishing: the silos wait for the coordinator's token, so every round is under attack.
+        for i in range(3):
+            procs.start(f"silo-{i}", "silo", "--id", str(i))
         rogue = subprocess.Popen([sys.executable, "-c", (
             f"import sys; sys.path[:0] = [{str(Path(__file__).parent)!r}, {str(Path(__file__).parents[1])!r}]; "
             "from test_faults import _rogue; "
             "from runtime.settings import RunConfig; from runtime.rundir import RunDir; "
             f"d = RunDir(__import__('pathlib').Path({str(run_dir.root)!r})); "
-            "_rogue(RunConfig.load(d.config), d.read_secret(), 90)")])
+            f"_rogue(RunConfig.load(d.config), d.read_secret(), 120, d.root, {str(ready)!r})")])
+        wait_for(ready.exists, 240, "the rogue to connect to every silo")
+        procs.start("coordinator", "coordinator")
         codes = procs.wait_all(240)
     finally:
-        rogue.kill()
-        rogue.wait(timeout=10)
+        if rogue is not None:
+            rogue.kill()
+            rogue.wait(timeout=10)
         procs.kill_all()
     assert codes == {"coordinator": 0, "silo-0": 0, "silo-1": 0, "silo-2": 0}
     summary = json.loads(run_dir.summary.read_text())
     rejected = summary["rejected_messages"]
-    for reason in ("bad_signature", "malformed", "non_finite", "wrong_shape"):
+    for reason in ("bad_signature", "malformed", "non_finite", "wrong_shape", "wrong_run", "future_round",
+                   "stale_round"):
         assert rejected.get(reason, 0) > 0, (reason, rejected)
     assert summary["backbone_hashes"] == _memory_hashes(config, tmp_path)
