@@ -60,6 +60,19 @@ class TrainConfig:
     head_init: str = "zero"           # zero | default: nn.Linear's own
     conv_padding: str = "symmetric"   # symmetric | same: TensorFlow 'same' (odd pixel at the bottom/right)
     label_step: float = 0.0           # round training labels to multiples of this (aioz-ai/CDL: 0.01); 0: off
+    # CDL's readings (silo/cdl.py, docs/METHODS.md): the defaults are today's reading.
+    cdl_on: str = "output"            # where H applies: output (steering) | features | projection
+    cdl_divergence: str = "bernoulli"  # H: bernoulli (KL of sigmoids) | gaussian | softmax (features only)
+    cdl_temperature: float = 1.0      # softmax: T; the term is T^2 KL(softmax(t/T) || softmax(x/T))
+    cdl_projection_dim: int = 64      # projection: width of the fixed random projection of the features
+    cdl_weight: str = "beta"          # backbone term's weight: beta (Eq. 3) | one (Eq. 10); times cdl_lambda
+    cdl_lambda: float = 1.0           # overall weight of both CDL terms
+    cdl_sub: str = "distilled"        # distilled (Eq. 11) | expert (L_lr + L_cd-) | snapshot (pre-mix copy)
+    cdl_sub_init: str = "init"        # after_round0: copy of the backbone after round 0 | init: untrained copy
+    cdl_target_mode: str = "train"    # the detached target's mode: train | eval (no dropout, BN running stats)
+    # MOON (Li et al., CVPR 2021): L_lr + moon_mu * l_con on the features before the head
+    moon_mu: float = 1.0              # the paper's mu for CIFAR-100 and Tiny-ImageNet (5 for CIFAR-10)
+    moon_tau: float = 0.5             # the paper's temperature
 
     def validate(self) -> None:
         _positive(self, "batch_size", "local_steps", "lr")
@@ -84,6 +97,25 @@ class TrainConfig:
         _bounded(self, "clip_radius", 0.0, 1e12)
         if not 0.0 < self.stc_sparsity <= 1.0:
             raise ConfigError(f"[train] stc_sparsity: must lie in (0, 1], got {self.stc_sparsity!r}")
+        self._validate_readings()
+
+    def _validate_readings(self) -> None:
+        """CDL's readings and MOON's keys (kept apart from the rest to ease merges)."""
+        _choice(self, "cdl_on", ("output", "features", "projection"))
+        _choice(self, "cdl_divergence", ("bernoulli", "gaussian", "softmax"))
+        _choice(self, "cdl_weight", ("beta", "one"))
+        _choice(self, "cdl_sub", ("distilled", "expert", "snapshot"))
+        _choice(self, "cdl_sub_init", ("after_round0", "init"))
+        _choice(self, "cdl_target_mode", ("train", "eval"))
+        _bounded(self, "cdl_temperature", 0.0, 1e3, low_open=True)
+        _bounded(self, "cdl_lambda", 0.0, 1e6)
+        if not 1 <= self.cdl_projection_dim <= 65_536:
+            raise ConfigError(f"[train] cdl_projection_dim: must lie in [1, 65536], got {self.cdl_projection_dim!r}")
+        if self.cdl_divergence == "softmax" and self.cdl_on == "output":
+            raise ConfigError("[train] cdl_divergence: 'softmax' needs a vector; the steering output is one "
+                              "number (its softmax is always 1): set cdl_on to 'features' or 'projection'")
+        _bounded(self, "moon_mu", 0.0, 1e6)
+        _bounded(self, "moon_tau", 0.0, 1e3, low_open=True)
 
 
 @dataclass(frozen=True)

@@ -160,7 +160,8 @@ class LocalLearner:
             precision.prepare_model(self.backbone, self.train_cfg.memory_format))
         self.sub_network = copy.deepcopy(self.backbone) if objective.siamese else None
         self.backbone_opt = self._adam(self.backbone)
-        self.sub_opt = self._adam(self.sub_network) if self.sub_network is not None else None
+        self.sub_opt = self._adam(self.sub_network) \
+            if self.sub_network is not None and objective.trains_sub_network(self.train_cfg) else None
         self.sampler = BatchSampler(self.samples, self.train_cfg.batch_size, (config.seed, silo_id, 17))
         gen = torch.Generator().manual_seed(int(np.random.SeedSequence([config.seed, silo_id, 29]).generate_state(1)[0]))
         self._rng_state = gen.get_state()
@@ -193,6 +194,15 @@ class LocalLearner:
         with precision.forward_context(self.train_cfg.precision, self._device):  # precision hook
             return module(images).float()
 
+    def forward_with_representation(self, module: nn.Module,
+                                    images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(steering, the features the head reads), both fp32, one forward pass at ``[train] precision``."""
+        if not hasattr(module, "forward_with_representation"):
+            raise ValueError(f"model {type(module).__name__} exposes no features before its head")
+        with precision.forward_context(self.train_cfg.precision, self._device):  # precision hook
+            out, z = module.forward_with_representation(images)
+            return out.float(), z.float()
+
     def train_round(self, round_k: int, steps: int | None = None) -> dict[str, float]:
         """Run ``u`` local steps of the objective; returns mean losses over the steps."""
         steps = self.train_cfg.local_steps if steps is None else steps
@@ -206,6 +216,7 @@ class LocalLearner:
                 images, labels = self._batch()
                 for key, value in self.objective.step(self, images, labels, round_k).items():
                     totals[key] = totals.get(key, 0.0) + value
+        self.objective.end_round(self, round_k)  # the pre-mix weights: before publishing and mixing
         self.steps_done += steps
         return {key: value / max(1, steps) for key, value in totals.items()}
 
@@ -225,6 +236,8 @@ class LocalLearner:
             for index, slots in state["state"].items():
                 for slot, value in slots.items():
                     tensors[f"{prefix}/{index}/{slot}"] = torch.as_tensor(value)
+        objective_tensors, meta["objective"] = self.objective.checkpoint_state(self)
+        tensors.update({f"objective/{name}": value for name, value in objective_tensors.items()})
         return tensors, meta
 
     def restore_state(self, tensors: Mapping[str, torch.Tensor], meta: Mapping) -> None:
@@ -248,6 +261,8 @@ class LocalLearner:
                     _, index, slot = name.split("/", 2)
                     state.setdefault(int(index), {})[slot] = value
             opt.load_state_dict({"state": state, "param_groups": meta[f"{prefix}/param_groups"]})
+        self.objective.restore_state(self, {name[len("objective/"):]: value for name, value in tensors.items()
+                                            if name.startswith("objective/")}, meta.get("objective", {}))
         self._rng_state = tensors["rng"].clone()
         self.sampler.load_state(meta["sampler"])
         self.steps_done = int(meta["steps_done"])

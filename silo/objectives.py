@@ -7,17 +7,31 @@ with one class and one :data:`OBJECTIVES` entry; the run settings accept any reg
 - ``plain``: L_lr (MSE or MAE) on the backbone.
 - ``fedprox``: L_lr + mu/2 ||w - w_t||^2, w_t the weights the round starts from (Li et al.,
   MLSys 2020, Eq. 2).
-- ``cdl``: the Contrastive Divergence Loss of Do et al. on a Siamese pair (see silo/cdl.py).
+- ``cdl``: the Contrastive Divergence Loss of Do et al. on a Siamese pair (see silo/cdl.py),
+  in any of its readings (``[train] cdl_*``, docs/METHODS.md).
+- ``moon``: L_lr + mu * l_con, MOON's model-contrastive loss (Li, He, Song, CVPR 2021, Eq. 3).
+
+Objectives see the learner's networks at three moments: ``begin_round`` (the weights the
+round starts from: SFL's global model, DFL's mixed one), ``step`` and ``end_round`` (after
+the local steps, before the silo publishes and mixes: the pre-mix model). That is all they
+need of the round protocol; they never see a message or a transport.
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
+from collections.abc import Iterator, Mapping
 from typing import Any, ClassVar, Protocol
 
 import torch
 from torch import nn
 
-from silo.cdl import BetaSchedule, cdl_losses, regression_loss
+from runtime.settings import ConfigError
+
+from silo.cdl import (BetaSchedule, PairViews, cdl_losses, cdl_terms, random_projection, regression_loss,
+                      residual_variance)
+from silo.models import MODELS
 
 
 class LocalLearner(Protocol):
@@ -29,6 +43,11 @@ class LocalLearner(Protocol):
     sub_network: nn.Module | None
     backbone_opt: torch.optim.Optimizer
     sub_opt: torch.optim.Optimizer | None
+
+    def forward(self, module: nn.Module, images: torch.Tensor) -> torch.Tensor: ...
+
+    def forward_with_representation(self, module: nn.Module,
+                                    images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
 class Objective:
@@ -47,6 +66,25 @@ class Objective:
              round_k: int) -> dict[str, float]:
         """One optimisation step; returns the losses to record (at least ``loss``)."""
         raise NotImplementedError
+
+    def end_round(self, learner: LocalLearner, round_k: int) -> None:
+        """Called after a round's local steps, on the pre-mix weights (before publishing)."""
+
+    @classmethod
+    def trains_sub_network(cls, train_cfg: Any) -> bool:
+        """Whether the sub-network (if any) has an optimiser of its own."""
+        return cls.siamese
+
+    @classmethod
+    def check_config(cls, config: Any) -> None:
+        """Refuse, with one line, settings this objective cannot run (checked in the launcher)."""
+
+    def checkpoint_state(self, learner: LocalLearner) -> tuple[dict[str, torch.Tensor], dict]:
+        """State beyond the learner's (tensors, JSON meta) needed to continue bit-identically."""
+        return {}, {}
+
+    def restore_state(self, learner: LocalLearner, tensors: Mapping[str, torch.Tensor], meta: Mapping) -> None:
+        """Inverse of :meth:`checkpoint_state`."""
 
 
 class Plain(Objective):
@@ -85,7 +123,14 @@ class FedProx(Plain):
 
 
 class Cdl(Objective):
-    """L_b updates the backbone, L_s the sub-network (Eq. 3-5, 10-11); off in round 0."""
+    """L_b updates the backbone, L_s the sub-network (Eq. 3-5, 10-11); off in round 0.
+
+    The readings (``[train] cdl_*``): H on the steering output, the features before the
+    head, or a fixed random projection of them; H Bernoulli, Gaussian or softmax KL; the
+    backbone's weight beta or 1, times lambda; the sub-network distilled (L_cd- only), a
+    local expert (L_lr + L_cd-) or the pre-mix snapshot of the previous round (no optimiser);
+    seeded from the backbone after round 0 or left the untrained copy; targets in train or
+    eval mode."""
 
     name = "cdl"
     siamese = True
@@ -94,23 +139,201 @@ class Cdl(Objective):
         super().__init__(learner)
         cfg = self.train_cfg
         self.beta = BetaSchedule(cfg.beta, cfg.beta_schedule, cfg.beta_final, learner.config.rounds, cfg.beta_rate)
+        self.seed = learner.config.seed
+        self.projection: torch.Tensor | None = None   # cdl_on = projection: built on first use, from the seed
+        self.sigma2: float | None = None               # gaussian: running sigma^2 of the backbone's residual
+        self.sub_seeded = False                        # after_round0: the sub-network is the round-0 backbone
 
+    @classmethod
+    def trains_sub_network(cls, train_cfg):
+        return train_cfg.cdl_sub != "snapshot"
+
+    @classmethod
+    def check_config(cls, config):
+        if config.train.cdl_on != "output":
+            require_representation(config.model, f"[train] cdl_on = {config.train.cdl_on!r}")
+
+    # -- what H reads -----------------------------------------------------------------------
+    def _views(self, learner, module, images) -> tuple[torch.Tensor, torch.Tensor]:
+        """(steering output, what H reads) of one forward pass of ``module``."""
+        on = self.train_cfg.cdl_on
+        if on == "output":
+            out = learner.forward(module, images)
+            return out, out
+        out, z = learner.forward_with_representation(module, images)
+        if on == "features":
+            return out, z
+        if self.projection is None:
+            self.projection = random_projection(z.shape[1], self.train_cfg.cdl_projection_dim, self.seed)
+        return out, z @ self.projection
+
+    def _target(self, learner, module, images) -> torch.Tensor:
+        """The other network's view as a detached target, in ``cdl_target_mode``."""
+        with torch.no_grad(), mode(module, train=self.train_cfg.cdl_target_mode == "train"):
+            return self._views(learner, module, images)[1]
+
+    # -- a step ---------------------------------------------------------------------------------
     def step(self, learner, images, labels, round_k):
-        assert learner.sub_network is not None and learner.sub_opt is not None
+        cfg = self.train_cfg
+        assert learner.sub_network is not None
+        trains_sub = round_k > 0 and learner.sub_opt is not None
         learner.backbone_opt.zero_grad(set_to_none=True)
-        out_b = learner.forward(learner.backbone, images)
-        cdl_on = round_k > 0
-        learner.sub_opt.zero_grad(set_to_none=True)
-        # Round 0: CDL is off and the sub-network stays an exact copy (no forward, no BN update).
-        out_s = learner.forward(learner.sub_network, images) if cdl_on else out_b
-        terms = cdl_losses(out_b, out_s, labels, self.beta.at(round_k), cdl_on=cdl_on,
-                           regression=self.train_cfg.regression_loss)
+        if learner.sub_opt is not None:
+            learner.sub_opt.zero_grad(set_to_none=True)
+        out_b, h_b = self._views(learner, learner.backbone, images)
+        if cfg.cdl_divergence == "gaussian":
+            self.sigma2 = residual_variance(self.sigma2, out_b, labels)
+        if round_k == 0:
+            # Round 0: CDL is off and the sub-network is left alone (no forward, no BN update).
+            terms = cdl_losses(out_b, out_b, labels, self.beta.at(round_k), cdl_on=False,
+                               regression=cfg.regression_loss)
+        else:
+            terms = cdl_terms(self._pair(learner, images, out_b, h_b, trains_sub), labels, self.beta.at(round_k),
+                              divergence_kind=cfg.cdl_divergence, weight=cfg.cdl_weight, lam=cfg.cdl_lambda,
+                              expert=cfg.cdl_sub == "expert", sigma2=self.sigma2 or 1.0,
+                              temperature=cfg.cdl_temperature, regression=cfg.regression_loss)
         terms.total.backward()
         learner.backbone_opt.step()
-        if cdl_on:
+        if trains_sub:
             learner.sub_opt.step()
         return {"loss": float(terms.backbone_loss.detach()), "regression": float(terms.regression.detach()),
                 "divergence": float(terms.divergence), "sub_loss": float(terms.sub_network_loss.detach())}
+
+    def _pair(self, learner, images, out_b, h_b, trains_sub) -> PairViews:
+        sub = learner.sub_network
+        eval_targets = self.train_cfg.cdl_target_mode == "eval"
+        if not trains_sub:  # snapshot: the sub-network only gives the target
+            return PairViews(out_b, h_b, self._target(learner, sub, images))
+        out_s, h_s = self._views(learner, sub, images)
+        if eval_targets:
+            return PairViews(out_b, h_b, self._target(learner, sub, images), out_s, h_s,
+                             self._target(learner, learner.backbone, images))
+        return PairViews(out_b, h_b, h_s.detach(), out_s, h_s, h_b.detach())
+
+    # -- the sub-network between rounds ------------------------------------------------------
+    def end_round(self, learner, round_k):
+        """snapshot: the sub-network becomes this round's pre-mix backbone. after_round0: once,
+        after the first round's local steps, it becomes a copy of the backbone with a fresh
+        optimiser (the paper: it "shares the same weights with the backbone during the first
+        communication round")."""
+        cfg = self.train_cfg
+        if cfg.cdl_sub == "snapshot":
+            copy_weights(learner.backbone, learner.sub_network)
+        elif cfg.cdl_sub_init == "after_round0" and not self.sub_seeded:
+            copy_weights(learner.backbone, learner.sub_network)
+            if learner.sub_opt is not None:
+                learner.sub_opt.state.clear()
+        self.sub_seeded = True
+
+    def checkpoint_state(self, learner):
+        return {}, {"sigma2": self.sigma2, "sub_seeded": self.sub_seeded}
+
+    def restore_state(self, learner, tensors, meta):
+        self.sigma2 = meta.get("sigma2")
+        self.sub_seeded = bool(meta.get("sub_seeded", True))  # an older checkpoint: never re-seed
+
+
+class Moon(Objective):
+    """MOON (Li, He, Song, CVPR 2021): L = L_lr + mu * l_con (Eq. 3), on the features the head
+    reads. z: this model's, z_glob: the frozen model the round started from (SFL: the global
+    model; DFL: the mixed one), z_prev: this silo's frozen model after its previous round's
+    local steps (before mixing). Round 0 has no previous model: l_con is off."""
+
+    name = "moon"
+
+    def __init__(self, learner):
+        super().__init__(learner)
+        self.round_start: nn.Module | None = None
+        self.previous: nn.Module | None = None
+
+    @classmethod
+    def check_config(cls, config):
+        require_representation(config.model, "[run] algo = 'moon'")
+
+    def begin_round(self, learner, round_k):
+        self.round_start = frozen_copy(learner.backbone)
+
+    def end_round(self, learner, round_k):
+        self.previous = frozen_copy(learner.backbone)
+
+    def step(self, learner, images, labels, round_k):
+        cfg = self.train_cfg
+        learner.backbone_opt.zero_grad(set_to_none=True)
+        out, z = learner.forward_with_representation(learner.backbone, images)
+        loss = regression_loss(out, labels, cfg.regression_loss)
+        regression = float(loss.detach())
+        contrastive = 0.0
+        if self.previous is not None and self.round_start is not None and cfg.moon_mu > 0:
+            with torch.no_grad():
+                z_glob = learner.forward_with_representation(self.round_start, images)[1]
+                z_prev = learner.forward_with_representation(self.previous, images)[1]
+            l_con = moon_contrastive(z, z_glob, z_prev, cfg.moon_tau)
+            contrastive = float(l_con.detach())
+            loss = loss + cfg.moon_mu * l_con
+        loss.backward()
+        learner.backbone_opt.step()
+        return {"loss": float(loss.detach()), "regression": regression, "divergence": contrastive}
+
+    def checkpoint_state(self, learner):
+        if self.previous is None:
+            return {}, {"previous": False}
+        return {f"previous/{n}": v.detach().clone() for n, v in self.previous.state_dict().items()}, \
+            {"previous": True}
+
+    def restore_state(self, learner, tensors, meta):
+        self.previous = None
+        if meta.get("previous"):
+            state = {n[len("previous/"):]: v for n, v in tensors.items() if n.startswith("previous/")}
+            wanted = learner.backbone.state_dict()
+            if sorted(state) != sorted(wanted):
+                raise ValueError(f"MOON checkpoint: the previous local model has {len(state)} of "
+                                 f"{len(wanted)} tensors")
+            self.previous = frozen_copy(learner.backbone)
+            self.previous.load_state_dict(state)
+
+
+def require_representation(model: str, why: str) -> None:
+    """Refuse a model whose head reads no feature vector we can take (one line)."""
+    if not hasattr(MODELS.get(model), "forward_with_representation"):
+        have = sorted(name for name, cls in MODELS.items() if hasattr(cls, "forward_with_representation"))
+        raise ConfigError(f"{why} needs the features before the head; model {model!r} does not expose them "
+                          f"(models that do: {', '.join(have)})")
+
+
+def frozen_copy(module: nn.Module) -> nn.Module:
+    """A copy of ``module`` in eval mode (no dropout, BN running statistics) with no gradients."""
+    frozen = copy.deepcopy(module)
+    frozen.eval()
+    frozen.requires_grad_(False)
+    return frozen
+
+
+def copy_weights(source: nn.Module, target: nn.Module) -> None:
+    """Every parameter and buffer of ``source`` into ``target`` (same architecture)."""
+    values = source.state_dict()
+    with torch.no_grad():
+        for name, value in target.state_dict().items():
+            value.copy_(values[name])
+
+
+@contextlib.contextmanager
+def mode(module: nn.Module, train: bool) -> Iterator[None]:
+    """``module`` in train or eval mode for the block, then back in the mode it was in."""
+    was = module.training
+    module.train(train)
+    try:
+        yield
+    finally:
+        module.train(was)
+
+
+def moon_contrastive(z: torch.Tensor, z_glob: torch.Tensor, z_prev: torch.Tensor, tau: float) -> torch.Tensor:
+    """MOON's l_con (Eq. 2), batch mean: -log(e^{sim(z, z_glob)/tau} / (e^{sim(z, z_glob)/tau}
+    + e^{sim(z, z_prev)/tau})), sim the cosine similarity of the representations."""
+    positive = torch.nn.functional.cosine_similarity(z, z_glob, dim=1)
+    negative = torch.nn.functional.cosine_similarity(z, z_prev, dim=1)
+    logits = torch.stack([positive, negative], dim=1) / tau
+    return torch.mean(torch.logsumexp(logits, dim=1) - logits[:, 0])
 
 
 def proximal_term(module: nn.Module, anchor: list[torch.Tensor], mu: float) -> torch.Tensor:
@@ -119,7 +342,7 @@ def proximal_term(module: nn.Module, anchor: list[torch.Tensor], mu: float) -> t
     return 0.5 * mu * torch.stack(terms).sum()
 
 
-OBJECTIVES: dict[str, type[Objective]] = {cls.name: cls for cls in (Plain, FedProx, Cdl)}
+OBJECTIVES: dict[str, type[Objective]] = {cls.name: cls for cls in (Plain, FedProx, Cdl, Moon)}
 
 
 def objective_class(name: str) -> type[Objective]:

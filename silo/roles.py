@@ -29,6 +29,7 @@ def check_methods(config) -> None:
         raise ConfigError(f"[run] algo: {config.algo!r} is not one of {sorted(OBJECTIVES)}")
     if config.model not in MODELS:
         raise ConfigError(f"[run] model: {config.model!r} is not one of {sorted(MODELS)}")
+    OBJECTIVES[config.algo].check_config(config)  # e.g. features the model must expose
     if config.train.codec not in UPDATE_CODECS:
         raise ConfigError(f"[train] codec: {config.train.codec!r} is not one of {sorted(UPDATE_CODECS)}")
     from silo.aggregate import AGGREGATORS

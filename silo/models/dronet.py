@@ -156,9 +156,14 @@ class DroNet(nn.Module):
         x = self.pool(self.stem(normalise(images, self.recipe.input_norm)))
         return self.stage3(self.stage2(self.stage1(x)))
 
+    def forward_with_representation(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(steering, z): z is the flattened, rectified feature vector the head reads (before
+        dropout), the representation CDL's ``cdl_on = "features"`` and MOON compare."""
+        z = torch.relu(torch.flatten(self.features(images), 1))
+        return self.head(self.dropout(z)).squeeze(1), z
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = torch.flatten(self.features(images), 1)
-        return self.head(self.dropout(torch.relu(x))).squeeze(1)
+        return self.forward_with_representation(images)[0]
 
 
 class FADNet(DroNet):
