@@ -60,7 +60,9 @@ class TrainConfig:
     head_init: str = "zero"           # zero | default: nn.Linear's own
     conv_padding: str = "symmetric"   # symmetric | same: TensorFlow 'same' (odd pixel at the bottom/right)
     label_step: float = 0.0           # round training labels to multiples of this (aioz-ai/CDL: 0.01); 0: off
-    # CDL's readings (silo/cdl.py, docs/METHODS.md): the defaults are today's reading.
+    # CDL's readings (silo/cdl.py, docs/METHODS.md): the defaults are today's reading, except
+    # cdl_sub_init, where the default is the paper's "shares the same weights ... during the
+    # first communication round".
     cdl_on: str = "output"            # where H applies: output (steering) | features | projection
     cdl_divergence: str = "bernoulli"  # H: bernoulli (KL of sigmoids) | gaussian | softmax (features only)
     cdl_temperature: float = 1.0      # softmax: T; the term is T^2 KL(softmax(t/T) || softmax(x/T))
@@ -68,7 +70,7 @@ class TrainConfig:
     cdl_weight: str = "beta"          # backbone term's weight: beta (Eq. 3) | one (Eq. 10); times cdl_lambda
     cdl_lambda: float = 1.0           # overall weight of both CDL terms
     cdl_sub: str = "distilled"        # distilled (Eq. 11) | expert (L_lr + L_cd-) | snapshot (pre-mix copy)
-    cdl_sub_init: str = "init"        # after_round0: copy of the backbone after round 0 | init: untrained copy
+    cdl_sub_init: str = "after_round0"  # after_round0: copy of the backbone after round 0 | init: untrained copy
     cdl_target_mode: str = "train"    # the detached target's mode: train | eval (no dropout, BN running stats)
     # MOON (Li et al., CVPR 2021): L_lr + moon_mu * l_con on the features before the head
     moon_mu: float = 1.0              # the paper's mu for CIFAR-100 and Tiny-ImageNet (5 for CIFAR-10)

@@ -30,7 +30,10 @@ CASES = {
     "cll-cdl": dict(mode="cll", algo="cdl"),
 }
 # Settings whose defaults changed since the recording, pinned to the values the recording used.
-RECORDING_SETTINGS: dict[str, object] = {"memory_format": "contiguous"}  # channels_last became the default
+RECORDING_SETTINGS: dict[str, object] = {
+    "memory_format": "contiguous",   # channels_last became the default
+    "cdl_sub_init": "init",          # after_round0 (the paper's round-0 copy) became the default
+}
 
 
 @pytest.fixture(scope="module")
@@ -48,3 +51,23 @@ def test_a_seeded_run_ends_on_the_weights_recorded_before_the_round_driver(name,
     assert summary["backbone_hashes"] == RECORDED[name]["backbone_hashes"]
     assert summary["global_hash"] == RECORDED[name]["global_hash"]
     assert summary["rmse"] == RECORDED[name]["rmse"]
+
+
+# The paper's round-0 copy (cdl_sub_init = "after_round0", the default since issue 15) changes
+# CDL's weights from round 1 on: these hashes are recorded with it, the recording above without.
+RECORDED_AFTER_ROUND0 = json.loads((Path(__file__).parent / "data" / "hashes_cdl_after_round0.json").read_text())
+
+
+@pytest.mark.parametrize("name", sorted(RECORDED_AFTER_ROUND0))
+def test_the_default_cdl_seeds_the_sub_network_after_round0_and_ends_on_its_recorded_weights(name, toy11,
+                                                                                             tmp_path):
+    config = RunConfig().with_overrides(run_id=name, topology="gaia", silos=11, rounds=3, seed=7, batch_size=8,
+                                        memory_format="contiguous", **CASES[name])
+    assert config.train.cdl_sub_init == "after_round0"
+    layout = RunDir(tmp_path).create()
+    config.save(layout.config)
+    summary = run_memory(config, layout, dataset=toy11)
+    assert summary["backbone_hashes"] == RECORDED_AFTER_ROUND0[name]["backbone_hashes"]
+    assert summary["global_hash"] == RECORDED_AFTER_ROUND0[name]["global_hash"]
+    assert summary["rmse"] == RECORDED_AFTER_ROUND0[name]["rmse"]
+    assert summary["global_hash"] != RECORDED[name]["global_hash"]  # the fix is not a no-op
