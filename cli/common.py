@@ -55,6 +55,10 @@ SETTING_OF_FLAG = {
     "precision": "precision", "memory_format": "memory_format", "input_norm": "input_norm",
     "conv_init": "conv_init", "head_init": "head_init", "conv_padding": "conv_padding", "label_step": "label_step",
 }
+# CDL's readings and MOON (flag name = setting name)
+SETTING_OF_FLAG.update({name: name for name in (
+    "cdl_on", "cdl_divergence", "cdl_temperature", "cdl_projection_dim", "cdl_weight", "cdl_lambda", "cdl_sub",
+    "cdl_sub_init", "cdl_target_mode", "moon_mu", "moon_tau")})
 
 
 def default_of(key: str) -> Any:

@@ -13,7 +13,7 @@ from cli.common import (RoundProgress, console, given_settings, one_line_errors,
 
 def run(
     mode: Optional[str] = typer.Option(None, help=setting_help("mode", "cll | sfl | dfl")),
-    algo: Optional[str] = typer.Option(None, help=setting_help("algo", "local objective: plain | fedprox | cdl")),
+    algo: Optional[str] = typer.Option(None, help=setting_help("algo", "local objective: plain | fedprox | cdl | moon")),
     model: Optional[str] = typer.Option(None, help=setting_help("model", "backbone: dronet | fadnet | ...")),
     topology: Optional[str] = typer.Option(None, help=setting_help("topology", "underlay: gaia, amazon_us (nws), "
                                                                                "exodus, ... or a .gml path")),
@@ -57,6 +57,27 @@ def run(
         "conv_padding", "symmetric | same (TensorFlow 'same')")),
     label_step: Optional[float] = typer.Option(None, help=setting_help(
         "label_step", "round training labels to multiples of this; 0: off")),
+    # CDL's readings and MOON (docs/METHODS.md)
+    cdl_on: Optional[str] = typer.Option(None, help=setting_help(
+        "cdl_on", "CDL: where H applies: output | features (before the head) | projection (fixed random)")),
+    cdl_divergence: Optional[str] = typer.Option(None, help=setting_help(
+        "cdl_divergence", "CDL: H is bernoulli (KL of sigmoids) | gaussian (/2 sigma^2) | softmax (features)")),
+    cdl_temperature: Optional[float] = typer.Option(None, help=setting_help(
+        "cdl_temperature", "CDL softmax: temperature T (the term is T^2-scaled)")),
+    cdl_projection_dim: Optional[int] = typer.Option(None, min=1, help=setting_help(
+        "cdl_projection_dim", "CDL projection: its width")),
+    cdl_weight: Optional[str] = typer.Option(None, help=setting_help(
+        "cdl_weight", "CDL: the backbone term's weight: beta (Eq. 3) | one (Eq. 10)")),
+    cdl_lambda: Optional[float] = typer.Option(None, help=setting_help(
+        "cdl_lambda", "CDL: overall weight of both CDL terms")),
+    cdl_sub: Optional[str] = typer.Option(None, help=setting_help(
+        "cdl_sub", "CDL sub-network: distilled (Eq. 11) | expert (L_lr + L_cd-) | snapshot (pre-mix copy)")),
+    cdl_sub_init: Optional[str] = typer.Option(None, help=setting_help(
+        "cdl_sub_init", "CDL sub-network start: after_round0 (backbone after round 0) | init (untrained)")),
+    cdl_target_mode: Optional[str] = typer.Option(None, help=setting_help(
+        "cdl_target_mode", "CDL: the detached target in train | eval mode (no dropout)")),
+    moon_mu: Optional[float] = typer.Option(None, help=setting_help("moon_mu", "MOON: weight mu of l_con")),
+    moon_tau: Optional[float] = typer.Option(None, help=setting_help("moon_tau", "MOON: temperature tau")),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE (e.g. "
                                                                  "train.weight_decay=0, bus.mac=blake3); repeatable"),
     config: Optional[Path] = typer.Option(None, help="start from this config.toml: its values are kept, only the "

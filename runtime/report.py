@@ -7,6 +7,7 @@ plots/*.png. Nothing in a summary is computed anywhere else.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -164,6 +165,7 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         "per_silo_rmse_range": last_scored.get("per_silo_rmse_range"),
         "codec": config.train.codec,
         "bytes_per_round": bytes_per_round(coord_rows, silo_rows),
+        "objective_settings": objective_settings(config),
     }
     last_round = {str(i): max((int(r["round"]) for r in rows), default=-1) for i, rows in silo_rows.items()}
     summary["processes"] = process_outcomes(config, failures, membership, summary["rounds_completed"],
@@ -174,6 +176,18 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
     if plots:
         write_plots(run_dir, coord_rows, silo_rows, summary)
     return summary
+
+
+# The [train] keys of each objective that has some, by name prefix ("cdl" also reads beta*).
+OBJECTIVE_KEY_PREFIXES = {"cdl": ("cdl_", "beta"), "fedprox": ("fedprox_",), "moon": ("moon_",)}
+
+
+def objective_settings(config: RunConfig) -> dict[str, Any]:
+    """The [train] settings of the run's objective (CDL's reading, MOON's mu and tau, ...), so
+    a summary says which reading it measured without its config.toml."""
+    prefixes = OBJECTIVE_KEY_PREFIXES.get(config.algo, (f"{config.algo}_",))
+    train = dataclasses.asdict(config.train)
+    return {name: value for name, value in train.items() if name.startswith(prefixes)}
 
 
 def curve_rows(coord_rows: list[dict]) -> list[dict]:

@@ -1,0 +1,64 @@
+"""CDL's non-default readings and MOON over real Zenoh processes: the same seed gives the same
+backbone hashes and RMSE as the in-memory engine (3 silos, 64 px, 3 rounds; each test is one
+Zenoh run of 4 processes, then the same config on the engine in this process), and the run's
+config.toml and summary.json record the objective's settings."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from runs_support import fedcdl, run_args, summary_of
+from runtime.rundir import RunDir
+from runtime.settings import RunConfig
+
+pytestmark = pytest.mark.process
+
+CDL_READING = ("--cdl-on", "features", "--cdl-divergence", "gaussian", "--cdl-sub", "snapshot",
+               "--cdl-weight", "one", "--cdl-lambda", "2.0", "--cdl-target-mode", "eval")
+
+
+def _args(triangle, out, mode, bus, algo, *extra):
+    gml, data = triangle
+    args = run_args(data, out, mode, bus, *extra)
+    args[args.index("--topology") + 1] = str(gml)
+    args[args.index("--algo") + 1] = algo
+    return args
+
+
+def _both_buses(triangle, tmp_path, mode, algo, *extra):
+    """The run over Zenoh (CLI, 4 processes), then its config.toml on the in-memory engine."""
+    from launch.engine import run_memory
+
+    zenoh_run = fedcdl(*_args(triangle, tmp_path / "zenoh", mode, "zenoh", algo, *extra))
+    assert zenoh_run.returncode == 0, zenoh_run.stdout + zenoh_run.stderr
+    config = RunConfig.load(tmp_path / "zenoh" / "config.toml")
+    memory = dataclasses.replace(config, bus=dataclasses.replace(config.bus, kind="memory"))
+    run_dir = RunDir(tmp_path / "memory").create()
+    memory.save(run_dir.config)
+    m = run_memory(memory, run_dir)
+    z = summary_of(tmp_path / "zenoh")
+    assert z["bus"] == "zenoh" and m["bus"] == "memory" and z["algo"] == algo
+    assert len(z["backbone_hashes"]) == 3
+    assert z["backbone_hashes"] == m["backbone_hashes"]
+    assert z["rmse"] == m["rmse"]
+    assert z["missed_rounds_by_silo"] == {}
+    return z
+
+
+def test_a_non_default_cdl_reading_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
+    summary = _both_buses(triangle, tmp_path, "dfl", "cdl", *CDL_READING)
+    want = {"cdl_on": "features", "cdl_divergence": "gaussian", "cdl_sub": "snapshot", "cdl_weight": "one",
+            "cdl_lambda": 2.0, "cdl_target_mode": "eval", "cdl_sub_init": "after_round0", "beta": 0.5}
+    assert want.items() <= summary["objective_settings"].items()
+    config = RunConfig.load(tmp_path / "zenoh" / "config.toml")
+    assert (config.train.cdl_on, config.train.cdl_sub, config.train.cdl_lambda) == ("features", "snapshot", 2.0)
+
+
+@pytest.mark.parametrize("mode", ["dfl", "sfl"])
+def test_moon_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, mode):
+    summary = _both_buses(triangle, tmp_path, mode, "moon", "--moon-mu", "5", "--moon-tau", "0.5")
+    assert summary["objective_settings"] == {"moon_mu": 5.0, "moon_tau": 0.5}
+    if mode == "sfl":
+        assert len(set(summary["backbone_hashes"].values())) == 1
