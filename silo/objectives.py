@@ -190,7 +190,7 @@ class Cdl(Objective):
         else:
             terms = cdl_terms(self._pair(learner, images, out_b, h_b, trains_sub), labels, self.beta.at(round_k),
                               divergence_kind=cfg.cdl_divergence, weight=cfg.cdl_weight, lam=cfg.cdl_lambda,
-                              expert=cfg.cdl_sub == "expert", sigma2=self.sigma2 or 1.0,
+                              expert=cfg.cdl_sub == "expert", sigma2=1.0 if self.sigma2 is None else self.sigma2,
                               temperature=cfg.cdl_temperature, regression=cfg.regression_loss)
         terms.total.backward()
         learner.backbone_opt.step()
