@@ -44,11 +44,11 @@ class ScalarLearner:
 
 
 def run_round(objective, learner, round_k: int, steps: int, label: float) -> None:
-    """What LocalLearner.train_round does: begin, K steps on x = 1, then local_steps_done."""
+    """What LocalLearner.train_round does: begin, K steps on x = 1, then end_round."""
     objective.begin_round(learner, round_k)
     for _ in range(steps):
         objective.step(learner, torch.ones(1, 1), torch.tensor([label]), round_k)
-    objective.local_steps_done(learner, round_k, steps)
+    objective.end_round(learner, round_k)
 
 
 CONTROL_W = "control/weight"
@@ -244,14 +244,14 @@ def test_a_silo_checkpoint_keeps_the_objectives_state(mode, algo, toy3):
 
     config = RunConfig().with_overrides(mode=mode, algo=algo, silos=3, batch_size=4)
     learner = LocalLearner(config, toy3.train(0), 32, 0)
-    state = learner.objective.state_tensors()
+    state = learner.objective.checkpoint_state(learner)[0]
     assert state
     for i, value in enumerate(state.values()):
         value.fill_(0.5 + i)
     tensors, meta = learner.checkpoint_state()
     fresh = LocalLearner(config, toy3.train(0), 32, 0)
     fresh.restore_state(tensors, meta)
-    for name, value in fresh.objective.state_tensors().items():
+    for name, value in fresh.objective.checkpoint_state(fresh)[0].items():
         torch.testing.assert_close(value, state[name])
     del tensors[next(name for name in tensors if name.startswith("objective/"))]
     with pytest.raises(ValueError, match="lacks the .* objective's state"):
