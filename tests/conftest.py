@@ -14,7 +14,7 @@ from silo.learner import ArraySplit, configure_torch
 configure_torch()
 # Runs in tests (and the processes they start, which inherit this) draw no PNGs: drawing costs a
 # second or two of CPU per run and the records are what tests read. tests/runtime/test_report.py
-# turns it back on where the plots are the subject.
+# and tests/launch/test_engine.py turn it back on where the plots are the subject.
 os.environ["FEDCDL_PLOTS"] = "0"
 
 

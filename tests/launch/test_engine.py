@@ -23,7 +23,8 @@ def _run(tmp_path, name, config, dataset):
 
 
 @pytest.mark.parametrize("mode,algo", [("dfl", "cdl"), ("sfl", "fedprox"), ("dfl", "plain"), ("cll", "cdl")])
-def test_runs_write_a_complete_run_directory(tmp_path, toy_dataset, mode, algo):
+def test_runs_write_a_complete_run_directory(tmp_path, toy_dataset, mode, algo, monkeypatch):
+    monkeypatch.setenv("FEDCDL_PLOTS", "1")  # the plots are part of a complete run directory
     ds = toy_dataset(silos=11, per_silo=16, size=32)
     run_dir, summary = _run(tmp_path, "r", _config(mode, algo), ds)
     for key in ("mode", "algo", "model", "topology", "overlay", "silos", "rounds", "params", "rmse", "mae",
