@@ -237,7 +237,10 @@ def _heard_from(run_dir: RunDir, silo: int, after_round: int) -> list[int]:
             if r["round"] > after_round and silo in r["heard"]]
 
 
-def test_a_stopped_silo_is_dropped_through_the_lease_and_rejoins_after_sigcont(triangle, tmp_path):
+def test_a_stopped_silo_rejoins_after_sigcont_and_a_killed_one_after_resume(triangle, tmp_path):
+    """One long run, two faults in turn on silo 1 (a run's start-up is most of what a test costs):
+    SIGSTOP drops it through the lease and SIGCONT brings it back within two rounds; then kill -9
+    and `fedcdl silo --resume` bring it back from its checkpoint within two rounds."""
     with _triangle_run_three_rounds_in(triangle, tmp_path) as (run_dir, procs):
         procs.procs["silo-1"].send_signal(signal.SIGSTOP)
         stopped_at = len(records(run_dir.root, "silo-2"))
@@ -246,15 +249,12 @@ def test_a_stopped_silo_is_dropped_through_the_lease_and_rejoins_after_sigcont(t
         wait_for(lambda: len(records(run_dir.root, "silo-2")) >= stopped_at + 3, 60, "rounds without silo 1")
         procs.procs["silo-1"].send_signal(signal.SIGCONT)
         resumed_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
-        wait_for(lambda: _heard_from(run_dir, 1, resumed_at), 120, "silo 1 heard again")
-    assert min(_heard_from(run_dir, 1, resumed_at)) <= resumed_at + 2, "silo 1 did not rejoin within two rounds"
-    rows = records(run_dir.root, "silo-1")
-    assert len({r["round"] for r in rows}) == len(rows), "a round recorded twice"
-    assert [r["round"] for r in rows] == sorted(r["round"] for r in rows)
+        wait_for(lambda: _heard_from(run_dir, 1, resumed_at), 120, "silo 1 heard again after SIGCONT")
+        assert min(_heard_from(run_dir, 1, resumed_at)) <= resumed_at + 2, "SIGCONT: silo 1 did not rejoin within two rounds"
+        rows = records(run_dir.root, "silo-1")
+        assert len({r["round"] for r in rows}) == len(rows), "SIGCONT: a round recorded twice"
+        assert [r["round"] for r in rows] == sorted(r["round"] for r in rows)
 
-
-def test_a_killed_silo_restarted_with_resume_rejoins_within_two_rounds(triangle, tmp_path):
-    with _triangle_run_three_rounds_in(triangle, tmp_path) as (run_dir, procs):
         procs.procs["silo-1"].kill()
         procs.procs["silo-1"].wait(timeout=10)
         killed_at = len(records(run_dir.root, "silo-2"))
@@ -263,11 +263,11 @@ def test_a_killed_silo_restarted_with_resume_rejoins_within_two_rounds(triangle,
         procs.start("silo-1", "silo", "--id", "1", "--resume")
         wait_for(lambda: new_log.exists() and "joined run" in new_log.read_text(), 120, "silo 1 to rejoin")
         back_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
-        wait_for(lambda: _heard_from(run_dir, 1, back_at), 120, "silo 1 heard again")
+        wait_for(lambda: _heard_from(run_dir, 1, back_at), 120, "silo 1 heard again after --resume")
         assert "resumed from" in new_log.read_text()
-    assert min(_heard_from(run_dir, 1, back_at)) <= back_at + 2, "silo 1 did not rejoin within two rounds"
+    assert min(_heard_from(run_dir, 1, back_at)) <= back_at + 2, "--resume: silo 1 did not rejoin within two rounds"
     rows = records(run_dir.root, "silo-1")
-    assert len({r["round"] for r in rows}) == len(rows), "a round recorded twice"
+    assert len({r["round"] for r in rows}) == len(rows), "--resume: a round recorded twice"
 
 
 def test_run_resume_continues_a_stopped_run_with_no_round_lost(triangle, tmp_path):
