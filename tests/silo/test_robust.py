@@ -77,14 +77,19 @@ def _distance(a, b):
 @pytest.mark.parametrize("mode, overlay", [("sfl", "ring"), ("dfl", "complete")])
 @pytest.mark.parametrize("aggregator", ["median", "trimmed_mean", "clip"])
 def test_one_insider_cannot_blow_up_the_honest_silos(toy_dataset, mode, overlay, aggregator):
-    """With the mean the victims blow up (their weights leave the finite range within three
-    rounds: they diverge); with a robust rule every honest silo stays finite and within 2.0
-    (L2 over 308k weights; the weights' norm is ~45) of the same run without the attacker."""
+    """With a robust rule every honest silo stays finite and within 2.0 (L2 over 308k weights;
+    the weights' norm is ~45) of the same run without the attacker."""
     clean, _ = _attacked_run(toy_dataset, mode, overlay, aggregator, attacker=None)
     attacked, _ = _attacked_run(toy_dataset, mode, overlay, aggregator, attacker=3)
     for silo, state in attacked.items():
         assert all(np.isfinite(v).all() for v in state.values())
         assert _distance(state, clean[silo]) < 2.0, (silo, _distance(state, clean[silo]))
+
+
+@pytest.mark.parametrize("mode, overlay", [("sfl", "ring"), ("dfl", "complete")])
+def test_with_the_mean_one_insider_blows_up_its_victims(toy_dataset, mode, overlay):
+    """The control of the test above: the same attack with the mean makes the victims' weights
+    leave the finite range within three rounds (they diverge)."""
     from silo.base import Diverged
 
     with pytest.raises(Diverged, match="weights are not finite"):
