@@ -78,7 +78,7 @@ def test_sfl_through_a_router_matches_the_in_memory_run(triangle, tmp_path):
     assert len(coordinator_rows) == ROUNDS and all(len(r["heard"]) == 3 for r in coordinator_rows)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.parametrize("signum", [signal.SIGTERM])  # SIGKILL: tests/launch/test_chaos.py (kill-launcher)
 def test_stopping_the_launcher_leaves_no_process_behind(triangle, tmp_path, signum):
     gml, data = triangle
     out = tmp_path / "run"
