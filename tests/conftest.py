@@ -2,15 +2,29 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
+from hypothesis.configuration import set_hypothesis_home_dir
 
 from runs_support import triangle_gml
 from silo.learner import ArraySplit, configure_torch
 
 configure_torch()
+
+# Hypothesis: no example database (it would write .hypothesis/ into whatever directory pytest
+# runs from, the repository included), and modest example counts so the default suite stays
+# fast; ``--hypothesis-profile=thorough`` draws 10x as many (the wire totality test: 10,000).
+# Its other caches (constants, unicode data) go to the temporary directory for the same reason.
+if not os.environ.get("HYPOTHESIS_STORAGE_DIRECTORY"):
+    set_hypothesis_home_dir(Path(tempfile.gettempdir()) / "fedcdl-hypothesis")
+settings.register_profile("default", max_examples=100, database=None)
+settings.register_profile("thorough", max_examples=1000, database=None)
+settings.load_profile("default")
 
 
 def toy_split(n: int = 48, size: int = 32, seed: int = 0) -> ArraySplit:

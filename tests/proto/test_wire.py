@@ -43,7 +43,8 @@ def test_round_trip_resnet8_views_little_endian():
 def test_memoryview_and_bytearray_inputs_and_big_endian_source():
     arr = np.arange(6, dtype=">f4").reshape(2, 3)
     frame = encode(message({"w": arr}), SECRET)
-    for data in (frame, memoryview(frame), bytes(frame)):
+    assert isinstance(frame, bytes)
+    for data in (frame, memoryview(frame), bytearray(frame), memoryview(bytearray(frame))):
         np.testing.assert_array_equal(decode(data, SECRET).tensors["w"], arr)
 
 
@@ -208,9 +209,13 @@ def _total(data: bytes) -> None:
         assert isinstance(msg, Message)
 
 
-@settings(max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck))
+# The totality run draws 10x the profile's example count: 1,000 by default (a few seconds),
+# 10,000 with ``--hypothesis-profile=thorough`` (tests/conftest.py; ~45 s, too slow for
+# every run). The per-reason properties below pin *which* reason; this one pins that
+# nothing but a WireError or a Message ever comes out.
+@settings(max_examples=10 * settings().max_examples, deadline=None, suppress_health_check=list(HealthCheck))
 @given(_malformed)
-def test_decode_is_total_10k(data):
+def test_decode_is_total(data):
     _total(data)
 
 
@@ -222,6 +227,215 @@ def test_signed_bad_headers_are_rejected_cleanly(data):
         peek_header(data)
     except WireError:
         pass
+
+
+# --------------------------------------------------------------------------- each reason, generated
+# Every property below requires rejection *with a named reason* (or acceptance exactly when
+# the input is the untouched original), so a decoder that accepts too much fails them.
+
+_BLAKE3_BASE = bytes(encode(message(), SECRET, mac="blake3"))
+_BASES = (_BASE, _STC_BASE, _BLAKE3_BASE)
+_FAST = dict(deadline=None, suppress_health_check=list(HealthCheck))
+_IDS = st.from_regex(r"[A-Za-z0-9_.-]{1,16}", fullmatch=True)
+
+
+def _regions(frame: bytes) -> tuple[int, int]:
+    """(end of header, start of payload): the header padding lies between them."""
+    header_len = struct.unpack_from("<I", frame, 8)[0]
+    return wire.PREAMBLE_BYTES + header_len, -(-(wire.PREAMBLE_BYTES + header_len) // 8) * 8
+
+
+@st.composite
+def _mutation(draw):
+    base = draw(st.sampled_from(_BASES))
+    data = bytearray(base)
+    for pos in draw(st.lists(st.integers(0, len(base) - wire.TAG_BYTES - 1), min_size=1, max_size=4)):
+        data[pos] = draw(st.integers(0, 255))
+    return base, bytes(data)
+
+
+@settings(**_FAST)
+@given(_mutation())
+def test_mutated_bytes_before_the_tag_are_rejected_bad_signature_past_the_preamble(case):
+    base, data = case
+    if data == base:  # a no-op mutation: the original frame
+        decode(data, SECRET, expected_run="run1")
+        return
+    changed = [i for i in range(len(base)) if data[i] != base[i]]
+    header_end, payload_start = _regions(base)
+    got = reason(data, expected_run="run1")
+    if all(wire.PREAMBLE_BYTES <= i < header_end or i >= payload_start for i in changed):
+        assert got == "bad_signature", (changed, got)  # header or payload bytes: the tag catches it
+    else:  # the preamble or the header padding, checked before the tag
+        assert got in {"malformed", "oversized", "unsigned", "bad_signature"}, (changed, got)
+
+
+@settings(**_FAST)
+@given(st.sampled_from(_BASES), st.binary(min_size=32, max_size=32))
+def test_a_forged_tag_is_bad_signature_unless_it_is_the_true_tag(base, tag):
+    data = base[:-32] + tag
+    if tag == base[-32:]:
+        decode(data, SECRET)
+    else:
+        assert reason(data) == "bad_signature"
+
+
+@settings(**_FAST)
+@given(st.sampled_from(_BASES), st.data())
+def test_truncated_or_extended_frames_are_rejected_unless_identical(base, data):
+    cut = data.draw(st.integers(0, len(base)))
+    same_length = data.draw(st.booleans())  # half the cases: the cut part replaced in place
+    frame = base[:cut] + data.draw(st.binary(min_size=len(base) - cut, max_size=len(base) - cut)
+                                   if same_length else st.binary(max_size=40))
+    if frame == base:
+        decode(frame, SECRET)
+    elif cut < wire.PREAMBLE_BYTES:
+        reason(frame)  # the preamble itself replaced: any reason, but rejected
+    elif len(frame) != len(base):
+        assert reason(frame) == "malformed"  # the lengths no longer add up
+    else:
+        header_end, payload_start = _regions(base)
+        padding = any(frame[i] != base[i] for i in range(header_end, payload_start))
+        assert reason(frame) in ({"malformed", "bad_signature"} if padding else {"bad_signature"})
+
+
+@st.composite
+def _small_tensors(draw, finite: bool = True):
+    names = draw(st.lists(st.sampled_from(["a", "b", "c", "n", "x.y"]), min_size=1, max_size=4, unique=True))
+    out = {}
+    for name in names:
+        dtype = draw(st.sampled_from(sorted(wire.DTYPES)))
+        shape = tuple(draw(st.lists(st.integers(0, 3), max_size=3)))
+        values = draw(st.lists(st.floats(-100, 100, allow_nan=False, allow_infinity=False),
+                               min_size=int(np.prod(shape)), max_size=int(np.prod(shape))))
+        out[name] = np.array(values, np.float64).reshape(shape).astype(dtype)
+    return out
+
+
+@settings(**_FAST)
+@given(_IDS, _small_tensors(), st.sampled_from(wire.MACS))
+def test_a_signed_frame_of_another_run_is_wrong_run(run, tensors, mac):
+    frame = bytes(encode(message(tensors, run=run), SECRET, mac=mac))
+    if run == "run1":
+        assert decode(frame, SECRET, expected_run="run1").run == "run1"
+    else:
+        assert reason(frame, expected_run="run1") == "wrong_run"
+
+
+_SPEC = st.tuples(st.sampled_from(sorted(wire.DTYPES)), st.lists(st.integers(0, 4), max_size=3).map(tuple))
+
+
+@settings(**_FAST)
+@given(_small_tensors(), st.dictionaries(st.sampled_from(["a", "b", "c", "n", "x.y", "w"]), _SPEC, max_size=4),
+       st.data())
+def test_any_expected_shape_that_differs_is_wrong_shape(tensors, expected, data):
+    actual = wire.expected_shapes_of(tensors)
+    if data.draw(st.booleans()):  # a near miss: the true table with one entry changed
+        expected = dict(actual)
+        name = data.draw(st.sampled_from(sorted(actual)))
+        expected[name] = data.draw(_SPEC)
+    frame = bytes(encode(message(tensors), SECRET))
+    if {k: (d, tuple(s)) for k, (d, s) in expected.items()} == {k: (d, tuple(s)) for k, (d, s) in actual.items()}:
+        decode(frame, SECRET, expected_shapes=expected)
+    else:
+        assert reason(frame, expected_shapes=expected) == "wrong_shape"
+
+
+@settings(**_FAST)
+@given(_small_tensors(), st.data())
+def test_one_non_finite_value_anywhere_is_non_finite_naming_its_tensor(tensors, data):
+    floats = sorted(n for n, a in tensors.items() if a.dtype.name in wire.FLOAT_DTYPES and a.size)
+    if not floats:
+        decode(encode(message(tensors), SECRET), SECRET)
+        return
+    name = data.draw(st.sampled_from(floats))
+    flat = tensors[name].reshape(-1)
+    flat[data.draw(st.integers(0, flat.size - 1))] = data.draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+    frame = bytes(encode(message(tensors), SECRET))
+    with pytest.raises(WireError) as info:
+        decode(frame, SECRET)
+    assert (info.value.reason, info.value.detail) == ("non_finite", name)
+    decode(frame, SECRET, allow_non_finite=True)
+
+
+@settings(**_FAST)
+@given(st.sampled_from(_BASES), st.data())
+def test_frames_over_a_limit_are_oversized(base, data):
+    assert reason(base, limits=Limits(max_message_bytes=data.draw(st.integers(0, len(base) - 1)))) == "oversized"
+    header_len = struct.unpack_from("<I", base, 8)[0]
+    assert reason(base, limits=Limits(max_header_bytes=data.draw(st.integers(0, header_len - 1)))) == "oversized"
+    decode(base, SECRET, limits=Limits(max_message_bytes=len(base), max_header_bytes=header_len))
+    dims = data.draw(st.lists(st.integers(2**11, 2**20), min_size=3, max_size=3))
+    table = [["w", "float32", dims, 0, 8, None]]
+    assert reason(signed_frame(_header(tensors=table), PAYLOAD)) == "oversized"
+
+
+@settings(**_FAST)
+@given(_small_tensors(), _IDS)
+def test_any_frame_without_a_tag_is_unsigned(tensors, run):
+    assert reason(bytes(encode(message(tensors, run=run), b"")), expected_run="run1") == "unsigned"
+
+
+@settings(**_FAST)
+@given(st.integers(0, 2**32).filter(lambda v: v != wire.SCHEMA_VERSION))
+def test_any_other_schema_version_is_bad_version(version):
+    assert reason(signed_frame(_header(v=version), PAYLOAD)) == "bad_version"
+
+
+@settings(**_FAST)
+@given(st.one_of(st.text(max_size=12), st.integers(-2**63, 2**64 - 1), st.none()).filter(lambda k: k not in wire.KINDS))
+def test_any_unknown_kind_is_wrong_kind(kind):
+    assert reason(signed_frame(_header(kind=kind), PAYLOAD)) == "wrong_kind"
+
+
+@settings(**_FAST)
+@given(st.binary(max_size=256).filter(lambda b: not b.startswith(wire.MAGIC)))
+def test_bytes_that_are_not_a_frame_are_malformed(data):
+    assert reason(data) == "malformed"
+
+
+def _inbox_frame(round_: int, sender: str) -> bytes:
+    return bytes(encode(message(round=round_, sender=sender), SECRET))
+
+
+@settings(**_FAST)
+@given(st.integers(1, 50), st.integers(0, 200), st.integers(0, 3), st.integers(0, 6))
+def test_the_inbox_rejects_stale_and_future_rounds_by_reason(current, round_, window, extra):
+    from proto import keys
+    from proto.inbox import Inbox
+
+    box = Inbox(SECRET, "run1", "weights", window_rounds=window, horizon_rounds=window + extra)
+    box.advance(current)
+    box.on_message(keys.weights("run1", "silo-1"), _inbox_frame(round_, "silo-1"))
+    if round_ < current:
+        assert (box.accepted, dict(box.rejected)) == (0, {"stale_round": 1})
+    elif round_ > current + window:
+        assert (box.accepted, dict(box.rejected)) == (0, {"future_round": 1})
+        # within the horizon it still tells how far its sender has got; past it, nothing
+        assert box.newest_round() == (round_ if round_ <= current + window + extra else -1)
+    else:
+        assert (box.accepted, dict(box.rejected)) == (1, {})
+
+
+@settings(**_FAST)
+@given(_IDS, _IDS)
+def test_the_inbox_rejects_a_sender_not_named_by_its_key(on_key, sender):
+    from proto import keys
+    from proto.inbox import Inbox
+
+    box = Inbox(SECRET, "run1", "weights")
+    box.on_message(keys.weights("run1", on_key), _inbox_frame(0, sender))
+    assert (box.accepted, dict(box.rejected)) == ((1, {}) if on_key == sender else (0, {"wrong_sender": 1}))
+    box = Inbox(SECRET, "run1", "weights", allowed_senders={"silo-0"})
+    box.on_message(keys.weights("run1", sender), _inbox_frame(0, sender))
+    assert (box.accepted, dict(box.rejected)) == ((1, {}) if sender == "silo-0" else (0, {"wrong_sender": 1}))
+
+
+def test_every_reject_reason_has_a_generated_property_here():
+    """A reason added to REJECT_REASONS must get its property above (this list is the index)."""
+    covered = {"malformed", "oversized", "bad_version", "unsigned", "bad_signature", "wrong_run",
+               "wrong_kind", "wrong_shape", "non_finite", "stale_round", "future_round", "wrong_sender"}
+    assert covered == set(wire.REJECT_REASONS)
 
 
 def test_hmac_is_sha256_over_everything_before_the_tag():
