@@ -7,11 +7,13 @@ import multiprocessing as mp
 import os
 import queue
 import signal
+import socket
 import threading
 import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from proto import keys
 from proto.inbox import Inbox
@@ -32,7 +34,7 @@ def _digest(tensors: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def _silo(config: ZenohConfig, me: int, others: list[int], results) -> None:
+def _silo(config: ZenohConfig, me: int, others: list[int], results, done) -> None:
     """Child: subscribe, then token, wait for peers' tokens, publish round 0, gather, report."""
     bus = ZenohBus(config)
     try:
@@ -47,8 +49,8 @@ def _silo(config: ZenohConfig, me: int, others: list[int], results) -> None:
         got = box.wait(0, {keys.silo_name(o) for o in others}, deadline_s=15)
         results.put((me, sorted(missing), {s: _digest(m.tensors) for s, m in got.items()},
                      dict(box.rejected), len(frame)))
-        # stay up until every peer has had the chance to receive our frame
-        time.sleep(1.0)
+        # stay up until the parent has every peer's report (each peer has our frame by then)
+        done.wait(30)
     finally:
         bus.close()
 
@@ -89,15 +91,16 @@ def test_config_validation_and_keys():
 
 def test_two_peers_exchange_resnet8_both_ways():
     ports = [free_tcp_port(), free_tcp_port()]
-    results = CTX.Queue()
+    results, done = CTX.Queue(), CTX.Event()
     procs = [CTX.Process(target=_silo, args=(ZenohConfig(listen=(loopback(ports[i]),),
                                                          connect=(loopback(ports[1 - i]),)),
-                                             i, [1 - i], results)) for i in range(2)]
+                                             i, [1 - i], results, done)) for i in range(2)]
     try:
         for p in procs:
             p.start()
         out = _collect(results, 2, procs)
     finally:
+        done.set()
         _stop(procs)
     assert set(out) == {0, 1}, out
     for me, missing, digests, rejected, frame_bytes in out.values():
@@ -110,15 +113,16 @@ def test_two_peers_exchange_resnet8_both_ways():
 def test_three_clients_through_a_router_process():
     port = free_tcp_port()
     router = CTX.Process(target=run_router, args=([loopback(port)],))
-    results = CTX.Queue()
+    results, done = CTX.Queue(), CTX.Event()
     silos = [CTX.Process(target=_silo, args=(ZenohConfig(mode="client", connect=(loopback(port),)),
-                                             i, [j for j in range(3) if j != i], results)) for i in range(3)]
+                                             i, [j for j in range(3) if j != i], results, done)) for i in range(3)]
     try:
         router.start()
         for p in silos:
             p.start()
         out = _collect(results, 3, silos)
     finally:
+        done.set()
         _stop(silos)
         if router.is_alive():
             os.kill(router.pid, signal.SIGTERM)  # run_router closes its session on SIGTERM
@@ -137,29 +141,32 @@ def _token_holder(config: ZenohConfig, token: str, ready) -> None:
     try:
         bus.declare_alive(token)
         ready.set()
-        time.sleep(60)
+        threading.Event().wait(60)  # until killed
     finally:
         bus.close()
 
 
-def test_killed_peer_token_vanishes_within_a_second():
+def test_killed_peer_token_vanishes_with_its_link_not_its_lease():
+    """With a one-minute lease on both sides, a token that vanishes within the generous
+    10 s wait went with the broken TCP link (what a killed process leaves), not the lease."""
     port = free_tcp_port()
     token = keys.alive(RUN, "silo", "silo-7")
     ready = CTX.Event()
-    child = CTX.Process(target=_token_holder, args=(ZenohConfig(listen=(loopback(port),)), token, ready))
+    child = CTX.Process(target=_token_holder, args=(ZenohConfig(listen=(loopback(port),), lease_ms=60_000),
+                                                    token, ready))
     child.start()
     bus = None
     try:
         assert ready.wait(15)
-        bus = ZenohBus(ZenohConfig(connect=(loopback(port),)))
+        bus = ZenohBus(ZenohConfig(connect=(loopback(port),), lease_ms=60_000))
         assert bus.wait_for_alive([token], 10) == set()
         assert bus.alive(keys.alive_all(RUN)) == {token}
+        gone = threading.Event()
+        bus.session.liveliness().declare_subscriber(
+            token, lambda sample: gone.set() if sample.kind == zenoh.SampleKind.DELETE else None)
         os.kill(child.pid, signal.SIGKILL)
-        t0 = time.monotonic()
-        while token in bus.alive(keys.alive_all(RUN)) and time.monotonic() - t0 < 5:
-            time.sleep(0.005)
-        vanished_s = time.monotonic() - t0
-        assert vanished_s < 1.0, vanished_s
+        assert gone.wait(10), "the token outlived its killed holder's link"
+        assert token not in bus.alive(keys.alive_all(RUN))
     finally:
         if bus is not None:
             bus.close()
@@ -261,11 +268,86 @@ def test_publish_copies_so_a_reused_encoder_buffer_is_safe():
         bus.close()
 
 
-def test_run_router_stops_on_event():
-    stop = threading.Event()
-    thread = threading.Thread(target=run_router, args=([loopback(free_tcp_port())], stop))
+def test_run_router_serves_clients_until_its_stop_event():
+    """Two client sessions (which cannot open without a router) exchange a message through it;
+    after the stop event the thread has returned without an error and freed its port."""
+    port = free_tcp_port()
+    stop, errors = threading.Event(), []
+
+    def serve() -> None:
+        try:
+            run_router([loopback(port)], stop)
+        except BaseException as exc:  # noqa: BLE001 - reported by the assertions below
+            errors.append(exc)
+
+    thread = threading.Thread(target=serve)
     thread.start()
-    time.sleep(0.3)
-    stop.set()
-    thread.join(timeout=5)
-    assert not thread.is_alive()
+    buses = []
+    try:
+        for _ in range(2):
+            buses.append(ZenohBus(ZenohConfig(mode="client", connect=(loopback(port),))))
+        got: queue.Queue = queue.Queue()
+        key = keys.weights(RUN, "silo-0")
+        buses[1].subscribe(key, lambda _key, payload: got.put(payload))
+        assert buses[0].wait_subscribers([key], 10)
+        buses[0].publish(key, b"through the router")
+        assert got.get(timeout=10) == b"through the router"
+        assert thread.is_alive() and errors == []
+    finally:
+        for bus in buses:
+            bus.close()
+        stop.set()
+        thread.join(timeout=10)
+    assert not thread.is_alive() and errors == []
+    with socket.socket() as sock:  # the router's listener is closed
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(("127.0.0.1", port))
+
+
+def test_weights_publishers_block_and_a_slow_subscriber_back_pressures_instead_of_buffering():
+    """Publishers are declared BLOCK + RELIABLE; with a stuck subscriber callback and a queue
+    of 2, the sender stops before it has sent everything (nothing grows without bound), and
+    once the callback is released every frame arrives, in order, none dropped. (Shared
+    memory off: the bound is then the link's buffers; with it on, the 64 MB pool.)"""
+    port = free_tcp_port()
+    sender = ZenohBus(ZenohConfig(listen=(loopback(port),), shared_memory=False))
+    receiver = ZenohBus(ZenohConfig(connect=(loopback(port),), rx_queue=2, shared_memory=False))
+    key = keys.weights(RUN, "silo-1")
+    release, sent_all = threading.Event(), threading.Event()
+    received: list[int] = []
+    n, size = 32, 1 << 20  # 32 MB in all: far more than the socket and transport buffers hold (~7 MB)
+    sent = [0]
+
+    def slow(_key: str, payload: bytes) -> None:
+        release.wait(30)
+        received.append(int.from_bytes(payload[:4], "little"))
+
+    def flood() -> None:
+        for i in range(n):
+            sender.publish(key, i.to_bytes(4, "little") + bytes(size))
+            sent[0] += 1
+        sent_all.set()
+
+    try:
+        sender.declare_publisher(key)
+        pub = sender._publishers[key]
+        assert pub.congestion_control == zenoh.CongestionControl.BLOCK
+        assert pub.reliability == zenoh.Reliability.RELIABLE
+        receiver.subscribe(key, slow)
+        assert sender.wait_subscribers([key], 10)
+        flooder = threading.Thread(target=flood, daemon=True)
+        flooder.start()
+        # Slowness only makes this hold more surely; an unbounded queue (or DROP) lets the
+        # sender finish at memory speed.
+        assert not sent_all.wait(2), "the sender was never held back by the stuck subscriber"
+        assert sent[0] < n // 2, sent[0]
+        release.set()
+        assert sent_all.wait(30)
+        end = time.monotonic() + 30
+        while len(received) < n and time.monotonic() < end:
+            threading.Event().wait(0.02)
+        assert received == list(range(n))
+    finally:
+        release.set()
+        receiver.close()
+        sender.close()
