@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
+import pytest
 
 from proto import keys
 from proto.memory_bus import MemoryHub
@@ -94,31 +94,66 @@ def test_memory_stays_bounded_under_flood():
     assert box.buffered_bytes == sum(m.nbytes for r in (0, 1) for m in box.messages(r).values())
 
 
+class FakeClock:
+    """An injected ``time.monotonic`` for :mod:`proto.inbox`: each reading moves it 0.05 s on."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def monotonic(self) -> float:
+        self.now += 0.05
+        return self.now
+
+
+# The waits below are given deadlines far beyond the test's own timeout: when they return,
+# it is because the awaited event happened, never because the deadline ran out.
+@pytest.mark.timeout(20)
 def test_wait_returns_when_all_arrive():
     box = inbox()
     hub = MemoryHub()
     rx, tx = hub.endpoint(), hub.endpoint()
     rx.subscribe(keys.weights_all(RUN), box.on_message)
+    waiting = threading.Event()
+
+    def alive() -> set[str]:  # called only from inside wait(): the wait has begun
+        waiting.set()
+        return {"silo-1", "silo-2"}
 
     def send():
-        time.sleep(0.1)
+        assert waiting.wait(10)
         for s in ("silo-1", "silo-2"):
             tx.publish(keys.weights(RUN, s), frame(sender=s))
 
-    threading.Thread(target=send).start()
-    t0 = time.monotonic()
-    got = box.wait(0, {"silo-1", "silo-2"}, deadline_s=5.0)
-    assert set(got) == {"silo-1", "silo-2"} and time.monotonic() - t0 < 2.0
+    sender = threading.Thread(target=send)
+    sender.start()
+    got = box.wait(0, {"silo-1", "silo-2"}, deadline_s=3600.0, alive=alive)
+    sender.join(10)
+    assert waiting.is_set() and set(got) == {"silo-1", "silo-2"}
 
 
-def test_wait_deadline_and_dead_peers():
+def test_wait_returns_at_its_deadline_and_not_before(monkeypatch):
+    import proto.inbox
+
+    clock = FakeClock()
+    monkeypatch.setattr(proto.inbox, "time", clock)
     box = inbox()
     box.on_message(keys.weights(RUN, "silo-1"), frame())
-    t0 = time.monotonic()
-    assert set(box.wait(0, {"silo-1", "silo-2"}, deadline_s=0.3)) == {"silo-1"}
-    assert 0.25 < time.monotonic() - t0 < 1.0
-    alive = {"silo-1", "silo-2"}
-    threading.Timer(0.2, lambda: alive.discard("silo-2")).start()
-    t0 = time.monotonic()
-    got = box.wait(0, {"silo-1", "silo-2"}, deadline_s=10.0, alive=lambda: set(alive))
-    assert set(got) == {"silo-1"} and time.monotonic() - t0 < 1.0
+    assert set(box.wait(0, {"silo-1", "silo-2"}, deadline_s=0.5)) == {"silo-1"}
+    assert 0.5 <= clock.now < 0.5 + 0.2  # it stopped at the deadline, on the injected clock
+    clock.now = 0.0
+    assert set(box.wait(0, {"silo-1"}, deadline_s=0.5)) == {"silo-1"}  # all present: at once
+    assert clock.now < 0.2
+
+
+@pytest.mark.timeout(20)
+def test_wait_stops_for_a_peer_that_lost_its_token():
+    box = inbox()
+    box.on_message(keys.weights(RUN, "silo-1"), frame())
+    calls = []
+
+    def alive() -> set[str]:  # silo-2 is alive at the first look, gone from the second on
+        calls.append(1)
+        return {"silo-1", "silo-2"} if len(calls) == 1 else {"silo-1"}
+
+    got = box.wait(0, {"silo-1", "silo-2"}, deadline_s=3600.0, alive=alive)
+    assert set(got) == {"silo-1"} and len(calls) >= 2
