@@ -91,14 +91,23 @@ class Processes:
                 proc.wait(timeout=10)
 
 
-def records(run_dir: Path, name: str) -> list[dict]:
+def records(run_dir: Path, name: str, torn_last_ok: bool = False) -> list[dict]:
+    """The rows of ``records/<name>.jsonl``; every line must parse (a truncated record is a
+    bug, not noise). ``torn_last_ok``: the writer is still going (a run in progress) or was cut
+    off mid-write (a write past its file-size limit), so the LAST line may be incomplete and is
+    left out when it does not parse; no other line may fail."""
     path = run_dir / "records" / f"{name}.jsonl"
     if not path.exists():
         return []
-    rows = []
-    for line in path.read_text().splitlines():
+    text = path.read_text()
+    lines = text.split("\n")
+    last = lines.pop()  # "" when the file ends in a newline, else a line without its newline
+    rows = [json.loads(line) for line in lines]  # complete lines: a parse error fails the test
+    if last:
+        if not torn_last_ok:
+            raise AssertionError(f"{path}: the last record has no newline: {last[:80]!r}")
         try:
-            rows.append(json.loads(line))
+            rows.append(json.loads(last))
         except json.JSONDecodeError:
-            pass  # a line being written right now
+            pass  # being written right now
     return rows

@@ -120,10 +120,8 @@ def test_committed_file_is_what_the_generator_writes(tmp_path):
 def test_yaml_reads_back_as_the_document(spec):
     text = compose.render(spec)
     assert compose.parse_yaml(text) == compose.compose_file(spec)
-    try:
-        import yaml
-    except ImportError:
-        return
+    import yaml  # a test dependency (pyproject's `test` extra): Docker Compose's own reading
+
     assert yaml.safe_load(text) == compose.compose_file(spec)
 
 

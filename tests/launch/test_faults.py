@@ -72,7 +72,7 @@ def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(gai
     with _launched(args) as launcher:
         wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
         pid = json.loads((out / "pids.json").read_text())[f"silo-{victim}"]
-        wait_for(lambda: len(records(out, f"silo-{victim}")) >= kill_round, 180, f"round {kill_round}")
+        wait_for(lambda: len(records(out, f"silo-{victim}", torn_last_ok=True)) >= kill_round, 180, f"round {kill_round}")
         os.kill(pid, signal.SIGKILL)
         output, _ = launcher.communicate(timeout=240)
     assert launcher.returncode != 0 and f"silo-{victim}" in output, seed_note  # the launcher names who failed
@@ -86,9 +86,24 @@ def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(gai
         rows = records(out, f"silo-{i}")
         assert [r["round"] for r in rows] == list(range(rounds)), f"silo {i} did not finish every round; {seed_note}"
         assert max(r["t_wait"] for r in rows) <= 20 + 1.0, seed_note
-        for row in rows:
-            assert row["missed"].get(str(victim)) in (None, "dead"), seed_note
     assert sorted(summary["backbone_hashes"]) == sorted(str(i) for i in range(11) if i != victim), seed_note
+    # Who waits for the victim (its round-0 backbone was heard) records it exactly: not missed
+    # while it ran, "dead" from the round after its last possible publish; nobody else names it.
+    done = len(records(out, f"silo-{victim}"))  # rounds it completed
+    assert done + 1 < rounds, seed_note  # at least one round must be checked for "dead"
+    listeners = [i for i in range(11) if i != victim and victim in records(out, f"silo-{i}")[0]["heard"]]
+    assert listeners, seed_note
+    for i in range(11):
+        if i == victim:
+            continue
+        for row in records(out, f"silo-{i}"):
+            reason = row["missed"].get(str(victim))
+            if i not in listeners or row["round"] < done:
+                assert reason is None, (i, row["round"], reason, seed_note)
+            elif row["round"] > done:  # round `done` itself may have been published before the kill
+                assert reason == "dead", (i, row["round"], reason, seed_note)
+            else:
+                assert reason in (None, "dead"), (i, row["round"], reason, seed_note)
 
 
 def test_a_silo_that_cannot_start_is_absent_and_the_run_goes_on(triangle, tmp_path):
@@ -145,7 +160,7 @@ def test_a_silo_stopped_for_good_is_stopped_as_hung_and_the_run_ends(triangle, t
     gml, data = triangle
     out = tmp_path / "run"
     with _launched(_plain_triangle(gml, data, out, 8, "--deadline", "4", "--set", "bus.lease_ms=1000")) as launcher:
-        wait_for(lambda: len(records(out, "silo-1")) >= 2, 180, "two rounds")
+        wait_for(lambda: len(records(out, "silo-1", torn_last_ok=True)) >= 2, 180, "two rounds")
         os.kill(json.loads((out / "pids.json").read_text())["silo-1"], signal.SIGSTOP)
         output, _ = launcher.communicate(timeout=240)
     summary = json.loads((out / "summary.json").read_text())
@@ -202,7 +217,7 @@ def test_a_silo_that_cannot_write_its_records_fails_alone_and_says_where(triangl
     assert f"{run_dir.silo_records(1)}: file too large" in log
     assert [r["round"] for r in records(run_dir.root, "silo-0")] == list(range(5))
     summary = json.loads(run_dir.summary.read_text())
-    assert summary["rounds_completed"]["1"] == len(records(run_dir.root, "silo-1")) < 5
+    assert summary["rounds_completed"]["1"] == len(records(run_dir.root, "silo-1", torn_last_ok=True)) < 5
 
 
 @contextlib.contextmanager
@@ -219,29 +234,29 @@ def _triangle_run_three_rounds_in(triangle, tmp_path):
     procs = Processes(run_dir.root)
     try:
         procs.start_run(3)
-        wait_for(lambda: len(records(run_dir.root, "silo-1")) >= 3, 180, "three rounds")
+        wait_for(lambda: len(records(run_dir.root, "silo-1", torn_last_ok=True)) >= 3, 180, "three rounds")
         yield run_dir, procs
     finally:
         procs.kill_all()
 
 
-def _heard_from(run_dir: RunDir, silo: int, after_round: int) -> list[int]:
+def _heard_from(run_dir: RunDir, silo: int, after_round: int, torn_last_ok: bool = True) -> list[int]:
     """Rounds after ``after_round`` in which an out-neighbour mixed silo ``silo``'s weights."""
-    return [r["round"] for name in ("silo-0", "silo-2") for r in records(run_dir.root, name)
+    return [r["round"] for name in ("silo-0", "silo-2") for r in records(run_dir.root, name, torn_last_ok)
             if r["round"] > after_round and silo in r["heard"]]
 
 
 def test_a_stopped_silo_is_dropped_through_the_lease_and_rejoins_after_sigcont(triangle, tmp_path):
     with _triangle_run_three_rounds_in(triangle, tmp_path) as (run_dir, procs):
         procs.procs["silo-1"].send_signal(signal.SIGSTOP)
-        stopped_at = len(records(run_dir.root, "silo-2"))
+        stopped_at = len(records(run_dir.root, "silo-2", torn_last_ok=True))
         # the others go on without it: its out-neighbour marks it missing (dead once the lease expires)
-        wait_for(lambda: any(r["missed"] for r in records(run_dir.root, "silo-2")[stopped_at:]), 60, "silo 1 missed")
-        wait_for(lambda: len(records(run_dir.root, "silo-2")) >= stopped_at + 3, 60, "rounds without silo 1")
+        wait_for(lambda: any(r["missed"] for r in records(run_dir.root, "silo-2", torn_last_ok=True)[stopped_at:]), 60, "silo 1 missed")
+        wait_for(lambda: len(records(run_dir.root, "silo-2", torn_last_ok=True)) >= stopped_at + 3, 60, "rounds without silo 1")
         procs.procs["silo-1"].send_signal(signal.SIGCONT)
-        resumed_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
+        resumed_at = max(r["round"] for r in records(run_dir.root, "silo-2", torn_last_ok=True))
         wait_for(lambda: _heard_from(run_dir, 1, resumed_at), 120, "silo 1 heard again")
-    assert min(_heard_from(run_dir, 1, resumed_at)) <= resumed_at + 2, "silo 1 did not rejoin within two rounds"
+    assert min(_heard_from(run_dir, 1, resumed_at, torn_last_ok=False)) <= resumed_at + 2, "silo 1 did not rejoin within two rounds"
     rows = records(run_dir.root, "silo-1")
     assert len({r["round"] for r in rows}) == len(rows), "a round recorded twice"
     assert [r["round"] for r in rows] == sorted(r["round"] for r in rows)
@@ -251,15 +266,15 @@ def test_a_killed_silo_restarted_with_resume_rejoins_within_two_rounds(triangle,
     with _triangle_run_three_rounds_in(triangle, tmp_path) as (run_dir, procs):
         procs.procs["silo-1"].kill()
         procs.procs["silo-1"].wait(timeout=10)
-        killed_at = len(records(run_dir.root, "silo-2"))
-        wait_for(lambda: len(records(run_dir.root, "silo-2")) >= killed_at + 3, 60, "rounds without silo 1")
+        killed_at = len(records(run_dir.root, "silo-2", torn_last_ok=True))
+        wait_for(lambda: len(records(run_dir.root, "silo-2", torn_last_ok=True)) >= killed_at + 3, 60, "rounds without silo 1")
         new_log = run_dir.root / "logs" / f"silo-1.{len(procs.procs)}.log"  # Processes' naming
         procs.start("silo-1", "silo", "--id", "1", "--resume")
         wait_for(lambda: new_log.exists() and "joined run" in new_log.read_text(), 120, "silo 1 to rejoin")
-        back_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
+        back_at = max(r["round"] for r in records(run_dir.root, "silo-2", torn_last_ok=True))
         wait_for(lambda: _heard_from(run_dir, 1, back_at), 120, "silo 1 heard again")
         assert "resumed from" in new_log.read_text()
-    assert min(_heard_from(run_dir, 1, back_at)) <= back_at + 2, "silo 1 did not rejoin within two rounds"
+    assert min(_heard_from(run_dir, 1, back_at, torn_last_ok=False)) <= back_at + 2, "silo 1 did not rejoin within two rounds"
     rows = records(run_dir.root, "silo-1")
     assert len({r["round"] for r in rows}) == len(rows), "a round recorded twice"
 
@@ -273,7 +288,7 @@ def test_run_resume_continues_a_stopped_run_with_no_round_lost(triangle, tmp_pat
     first = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
     try:
-        wait_for(lambda: len(records(out, "coordinator")) >= 4, 180, "four rounds")
+        wait_for(lambda: len(records(out, "coordinator", torn_last_ok=True)) >= 4, 180, "four rounds")
         first.send_signal(signal.SIGTERM)  # an operator's Ctrl-C: every process of the run stops
         first.wait(timeout=60)
     finally:
@@ -304,7 +319,7 @@ def test_kill_9_of_the_sfl_server_and_a_resumed_restart_lose_no_round(triangle, 
     try:
         procs.start_run(3)
         first = procs.procs["coordinator"]
-        wait_for(lambda: len(records(run_dir.root, "coordinator")) >= 3, 180, "three server rounds")
+        wait_for(lambda: len(records(run_dir.root, "coordinator", torn_last_ok=True)) >= 3, 180, "three server rounds")
         first.kill()
         first.wait(timeout=10)
         procs.start("coordinator", "coordinator", "--resume")

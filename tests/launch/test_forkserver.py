@@ -44,7 +44,15 @@ def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
                    for name, pid in pids.items() if name != "launcher")
     assert (tmp_path / "fork" / "slots" / "compute-0.lock").exists()
     assert not (tmp_path / "fork" / "slots" / "compute-1.lock").exists()  # the cap is 1
+    rows = []
     for i in range(11):
-        rows = [json.loads(x) for x in (tmp_path / "fork" / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
-        assert [r["round"] for r in rows] == list(range(ROUNDS))
-        assert all("t_queue" in r and r["t_queue"] >= 0 for r in rows)
+        mine = [json.loads(x) for x in (tmp_path / "fork" / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
+        assert [r["round"] for r in mine] == list(range(ROUNDS))
+        assert all("t_queue" in r and r["t_queue"] >= 0 for r in mine)
+        rows += mine
+    # The cap held: 11 silos start round 0 together on one slot, so some silo waited for it at
+    # least as long as the shortest local step (uncapped, a wait is a failed non-blocking
+    # flock: microseconds; a lock file that merely exists would not show this).
+    shortest = min(r["t_train"] for r in rows)
+    assert max(r["t_queue"] for r in rows) >= shortest, \
+        sorted((r["t_queue"], r["t_train"]) for r in rows)[-3:]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 
+import blake3
 import numpy as np
 import pytest
 
@@ -31,7 +32,6 @@ def test_default_is_hmac_sha256_with_mac_byte_zero():
 
 
 def test_blake3_round_trip_and_tamper():
-    blake3 = pytest.importorskip("blake3")
     frame = encode(_msg(), SECRET, mac="blake3")
     assert frame[5] == 1
     key = blake3.blake3(SECRET, derive_key_context="fedcdl wire mac v1").digest()
@@ -55,7 +55,6 @@ def test_unknown_mac_id_is_malformed():
 
 
 def test_process_default_mac():
-    pytest.importorskip("blake3")
     try:
         wire.set_default_mac("blake3")
         assert encode(_msg(), SECRET)[5] == 1

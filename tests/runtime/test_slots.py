@@ -62,6 +62,7 @@ def test_processes_never_hold_more_than_the_cap(tmp_path: Path, slots: int) -> N
     assert _max_overlap(log) == slots  # the cap is reached and never exceeded
 
 
+@pytest.mark.timeout(60)
 def test_a_killed_holder_gives_its_slot_back(tmp_path: Path) -> None:
     script, log = _script(tmp_path), tmp_path / "events.log"
     holder = subprocess.Popen([sys.executable, str(script), str(tmp_path / "slots"), "1", "0", str(log), "60"])
@@ -77,10 +78,12 @@ def test_a_killed_holder_gives_its_slot_back(tmp_path: Path) -> None:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     holder.send_signal(signal.SIGKILL)
     holder.wait(timeout=10)
-    start = time.monotonic()
-    with cap.hold():
-        assert time.monotonic() - start < 5
+    # The kernel dropped the dead holder's lock with its process: taken at once, no waiting.
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    fcntl.flock(fd, fcntl.LOCK_UN)
     os.close(fd)
+    with cap.hold():  # and the cap's own acquisition gets it (the test timeout bounds this)
+        pass
 
 
 def test_no_cap_is_a_no_op(tmp_path: Path) -> None:

@@ -9,6 +9,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from silo.data import SYNTH_PRESETS, DataError, open_dataset, synthesize
 from silo.data.cache import sha256_file
@@ -142,7 +143,6 @@ def test_a_silo_model_is_worse_on_other_silos_than_on_its_own(non_iid_pair):
 
 
 def test_a_convnet_beats_the_constant_predictor(non_iid_pair):
-    torch = pytest.importorskip("torch")
     nn = torch.nn
     non, _ = non_iid_pair
     torch.manual_seed(0)

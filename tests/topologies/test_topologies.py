@@ -184,12 +184,19 @@ def test_marfoq_test_vectors(name):
     star, mst, mbst, ring = VECTORS[name]
     assert cycle_time_ms(name, "star", MARFOQ_DELAY) == pytest.approx(star, abs=0.1)
     assert cycle_time_ms(name, "mst", MARFOQ_DELAY) == pytest.approx(mst, abs=0.1)
-    assert cycle_time_ms(name, "mbst", MARFOQ_DELAY) <= mbst + 0.1
-    assert cycle_time_ms(name, "ring", MARFOQ_DELAY) <= ring + 0.1
-    # Christofides alone (before 2-opt) reproduces the published ring
     pairs = _Pairs(load_underlay(name), MARFOQ_DELAY)
     weights = MARFOQ_DELAY.compute_ms + pairs.latency_ms + np.maximum(MARFOQ_DELAY.upload_ms, pairs.transfer_ms)
     np.fill_diagonal(weights, 0.0)
+    # Lower bounds no overlay of its kind can beat, so a cycle time of 0 (or any too-good value)
+    # fails: a tree's cycle time is at least its worst 2-cycle, and no spanning tree has a
+    # smaller worst edge than the minimum spanning tree (the bottleneck property); a ring's is
+    # its tour length / n, and a tour is longer than the minimum spanning tree.
+    mst = nx.minimum_spanning_tree(nx.from_numpy_array((weights + weights.T) / 2))
+    bottleneck = max(d["weight"] for _, _, d in mst.edges(data=True))
+    mst_total = mst.size(weight="weight")
+    assert bottleneck - 1e-9 <= cycle_time_ms(name, "mbst", MARFOQ_DELAY) <= mbst + 0.1
+    assert mst_total / SIZES[name] - 1e-9 <= cycle_time_ms(name, "ring", MARFOQ_DELAY) <= ring + 0.1
+    # Christofides alone (before 2-opt) reproduces the published ring
     tour = christofides_tour(weights)
     assert sorted(tour) == list(range(SIZES[name]))
     assert tour_length(weights, tour) / SIZES[name] == pytest.approx(ring, abs=0.1)
