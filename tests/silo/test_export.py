@@ -61,4 +61,14 @@ def test_predict_reads_images_and_applies_the_crop_rule(tmp_path, toy_dataset):
     np.testing.assert_allclose(result.steering[0], predict(model, frame[None, None])[0], rtol=1e-5, atol=1e-6)
     assert len(result.steering) == 2 and all(np.isfinite(result.steering))
     assert all(ms > 0 for ms in result.latency_ms)
-    assert prepare_frame(np.zeros((480, 640), np.uint8), 32).shape == (32, 32)
+    # the camera frame went through the rule written out by hand (DESIGN.md): resized to
+    # 320x240, rows 40-239 and cols 60-259 kept, then down to the model's input size
+    size = frame.shape[0]
+    camera_pixels = cv2.imread(str(camera), cv2.IMREAD_GRAYSCALE)
+    by_hand = cv2.resize(cv2.resize(camera_pixels, (320, 240), interpolation=cv2.INTER_AREA)[40:240, 60:260],
+                         (size, size), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(prepare_frame(camera_pixels, size), by_hand)
+    np.testing.assert_allclose(result.steering[1], predict(model, by_hand[None, None])[0], rtol=1e-5, atol=1e-6)
+    # on a 320x240 frame the rule is the crop alone: exactly the window's pixels, nothing else
+    marked = np.random.default_rng(1).integers(0, 256, (240, 320), dtype=np.uint8)
+    np.testing.assert_array_equal(prepare_frame(marked, 200), marked[40:240, 60:260])
