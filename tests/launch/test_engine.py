@@ -49,11 +49,47 @@ def test_same_seed_gives_identical_metrics_and_hashes(tmp_path, toy_dataset):
     assert c["backbone_hashes"] != a["backbone_hashes"]
 
 
-def test_dfl_ring_mixes_neighbours_only(tmp_path, toy_dataset):
-    """After one round on a ring each silo's weights differ; on a complete graph with equal
-    weights all silos hold the same model (up to float rounding)."""
+def test_dfl_round_mixes_each_silo_with_its_ring_neighbours_by_a(tmp_path, toy_dataset, monkeypatch):
+    """After one DFL round on Gaia's (directed) ring, silo i's backbone is sum_j A_ij W_j,
+    computed here by hand from every silo's pre-mix weights W_j (what each one published),
+    over exactly its ring in-neighbour and itself; an SFL round leaves every silo with the one global model."""
+    import silo.dfl
+    from safetensors.numpy import load_file
+
+    calls = {}
+    real_mix = silo.dfl.robust_mix
+
+    def spy(self_id, row, own, received, robustness):
+        calls[self_id] = (np.array(row), {k: np.array(v) for k, v in own.items()},
+                          {j: {k: np.array(v) for k, v in w.items()} for j, w in received.items()})
+        return real_mix(self_id, row, own, received, robustness)
+
+    monkeypatch.setattr(silo.dfl, "robust_mix", spy)
     ds = toy_dataset(silos=11, per_silo=16, size=32)
-    _, ring = _run(tmp_path, "ring", _config("dfl", "plain", rounds=1), ds)
+    run_dir, ring = _run(tmp_path, "ring", _config("dfl", "plain", rounds=1), ds)
+    assert sorted(calls) == list(range(11))
+    pre_mix = {i: own for i, (_, own, _) in calls.items()}
+    for i, (row, own, received) in calls.items():
+        neighbours = {j for j in range(11) if j != i and row[j] > 0}
+        assert len(neighbours) == 1 and abs(row.sum() - 1) < 1e-9  # a directed ring, row-stochastic
+        assert set(received) == neighbours
+        for j in neighbours:  # what arrived is the neighbour's own pre-mix backbone
+            for name, array in received[j].items():
+                np.testing.assert_array_equal(array, pre_mix[j][name])
+        final = load_file(str(run_dir.root / "backbones" / f"silo-{i}.safetensors"))
+        assert set(final) == set(own)
+        for name in own:
+            if not np.issubdtype(own[name].dtype, np.floating):
+                continue
+            by_hand = sum(row[j] * pre_mix[j][name].astype(np.float64) for j in neighbours | {i})
+            np.testing.assert_allclose(final[name], by_hand, rtol=1e-5, atol=1e-6, err_msg=f"silo {i} {name}")
+        assert any(not np.allclose(final[n], own[n]) for n in own)  # it did move
+    successor = {j: i for i, (row, _, _) in calls.items() for j in range(11) if j != i and row[j] > 0}
+    at, seen = 0, []
+    for _ in range(11):  # following the ring from silo 0 visits every silo once: one cycle
+        seen.append(at)
+        at = successor[at]
+    assert sorted(seen) == list(range(11)) and at == 0
     assert len(set(ring["backbone_hashes"].values())) == 11
     _, sfl = _run(tmp_path, "sfl", _config("sfl", "plain", rounds=1), ds)
     assert len(set(sfl["backbone_hashes"].values())) == 1
