@@ -100,36 +100,63 @@ def test_stopping_the_launcher_leaves_no_process_behind(triangle, tmp_path, sign
                 pass
 
 
-def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, tmp_path):
-    """Links of 1.3-2.1 s (0.0085 ms/km): with --emulate-wan no silo may mix round k before
-    each in-neighbour's round-k message could have crossed its link; without the hold a tiny
-    triangle's round takes a fraction of that."""
-    from runtime.settings import RunConfig
-    from silo.learner import exchanged_float_count, init_model
-    from runtime.session import build_run_overlay
-
+def _far_triangle_run(triangle, tmp_path, name: str, *extra: str, rounds: int = ROUNDS) -> Path:
+    """A DFL run on a triangle with links of 1.3-2.1 s under the delay model (0.0085 ms/km)."""
     _, data = triangle
     gml = tmp_path / "far.gml"
     gml.write_text(triangle_gml(150_000.0, 200_000.0, 250_000.0))
-    out = tmp_path / "run"
-    args = run_args(data, out, "dfl", "zenoh", "--emulate-wan")
+    out = tmp_path / name
+    args = run_args(data, out, "dfl", "zenoh", *extra)
     args[args.index("--topology") + 1] = str(gml)
+    args[args.index("--rounds") + 1] = str(rounds)
     result = fedcdl(*args)
     assert result.returncode == 0, result.stdout + result.stderr
+    return out
+
+
+def _mixes_before_arrival(out: Path, rounds: int) -> tuple[list[tuple[int, int, int]], int]:
+    """(i, j, k) where silo i mixed j's round-k message before it could have crossed the link
+    (j sends round k once it has ended round k-1), and how many (i, j, k) were checked."""
+    from runtime.session import build_run_overlay
+    from runtime.settings import RunConfig
+    from silo.learner import exchanged_float_count, init_model
+
     config = RunConfig.load(out / "config.toml")
-    assert config.bus.emulate_wan
     overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, 64, 0)))
     rows = {i: [json.loads(line) for line in (out / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
             for i in range(3)}
-    checked = 0
+    early, checked = [], 0
     for i in range(3):
-        for k in range(1, ROUNDS):
+        assert [r["round"] for r in rows[i]] == list(range(rounds))
+        for k in range(1, rounds):
             for j in rows[i][k]["heard"]:
                 transit_ns = overlay.transit_ms(j, i) * 1e6
                 assert transit_ns > 1.2e9
-                # j sent round k after it ended round k-1; i mixed it only once it had arrived
-                assert rows[i][k]["end_ns"] >= rows[j][k - 1]["end_ns"] + transit_ns, (i, j, k)
+                if rows[i][k]["end_ns"] < rows[j][k - 1]["end_ns"] + transit_ns:
+                    early.append((i, j, k))
                 checked += 1
-    assert checked == 3 * (ROUNDS - 1)
+    return early, checked
+
+
+def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, tmp_path):
+    """With --emulate-wan no silo may mix round k before each in-neighbour's round-k message
+    could have crossed its link (the control below shows the condition is not free)."""
+    from runtime.settings import RunConfig
+
+    out = _far_triangle_run(triangle, tmp_path, "run", "--emulate-wan")
+    assert RunConfig.load(out / "config.toml").bus.emulate_wan
+    early, checked = _mixes_before_arrival(out, ROUNDS)
+    assert early == [] and checked == 3 * (ROUNDS - 1)
     summary = summary_of(out)
     assert summary["cycle_time_ms_measured"]["p50"] > 1200 and summary["cycle_time_ms_simulated"] > 1200
+
+
+def test_without_emulate_wan_the_same_triangle_mixes_before_the_modelled_arrival(triangle, tmp_path):
+    """The control: the same run without the hold mixes a neighbour's message long before its
+    1.3 s+ link could have carried it (a tiny triangle's round takes a fraction of that)."""
+    from runtime.settings import RunConfig
+
+    out = _far_triangle_run(triangle, tmp_path, "control", rounds=2)
+    assert not RunConfig.load(out / "config.toml").bus.emulate_wan
+    early, checked = _mixes_before_arrival(out, 2)
+    assert checked == 3 and early, "without --emulate-wan every mix still waited out the modelled link"
