@@ -22,6 +22,15 @@ def _run(tmp_path, name, config, dataset):
     return run_dir, fn(config, run_dir, dataset=dataset)
 
 
+SILO_RECORD_FIELDS = {"t_train", "t_encode", "t_publish", "t_wait", "t_mix", "bytes_tx", "bytes_rx", "heard",
+                      "missed", "rejected", "loss", "regression", "divergence", "backbone_hash", "round", "silo"}
+COORDINATOR_RECORD_FIELDS = {"round", "cycle_time_ms", "rmse", "mae", "per_silo_rmse", "heard", "missed", "rejected"}
+SUMMARY_FIELDS = {"mode", "algo", "model", "topology", "overlay", "silos", "rounds", "params", "rmse", "mae", "seed",
+                  "wall_s", "cycle_time_ms_measured", "cycle_time_breakdown_ms", "cycle_time_ms_simulated",
+                  "baselines", "backbone_hashes", "missed_rounds_by_silo", "rejected_messages", "failed", "absent",
+                  "processes", "status"}
+
+
 @pytest.mark.parametrize("mode,algo", [("dfl", "cdl"), ("sfl", "fedprox"), ("dfl", "plain"), ("cll", "cdl")])
 def test_runs_write_a_complete_run_directory(tmp_path, toy_dataset, mode, algo):
     ds = toy_dataset(silos=11, per_silo=16, size=32)
@@ -37,6 +46,7 @@ def test_runs_write_a_complete_run_directory(tmp_path, toy_dataset, mode, algo):
         rows = run_dir.silo_rows(11)
         assert len(rows) == 11 and all(len(r) == 3 for r in rows.values())
         assert summary["cycle_time_ms_simulated"] > 0
+        _check_readme_layout(run_dir, summary, 11, 3, rebuild=(mode, algo) == ("dfl", "cdl"))
 
 
 def test_same_seed_gives_identical_metrics_and_hashes(tmp_path, toy_dataset):
@@ -105,3 +115,49 @@ def test_a_cll_round_takes_as_many_steps_as_the_federation(tmp_path, toy_dataset
     run_dir, _ = _run(tmp_path, "cll", config, ds)
     rows = [json.loads(line) for line in run_dir.silo_records(0).read_text().splitlines()]
     assert [r["steps"] for r in rows] == [12, 12]
+
+
+def _check_readme_layout(run_dir, summary, n: int, rounds: int, rebuild: bool) -> None:
+    """README "Reading a run directory" (every run, memory included): config, records with
+    their fields, run.json, final backbones (global included, its hash the summary's), the
+    summary's fields, plots; with ``rebuild``, `fedcdl report RUN_DIR` rebuilds summary.json
+    and the plots from the records alone."""
+    from safetensors.numpy import load_file
+    from typer.testing import CliRunner
+
+    from cli.app import app
+    from silo.aggregate import state_hash
+
+    root = run_dir.root
+    assert RunConfig.load(root / "config.toml").rounds == rounds
+    for i in range(n):
+        rows = [json.loads(line) for line in (root / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
+        assert [r["round"] for r in rows] == list(range(rounds)) and all(SILO_RECORD_FIELDS <= r.keys() for r in rows)
+        final = state_hash(load_file(str(root / "backbones" / f"silo-{i}.safetensors")))
+        assert final == summary["backbone_hashes"][str(i)]
+        if summary["mode"] == "dfl":  # a DFL silo ends on its last mixed backbone (SFL: on the global one)
+            assert rows[-1]["backbone_hash"] == final
+    rows = [json.loads(line) for line in (root / "records" / "coordinator.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == list(range(rounds))
+    assert all(COORDINATOR_RECORD_FIELDS <= r.keys() and r["cycle_time_ms"] > 0 and len(r["per_silo_rmse"]) == n
+               for r in rows)
+    run = json.loads((root / "records" / "run.json").read_text())
+    assert run["params"] == summary["params"] and run["backbone_hashes"] == summary["backbone_hashes"]
+    assert {"constant", "random"} <= run["baselines"].keys() and run["wall_s"] > 0
+    assert state_hash(load_file(str(root / "backbones" / "global.safetensors"))) == summary["global_hash"]
+    assert SUMMARY_FIELDS <= summary.keys()
+    assert {"mean", "p50", "p95"} <= summary["cycle_time_ms_measured"].keys()
+    assert set(summary["cycle_time_breakdown_ms"]) == {"compute_ms", "communication_ms", "waiting_ms"}
+    assert summary["status"] == "complete" and set(summary["processes"].values()) == {"finished"}
+    plots = {"convergence.png", "cycle_time.png", "per_silo.png"}
+    assert {p.name for p in (root / "plots").iterdir()} == plots
+    if not rebuild:
+        return
+    written = json.loads((root / "summary.json").read_text())
+    (root / "summary.json").unlink()
+    for name in plots:
+        (root / "plots" / name).unlink()
+    result = CliRunner().invoke(app, ["report", str(root)])
+    assert result.exit_code == 0, result.output
+    assert json.loads((root / "summary.json").read_text()) == written
+    assert all((root / "plots" / name).stat().st_size > 1000 for name in plots)
