@@ -387,3 +387,18 @@ def test_a_rogue_publisher_changes_nothing(triangle, tmp_path):
     for reason in ("bad_signature", "malformed", "non_finite", "wrong_shape"):
         assert rejected.get(reason, 0) > 0, (reason, rejected)
     assert summary["backbone_hashes"] == _memory_hashes(config, tmp_path)
+
+
+@pytest.mark.parametrize("role", ["silo", "coordinator"])
+def test_a_process_refuses_a_world_readable_secret_before_it_joins(triangle, tmp_path, role):
+    """README: "the processes refuse a group- or world-readable one": a silo or coordinator
+    started on a run directory whose secret is mode 0644 exits non-zero, naming the file."""
+    gml, data = triangle
+    run_dir = RunDir(tmp_path / "run")
+    prepare(run_dir, tiny_config(gml, data, rounds=1))
+    run_dir.secret.chmod(0o644)
+    args = ["--id", "0"] if role == "silo" else []
+    result = subprocess.run([sys.executable, "-m", "cli", role, "--run-dir", str(run_dir.root), *args],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert f"{run_dir.secret}: must not be readable by group or others" in result.stdout + result.stderr

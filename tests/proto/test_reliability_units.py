@@ -181,3 +181,34 @@ def test_the_coordinators_closed_word_reaches_the_silos_and_nobody_else_can_send
     send_closed(coordinator, 9)
     coordinator.republish([closed_key(RUN)])  # re-sent while silos linger: harmless
     assert closed == [9, 9]
+
+
+@pytest.mark.parametrize("mode", [0o640, 0o604, 0o620, 0o602, 0o660, 0o644, 0o666, 0o610, 0o601])
+def test_a_group_or_world_accessible_secret_is_refused(mode, tmp_path):
+    from runtime.rundir import RunDir
+
+    layout = RunDir(tmp_path).create()
+    key = layout.write_secret()
+    assert layout.read_secret() == key  # 0600, as written
+    layout.secret.chmod(0o400)
+    assert layout.read_secret() == key  # owner-only read is fine too
+    layout.secret.chmod(mode)
+    with pytest.raises(PermissionError, match="must not be readable by group or others"):
+        layout.read_secret()
+
+
+def test_a_token_never_seen_is_not_guessed_dead():
+    """silo-2 never declared a token (not up yet, or the event was lost): it counts as alive
+    however long we wait, and never as dead; silo-1's token came and went: dead."""
+    hub = MemoryHub()
+    bus, peer = hub.endpoint(), hub.endpoint()
+    clock = FakeClock()
+    liveness = Liveness(bus, RUN, 3, clock=clock)
+    assert liveness() == {"silo-0", "silo-1", "silo-2"} and liveness.dead() == set()
+    peer.declare_alive(keys.alive(RUN, "silo", "1"))
+    assert {"silo-1", "silo-2"} <= liveness()
+    peer.close()
+    assert "silo-1" not in liveness()  # seen, then gone
+    clock.now += 1000.0
+    assert "silo-2" in liveness() and "silo-1" not in liveness()
+    assert liveness.dead() == {"silo-1"} and liveness.settled_dead() == {"silo-1"}

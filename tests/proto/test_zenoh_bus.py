@@ -351,3 +351,17 @@ def test_weights_publishers_block_and_a_slow_subscriber_back_pressures_instead_o
         release.set()
         receiver.close()
         sender.close()
+
+
+def test_run_ports_lie_below_the_ephemeral_range():
+    """Between the launcher's check and a silo's bind, an outgoing connection may take any
+    ephemeral port: run ports are picked below the kernel's floor."""
+    from proto.zenoh_bus import ephemeral_port_floor, free_port_range
+
+    floor = ephemeral_port_floor()
+    with open("/proc/sys/net/ipv4/ip_local_port_range") as ports:
+        assert floor == int(ports.read().split()[0])
+    for _ in range(20):
+        assert free_tcp_port() < floor
+        base = free_port_range(12)
+        assert 20000 <= base and base + 12 <= floor
