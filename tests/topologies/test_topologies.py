@@ -451,3 +451,111 @@ def test_cli_import_is_light():
     code = "import sys, cli.app; print('topologies' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
     assert out.stdout.strip() == "False"
+
+
+# ------------------------------------------------------------------ consensus matrices are validated
+
+
+def _ring_matrix(n: int = 4) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    edges = [(k, (k + 1) % n) for k in range(n)]
+    matrix = 0.5 * np.eye(n)
+    for j, i in edges:
+        matrix[i, j] += 0.5
+    return matrix, edges
+
+
+def test_validate_consensus_rejects_each_kind_of_bad_matrix():
+    from topologies.overlays import validate_consensus
+
+    def check(matrix, edges, match, doubly=True, positive=True):
+        with pytest.raises(ValueError, match=match):
+            validate_consensus(matrix, edges, doubly_stochastic=doubly, positive_diagonal=positive, what="t")
+
+    good, edges = _ring_matrix()
+    validate_consensus(good, edges, doubly_stochastic=True, positive_diagonal=True, what="t")
+    check(good[:3], edges, "finite square")
+    check(np.where(np.eye(4, dtype=bool), np.nan, good), edges, "finite square")
+    rows = good.copy(); rows[0, 0] += 0.1
+    check(rows, edges, "rows do not sum to 1")
+    cols = good.copy(); cols[0] = [0.25, 0.0, 0.0, 0.75]  # row 0 still sums to 1; column 0 does not
+    check(cols, edges, "not doubly stochastic")
+    validate_consensus(cols, edges, doubly_stochastic=False, positive_diagonal=True, what="t")  # row-stochastic only
+    extra = good.copy(); extra[0, 2], extra[0, 0] = 0.25, 0.25  # an edge 2 -> 0 the overlay lacks
+    check(extra, edges, "support differs", doubly=False)
+    check(good, edges[:-1], "support differs")  # an overlay edge with no weight
+    no_self = good.copy(); no_self[1] = [0.0, 0.0, 0.0, 0.0]; no_self[1, 0] = 1.0
+    check(no_self, edges, "non-positive self weight", doubly=False)
+    validate_consensus(no_self, edges, doubly_stochastic=False, positive_diagonal=False, what="t")
+    negative = good.copy(); negative[1, 0], negative[1, 1] = -0.5, 1.5
+    check(negative, edges, "negative neighbour weight", doubly=False, positive=False)
+
+
+def test_an_overlay_whose_matrix_fails_validation_is_not_built(monkeypatch):
+    """README: each consensus matrix is "validated when built": a broken Metropolis-Hastings
+    matrix stops build_overlay (a delay model of its own, so no cached overlay is returned)."""
+    import dataclasses
+
+    import topologies.overlays as overlays
+
+    real = overlays.metropolis_hastings_matrix
+    monkeypatch.setattr(overlays, "metropolis_hastings_matrix", lambda n, edges: real(n, edges) * 1.01)
+    delay = dataclasses.replace(MARFOQ_DELAY, compute_ms=MARFOQ_DELAY.compute_ms + 0.125)
+    for overlay in ("mst", "mbst", "complete"):
+        with pytest.raises(ValueError, match="consensus matrix rows do not sum to 1"):
+            build_overlay("gaia", overlay, delay)
+    build_overlay("gaia", "ring", delay)  # (I + P) / 2 does not use it
+
+
+# ------------------------------------------------------------------ the README's numbers
+
+# README's first `fedcdl topology table` (defaults: DroNet backbone 10,091,552 bits, T_c 300 ms,
+# access 1e10, core 1e9) and Marfoq et al.'s setting; columns in OVERLAYS order.
+README_TABLES = {
+    (): {
+        "gaia": (595.7, 357.8, 377.8, 377.8, 467.1, 467.1, 471.6),
+        "amazon_us": (416.3, 320.4, 329.4, 329.4, 358.9, 358.9, 372.0),
+        "geantdistance": (490.6, 329.2, 340.7, 340.7, 346.7, 439.3, 443.8),
+        "exodus": (642.5, 325.9, 385.1, 385.1, 385.3, 553.5, 554.5),
+        "ebone": (576.5, 319.9, 361.6, 361.6, 363.8, 454.9, 455.8),
+    },
+    ("--model-bits", "44961717", "--compute-ms", "25.4"): {
+        "gaia": (390.9, 118.1, 138.1, 138.1, 227.4, 227.4, 231.9),
+        "amazon_us": (288.1, 80.7, 89.7, 89.7, 123.2, 123.2, 170.6),
+        "geantdistance": (622.3, 102.3, 101.0, 101.0, 107.0, 451.8, 460.3),
+        "exodus": (911.9, 96.7, 145.3, 145.3, 145.5, 592.3, 593.7),
+        "ebone": (901.7, 89.1, 121.8, 121.8, 124.1, 579.5, 591.7),
+    },
+}
+
+
+@pytest.mark.parametrize("args", list(README_TABLES), ids=["defaults", "marfoq"])
+def test_topology_table_prints_the_readme_tables_every_column(args):
+    from typer.testing import CliRunner
+
+    from cli.app import app
+
+    assert OVERLAYS == ("star", "ring", "mst", "mbst", "matcha", "matcha_plus", "complete")
+    result = CliRunner().invoke(app, ["topology", "table", "--json", *args])
+    assert result.exit_code == 0, result.output
+    table = json.loads(result.output)["cycle_time_ms"]
+    for network, published in README_TABLES[args].items():
+        got = tuple(round(table[network][name], 1) for name in OVERLAYS)
+        assert got == published, network
+    result = CliRunner().invoke(app, ["topology", "table", *args])
+    assert result.exit_code == 0, result.output
+    for network, published in README_TABLES[args].items():
+        line = next(line for line in result.output.splitlines() if line.strip().startswith(f"{network} ("))
+        assert line.split()[2:] == [f"{v:.1f}" for v in published], line
+
+
+def test_the_committed_data_files_match_the_reference_gml_files(capsys):
+    """README: the data files are generated from Marfoq et al.'s GML files by
+    `python -m topologies.tools_build_data`, and a test compares them with the reference
+    files (tests/topologies/reference, copied unchanged; see its SOURCES.md)."""
+    from topologies.tools_build_data import check_data, data_digest, data_for, main
+
+    reference = Path(__file__).resolve().parent / "reference"
+    assert check_data(reference) == []
+    assert main([str(reference), "--check"]) == 0
+    for name in NETWORKS:
+        assert data_digest(data_for(reference, name)) == DATA_INVARIANTS[name][3], name
