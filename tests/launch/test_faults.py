@@ -132,8 +132,12 @@ def test_a_silo_that_cannot_start_is_absent_and_the_run_goes_on(triangle, tmp_pa
     assert failures["silo-1"] == {"exit": 3, "why": "failed to start"}
     log = (tmp_path / "run" / "logs" / "silo-1.log").read_text()
     assert "failed to start" in log and "Address already in use" in log
-    for i in (0, 2):
-        assert all(row["missed"] in ({}, {"1": "dead"}) for row in records(tmp_path / "run", f"silo-{i}"))
+    # On the directed ring exactly one of the others receives from silo 1: it names silo 1 dead
+    # in every round (the roster came before round 0); the other never names it.
+    missed = {i: [row["missed"] for row in records(tmp_path / "run", f"silo-{i}")] for i in (0, 2)}
+    listeners = [i for i in (0, 2) if missed[i] == [{"1": "dead"}] * 4]
+    others = [i for i in (0, 2) if missed[i] == [{}] * 4]
+    assert len(listeners) == 1 and len(others) == 1, missed
 
 
 def test_a_silo_killed_during_start_up_is_absent_and_the_run_finishes(triangle, tmp_path):
