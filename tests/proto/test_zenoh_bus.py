@@ -162,10 +162,16 @@ def test_killed_peer_token_vanishes_with_its_link_not_its_lease():
         assert bus.wait_for_alive([token], 10) == set()
         assert bus.alive(keys.alive_all(RUN)) == {token}
         gone = threading.Event()
-        bus.session.liveliness().declare_subscriber(
+        # kept referenced until the end: a dropped subscriber is undeclared
+        watcher = bus.session.liveliness().declare_subscriber(
             token, lambda sample: gone.set() if sample.kind == zenoh.SampleKind.DELETE else None)
         os.kill(child.pid, signal.SIGKILL)
         assert gone.wait(10), "the token outlived its killed holder's link"
+        watcher.undeclare()
+        # the bus's own view hears of it through its own subscriber: a moment later at most
+        end = time.monotonic() + 10
+        while token in bus.alive(keys.alive_all(RUN)) and time.monotonic() < end:
+            threading.Event().wait(0.005)
         assert token not in bus.alive(keys.alive_all(RUN))
     finally:
         if bus is not None:
