@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -38,6 +39,17 @@ def test_dfl_over_zenoh_matches_the_in_memory_run(gaia_tiny, tmp_path):
         rows = [json.loads(line) for line in (tmp_path / "zenoh" / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
         assert [r["round"] for r in rows] == list(range(ROUNDS))
         assert all(r["bytes_tx"] > 100_000 and r["bytes_rx"] > 100_000 and len(r["heard"]) == 1 for r in rows)
+    # README "Reading a run directory", the parts only a process run has: the 0600 secret,
+    # pids.json, each role's log, and checkpoints/<role>/ (every silo checkpoints after its last round)
+    out = tmp_path / "zenoh"
+    assert stat.S_IMODE((out / "secret").stat().st_mode) == 0o600
+    pids = json.loads((out / "pids.json").read_text())
+    assert {"launcher", "coordinator", *(f"silo-{i}" for i in range(11))} <= pids.keys()
+    for role in ["coordinator", *(f"silo-{i}" for i in range(11))]:
+        assert (out / "logs" / f"{role}.log").is_file(), role
+    for i in range(11):
+        names = sorted(p.name for p in (out / "checkpoints" / f"silo-{i}").iterdir())
+        assert names == [f"round-{ROUNDS - 1:06d}.safetensors"], (i, names)
     pids = json.loads((tmp_path / "zenoh" / "pids.json").read_text())
     assert len({pid for name, pid in pids.items() if name != "launcher"}) == 12
     measured = z["cycle_time_ms_measured"]
