@@ -22,6 +22,15 @@ def _run(tmp_path, name, config, dataset):
     return run_dir, fn(config, run_dir, dataset=dataset)
 
 
+SILO_RECORD_FIELDS = {"t_train", "t_encode", "t_publish", "t_wait", "t_mix", "bytes_tx", "bytes_rx", "heard",
+                      "missed", "rejected", "loss", "regression", "divergence", "backbone_hash", "round", "silo"}
+COORDINATOR_RECORD_FIELDS = {"round", "cycle_time_ms", "rmse", "mae", "per_silo_rmse", "heard", "missed", "rejected"}
+SUMMARY_FIELDS = {"mode", "algo", "model", "topology", "overlay", "silos", "rounds", "params", "rmse", "mae", "seed",
+                  "wall_s", "cycle_time_ms_measured", "cycle_time_breakdown_ms", "cycle_time_ms_simulated",
+                  "baselines", "backbone_hashes", "missed_rounds_by_silo", "rejected_messages", "failed", "absent",
+                  "processes", "status"}
+
+
 @pytest.mark.parametrize("mode,algo", [("dfl", "cdl"), ("sfl", "fedprox"), ("dfl", "plain"), ("cll", "cdl")])
 def test_runs_write_a_complete_run_directory(tmp_path, toy_dataset, mode, algo, monkeypatch):
     monkeypatch.setenv("FEDCDL_PLOTS", "1")  # the plots are part of a complete run directory
@@ -38,6 +47,7 @@ def test_runs_write_a_complete_run_directory(tmp_path, toy_dataset, mode, algo, 
         rows = run_dir.silo_rows(11)
         assert len(rows) == 11 and all(len(r) == 3 for r in rows.values())
         assert summary["cycle_time_ms_simulated"] > 0
+        _check_readme_layout(run_dir, summary, 11, 3, rebuild=(mode, algo) == ("dfl", "cdl"))
 
 
 def test_same_seed_gives_identical_metrics_and_hashes(tmp_path, toy_dataset):
@@ -50,11 +60,47 @@ def test_same_seed_gives_identical_metrics_and_hashes(tmp_path, toy_dataset):
     assert c["backbone_hashes"] != a["backbone_hashes"]
 
 
-def test_dfl_ring_mixes_neighbours_only(tmp_path, toy_dataset):
-    """After one round on a ring each silo's weights differ; on a complete graph with equal
-    weights all silos hold the same model (up to float rounding)."""
+def test_dfl_round_mixes_each_silo_with_its_ring_neighbours_by_a(tmp_path, toy_dataset, monkeypatch):
+    """After one DFL round on Gaia's (directed) ring, silo i's backbone is sum_j A_ij W_j,
+    computed here by hand from every silo's pre-mix weights W_j (what each one published),
+    over exactly its ring in-neighbour and itself; an SFL round leaves every silo with the one global model."""
+    import silo.dfl
+    from safetensors.numpy import load_file
+
+    calls = {}
+    real_mix = silo.dfl.robust_mix
+
+    def spy(self_id, row, own, received, robustness):
+        calls[self_id] = (np.array(row), {k: np.array(v) for k, v in own.items()},
+                          {j: {k: np.array(v) for k, v in w.items()} for j, w in received.items()})
+        return real_mix(self_id, row, own, received, robustness)
+
+    monkeypatch.setattr(silo.dfl, "robust_mix", spy)
     ds = toy_dataset(silos=11, per_silo=16, size=32)
-    _, ring = _run(tmp_path, "ring", _config("dfl", "plain", rounds=1), ds)
+    run_dir, ring = _run(tmp_path, "ring", _config("dfl", "plain", rounds=1), ds)
+    assert sorted(calls) == list(range(11))
+    pre_mix = {i: own for i, (_, own, _) in calls.items()}
+    for i, (row, own, received) in calls.items():
+        neighbours = {j for j in range(11) if j != i and row[j] > 0}
+        assert len(neighbours) == 1 and abs(row.sum() - 1) < 1e-9  # a directed ring, row-stochastic
+        assert set(received) == neighbours
+        for j in neighbours:  # what arrived is the neighbour's own pre-mix backbone
+            for name, array in received[j].items():
+                np.testing.assert_array_equal(array, pre_mix[j][name])
+        final = load_file(str(run_dir.root / "backbones" / f"silo-{i}.safetensors"))
+        assert set(final) == set(own)
+        for name in own:
+            if not np.issubdtype(own[name].dtype, np.floating):
+                continue
+            by_hand = sum(row[j] * pre_mix[j][name].astype(np.float64) for j in neighbours | {i})
+            np.testing.assert_allclose(final[name], by_hand, rtol=1e-5, atol=1e-6, err_msg=f"silo {i} {name}")
+        assert any(not np.allclose(final[n], own[n]) for n in own)  # it did move
+    successor = {j: i for i, (row, _, _) in calls.items() for j in range(11) if j != i and row[j] > 0}
+    at, seen = 0, []
+    for _ in range(11):  # following the ring from silo 0 visits every silo once: one cycle
+        seen.append(at)
+        at = successor[at]
+    assert sorted(seen) == list(range(11)) and at == 0
     assert len(set(ring["backbone_hashes"].values())) == 11
     _, sfl = _run(tmp_path, "sfl", _config("sfl", "plain", rounds=1), ds)
     assert len(set(sfl["backbone_hashes"].values())) == 1
@@ -70,3 +116,49 @@ def test_a_cll_round_takes_as_many_steps_as_the_federation(tmp_path, toy_dataset
     run_dir, _ = _run(tmp_path, "cll", config, ds)
     rows = [json.loads(line) for line in run_dir.silo_records(0).read_text().splitlines()]
     assert [r["steps"] for r in rows] == [12, 12]
+
+
+def _check_readme_layout(run_dir, summary, n: int, rounds: int, rebuild: bool) -> None:
+    """README "Reading a run directory" (every run, memory included): config, records with
+    their fields, run.json, final backbones (global included, its hash the summary's), the
+    summary's fields, plots; with ``rebuild``, `fedcdl report RUN_DIR` rebuilds summary.json
+    and the plots from the records alone."""
+    from safetensors.numpy import load_file
+    from typer.testing import CliRunner
+
+    from cli.app import app
+    from silo.aggregate import state_hash
+
+    root = run_dir.root
+    assert RunConfig.load(root / "config.toml").rounds == rounds
+    for i in range(n):
+        rows = [json.loads(line) for line in (root / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
+        assert [r["round"] for r in rows] == list(range(rounds)) and all(SILO_RECORD_FIELDS <= r.keys() for r in rows)
+        final = state_hash(load_file(str(root / "backbones" / f"silo-{i}.safetensors")))
+        assert final == summary["backbone_hashes"][str(i)]
+        if summary["mode"] == "dfl":  # a DFL silo ends on its last mixed backbone (SFL: on the global one)
+            assert rows[-1]["backbone_hash"] == final
+    rows = [json.loads(line) for line in (root / "records" / "coordinator.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == list(range(rounds))
+    assert all(COORDINATOR_RECORD_FIELDS <= r.keys() and r["cycle_time_ms"] > 0 and len(r["per_silo_rmse"]) == n
+               for r in rows)
+    run = json.loads((root / "records" / "run.json").read_text())
+    assert run["params"] == summary["params"] and run["backbone_hashes"] == summary["backbone_hashes"]
+    assert {"constant", "random"} <= run["baselines"].keys() and run["wall_s"] > 0
+    assert state_hash(load_file(str(root / "backbones" / "global.safetensors"))) == summary["global_hash"]
+    assert SUMMARY_FIELDS <= summary.keys()
+    assert {"mean", "p50", "p95"} <= summary["cycle_time_ms_measured"].keys()
+    assert set(summary["cycle_time_breakdown_ms"]) == {"compute_ms", "communication_ms", "waiting_ms"}
+    assert summary["status"] == "complete" and set(summary["processes"].values()) == {"finished"}
+    plots = {"convergence.png", "cycle_time.png", "per_silo.png"}
+    assert {p.name for p in (root / "plots").iterdir()} == plots
+    if not rebuild:
+        return
+    written = json.loads((root / "summary.json").read_text())
+    (root / "summary.json").unlink()
+    for name in plots:
+        (root / "plots" / name).unlink()
+    result = CliRunner().invoke(app, ["report", str(root)])
+    assert result.exit_code == 0, result.output
+    assert json.loads((root / "summary.json").read_text()) == written
+    assert all((root / "plots" / name).stat().st_size > 1000 for name in plots)

@@ -62,9 +62,9 @@ FAULT_SEED = int(os.environ.get("FEDCDL_FAULT_SEED", "0"))  # replay a failure: 
 
 def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(triangle, tmp_path):
     gml, data = triangle
-    rounds = 6
+    rounds = 10  # a kill after round 1-3 leaves rounds in which the victim must be seen "dead"
     chance = random.Random(FAULT_SEED)
-    victim, kill_round = chance.randrange(3), chance.randrange(1, rounds - 2)
+    victim, kill_round = chance.randrange(3), chance.randrange(1, 4)
     seed_note = f"FEDCDL_FAULT_SEED={FAULT_SEED}: silo {victim} killed after round {kill_round}"
     out = tmp_path / "run"
     args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", str(gml), "--overlay", "ring", "--rounds",
@@ -73,7 +73,7 @@ def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(tri
     with _launched(args) as launcher:
         wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
         pid = json.loads((out / "pids.json").read_text())[f"silo-{victim}"]
-        wait_for(lambda: len(records(out, f"silo-{victim}")) >= kill_round, 180, f"round {kill_round}")
+        wait_for(lambda: len(records(out, f"silo-{victim}", torn_last_ok=True)) >= kill_round, 180, f"round {kill_round}")
         os.kill(pid, signal.SIGKILL)
         output, _ = launcher.communicate(timeout=240)
     assert launcher.returncode != 0 and f"silo-{victim}" in output, seed_note  # the launcher names who failed
@@ -87,9 +87,24 @@ def test_kill_9_of_a_silo_mid_run_the_others_finish_and_the_summary_names_it(tri
         rows = records(out, f"silo-{i}")
         assert [r["round"] for r in rows] == list(range(rounds)), f"silo {i} did not finish every round; {seed_note}"
         assert max(r["t_wait"] for r in rows) <= 20 + 1.0, seed_note
-        for row in rows:
-            assert row["missed"].get(str(victim)) in (None, "dead"), seed_note
     assert sorted(summary["backbone_hashes"]) == sorted(str(i) for i in range(3) if i != victim), seed_note
+    # Who waits for the victim (its round-0 backbone was heard) records it exactly: not missed
+    # while it ran, "dead" from the round after its last possible publish; nobody else names it.
+    done = len(records(out, f"silo-{victim}", torn_last_ok=True))  # rounds it completed (killed mid-write?)
+    assert done + 1 < rounds, seed_note  # at least one round must be checked for "dead"
+    listeners = [i for i in range(3) if i != victim and victim in records(out, f"silo-{i}")[0]["heard"]]
+    assert listeners, seed_note
+    for i in range(3):
+        if i == victim:
+            continue
+        for row in records(out, f"silo-{i}"):
+            reason = row["missed"].get(str(victim))
+            if i not in listeners or row["round"] < done:
+                assert reason is None, (i, row["round"], reason, seed_note)
+            elif row["round"] > done:  # round `done` itself may have been published before the kill
+                assert reason == "dead", (i, row["round"], reason, seed_note)
+            else:
+                assert reason in (None, "dead"), (i, row["round"], reason, seed_note)
 
 
 def test_a_silo_that_cannot_start_is_absent_and_the_run_goes_on(triangle, tmp_path):
@@ -123,8 +138,12 @@ def test_a_silo_that_cannot_start_is_absent_and_the_run_goes_on(triangle, tmp_pa
     assert failures["silo-1"] == {"exit": 3, "why": "failed to start"}
     log = (tmp_path / "run" / "logs" / "silo-1.log").read_text()
     assert "failed to start" in log and "Address already in use" in log
-    for i in (0, 2):
-        assert all(row["missed"] in ({}, {"1": "dead"}) for row in records(tmp_path / "run", f"silo-{i}"))
+    # On the directed ring exactly one of the others receives from silo 1: it names silo 1 dead
+    # in every round (the roster came before round 0); the other never names it.
+    missed = {i: [row["missed"] for row in records(tmp_path / "run", f"silo-{i}")] for i in (0, 2)}
+    listeners = [i for i in (0, 2) if missed[i] == [{"1": "dead"}] * 4]
+    others = [i for i in (0, 2) if missed[i] == [{}] * 4]
+    assert len(listeners) == 1 and len(others) == 1, missed
 
 
 def test_a_silo_killed_during_start_up_is_absent_and_the_run_finishes(triangle, tmp_path):
@@ -151,7 +170,7 @@ def test_a_silo_stopped_for_good_is_stopped_as_hung_and_the_run_ends(triangle, t
     gml, data = triangle
     out = tmp_path / "run"
     with _launched(_plain_triangle(gml, data, out, 8, "--deadline", "4", "--set", "bus.lease_ms=1000")) as launcher:
-        wait_for(lambda: len(records(out, "silo-1")) >= 2, 180, "two rounds")
+        wait_for(lambda: len(records(out, "silo-1", torn_last_ok=True)) >= 2, 180, "two rounds")
         os.kill(json.loads((out / "pids.json").read_text())["silo-1"], signal.SIGSTOP)
         output, _ = launcher.communicate(timeout=240)
     summary = json.loads((out / "summary.json").read_text())
@@ -208,7 +227,7 @@ def test_a_silo_that_cannot_write_its_records_fails_alone_and_says_where(triangl
     assert f"{run_dir.silo_records(1)}: file too large" in log
     assert [r["round"] for r in records(run_dir.root, "silo-0")] == list(range(5))
     summary = json.loads(run_dir.summary.read_text())
-    assert summary["rounds_completed"]["1"] == len(records(run_dir.root, "silo-1")) < 5
+    assert summary["rounds_completed"]["1"] == len(records(run_dir.root, "silo-1", torn_last_ok=True)) < 5
 
 
 @contextlib.contextmanager
@@ -225,15 +244,15 @@ def _triangle_run_three_rounds_in(triangle, tmp_path):
     procs = Processes(run_dir.root)
     try:
         procs.start_run(3)
-        wait_for(lambda: len(records(run_dir.root, "silo-1")) >= 3, 180, "three rounds")
+        wait_for(lambda: len(records(run_dir.root, "silo-1", torn_last_ok=True)) >= 3, 180, "three rounds")
         yield run_dir, procs
     finally:
         procs.kill_all()
 
 
-def _heard_from(run_dir: RunDir, silo: int, after_round: int) -> list[int]:
+def _heard_from(run_dir: RunDir, silo: int, after_round: int, torn_last_ok: bool = True) -> list[int]:
     """Rounds after ``after_round`` in which an out-neighbour mixed silo ``silo``'s weights."""
-    return [r["round"] for name in ("silo-0", "silo-2") for r in records(run_dir.root, name)
+    return [r["round"] for name in ("silo-0", "silo-2") for r in records(run_dir.root, name, torn_last_ok)
             if r["round"] > after_round and silo in r["heard"]]
 
 
@@ -243,29 +262,30 @@ def test_a_stopped_silo_rejoins_after_sigcont_and_a_killed_one_after_resume(tria
     and `fedcdl silo --resume` bring it back from its checkpoint within two rounds."""
     with _triangle_run_three_rounds_in(triangle, tmp_path) as (run_dir, procs):
         procs.procs["silo-1"].send_signal(signal.SIGSTOP)
-        stopped_at = len(records(run_dir.root, "silo-2"))
+        stopped_at = len(records(run_dir.root, "silo-2", torn_last_ok=True))
         # the others go on without it: its out-neighbour marks it missing (dead once the lease expires)
-        wait_for(lambda: any(r["missed"] for r in records(run_dir.root, "silo-2")[stopped_at:]), 60, "silo 1 missed")
-        wait_for(lambda: len(records(run_dir.root, "silo-2")) >= stopped_at + 3, 60, "rounds without silo 1")
+        wait_for(lambda: any(r["missed"] for r in records(run_dir.root, "silo-2", torn_last_ok=True)[stopped_at:]), 60, "silo 1 missed")
+        wait_for(lambda: len(records(run_dir.root, "silo-2", torn_last_ok=True)) >= stopped_at + 3, 60, "rounds without silo 1")
         procs.procs["silo-1"].send_signal(signal.SIGCONT)
-        resumed_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
+        resumed_at = max(r["round"] for r in records(run_dir.root, "silo-2", torn_last_ok=True))
         wait_for(lambda: _heard_from(run_dir, 1, resumed_at), 120, "silo 1 heard again after SIGCONT")
         assert min(_heard_from(run_dir, 1, resumed_at)) <= resumed_at + 2, "SIGCONT: silo 1 did not rejoin within two rounds"
-        rows = records(run_dir.root, "silo-1")
+        rows = records(run_dir.root, "silo-1", torn_last_ok=True)
         assert len({r["round"] for r in rows}) == len(rows), "SIGCONT: a round recorded twice"
         assert [r["round"] for r in rows] == sorted(r["round"] for r in rows)
 
         procs.procs["silo-1"].kill()
         procs.procs["silo-1"].wait(timeout=10)
-        killed_at = len(records(run_dir.root, "silo-2"))
-        wait_for(lambda: len(records(run_dir.root, "silo-2")) >= killed_at + 3, 60, "rounds without silo 1")
+        killed_at = len(records(run_dir.root, "silo-2", torn_last_ok=True))
+        wait_for(lambda: len(records(run_dir.root, "silo-2", torn_last_ok=True)) >= killed_at + 3, 60, "rounds without silo 1")
         new_log = run_dir.root / "logs" / f"silo-1.{len(procs.procs)}.log"  # Processes' naming
         procs.start("silo-1", "silo", "--id", "1", "--resume")
         wait_for(lambda: new_log.exists() and "joined run" in new_log.read_text(), 120, "silo 1 to rejoin")
-        back_at = max(r["round"] for r in records(run_dir.root, "silo-2"))
+        back_at = max(r["round"] for r in records(run_dir.root, "silo-2", torn_last_ok=True))
         wait_for(lambda: _heard_from(run_dir, 1, back_at), 120, "silo 1 heard again after --resume")
         assert "resumed from" in new_log.read_text()
-    assert min(_heard_from(run_dir, 1, back_at)) <= back_at + 2, "--resume: silo 1 did not rejoin within two rounds"
+    assert min(_heard_from(run_dir, 1, back_at, torn_last_ok=False)) <= back_at + 2, \
+        "--resume: silo 1 did not rejoin within two rounds"
     rows = records(run_dir.root, "silo-1")
     assert len({r["round"] for r in rows}) == len(rows), "--resume: a round recorded twice"
 
@@ -279,7 +299,7 @@ def test_run_resume_continues_a_stopped_run_with_no_round_lost(triangle, tmp_pat
     first = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
     try:
-        wait_for(lambda: len(records(out, "coordinator")) >= 4, 180, "four rounds")
+        wait_for(lambda: len(records(out, "coordinator", torn_last_ok=True)) >= 4, 180, "four rounds")
         first.send_signal(signal.SIGTERM)  # an operator's Ctrl-C: every process of the run stops
         first.wait(timeout=60)
     finally:
@@ -310,7 +330,7 @@ def test_kill_9_of_the_sfl_server_and_a_resumed_restart_lose_no_round(triangle, 
     try:
         procs.start_run(3)
         first = procs.procs["coordinator"]
-        wait_for(lambda: len(records(run_dir.root, "coordinator")) >= 3, 180, "three server rounds")
+        wait_for(lambda: len(records(run_dir.root, "coordinator", torn_last_ok=True)) >= 3, 180, "three server rounds")
         first.kill()
         first.wait(timeout=10)
         procs.start("coordinator", "coordinator", "--resume")
@@ -370,7 +390,7 @@ def _rogue(config, secret: bytes, stop_after_s: float, run_root: Path | None = N
 
 
 def _all_past_round(run_root: Path, silos: int, round_k: int) -> bool:
-    return all(any(r["round"] > round_k for r in records(run_root, f"silo-{i}"))
+    return all(any(r["round"] > round_k for r in records(run_root, f"silo-{i}", torn_last_ok=True))
                for i in range(silos))
 
 
@@ -408,3 +428,18 @@ def test_a_rogue_publisher_changes_nothing(triangle, tmp_path):
                    "stale_round"):
         assert rejected.get(reason, 0) > 0, (reason, rejected)
     assert summary["backbone_hashes"] == _memory_hashes(config, tmp_path)
+
+
+@pytest.mark.parametrize("role", ["silo", "coordinator"])
+def test_a_process_refuses_a_world_readable_secret_before_it_joins(triangle, tmp_path, role):
+    """README: "the processes refuse a group- or world-readable one": a silo or coordinator
+    started on a run directory whose secret is mode 0644 exits non-zero, naming the file."""
+    gml, data = triangle
+    run_dir = RunDir(tmp_path / "run")
+    prepare(run_dir, tiny_config(gml, data, rounds=1))
+    run_dir.secret.chmod(0o644)
+    args = ["--id", "0"] if role == "silo" else []
+    result = subprocess.run([sys.executable, "-m", "cli", role, "--run-dir", str(run_dir.root), *args],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert f"{run_dir.secret}: must not be readable by group or others" in result.stdout + result.stderr

@@ -1,7 +1,8 @@
 """Real runs: one OS process per silo plus the coordinator, over real Zenoh sessions on loopback.
 
-Each test launches `fedcdl run --bus zenoh` (12 processes for Gaia) on small images and
-checks the run against the in-memory engine with the same seed.
+Each test launches `fedcdl run --bus zenoh` on the 3-silo triangle (5 processes with the
+launcher) on small images and checks the run against its in-memory twin, the same recorded
+config run again on the memory bus in the test's own process.
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -18,7 +20,7 @@ import psutil
 import pytest
 
 from proto.zenoh_bus import free_tcp_port
-from runs_support import ROUNDS, fedcdl, memory_twin, run_args, summary_of, triangle_gml, wait_for
+from runs_support import ROUNDS, fedcdl, memory_twin, records, run_args, summary_of, triangle_gml, wait_for
 
 
 
@@ -27,10 +29,6 @@ def _triangle_args(triangle, out: Path, mode: str, *extra: str) -> list[str]:
     args = run_args(data, out, mode, "zenoh", *extra)
     args[args.index("--topology") + 1] = str(gml)
     return args
-
-
-def _records(out: Path, name: str) -> list[dict]:
-    return [json.loads(line) for line in (out / "records" / f"{name}.jsonl").read_text().splitlines()]
 
 
 def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
@@ -47,10 +45,20 @@ def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
     assert z["missed_rounds_by_silo"] == {}
     # every silo process wrote a record per round, with real bytes on the wire from its ring predecessor
     for i in range(3):
-        rows = _records(tmp_path / "zenoh", f"silo-{i}")
+        rows = records(tmp_path / "zenoh", f"silo-{i}")
         assert [r["round"] for r in rows] == list(range(ROUNDS))
         assert all(r["bytes_tx"] > 100_000 and r["bytes_rx"] > 100_000 and len(r["heard"]) == 1 for r in rows)
-    pids = json.loads((tmp_path / "zenoh" / "pids.json").read_text())
+    # README "Reading a run directory", the parts only a process run has: the 0600 secret,
+    # pids.json, each role's log, and checkpoints/<role>/ (every silo checkpoints after its last round)
+    out = tmp_path / "zenoh"
+    assert stat.S_IMODE((out / "secret").stat().st_mode) == 0o600
+    pids = json.loads((out / "pids.json").read_text())
+    assert {"launcher", "coordinator", *(f"silo-{i}" for i in range(3))} <= pids.keys()
+    for role in ["coordinator", *(f"silo-{i}" for i in range(3))]:
+        assert (out / "logs" / f"{role}.log").is_file(), role
+    for i in range(3):
+        names = sorted(p.name for p in (out / "checkpoints" / f"silo-{i}").iterdir())
+        assert names == [f"round-{ROUNDS - 1:06d}.safetensors"], (i, names)
     assert len({pid for name, pid in pids.items() if name != "launcher"}) == 4
     measured = z["cycle_time_ms_measured"]
     assert measured["count"] == ROUNDS and measured["mean"] > 0
@@ -74,7 +82,7 @@ def test_sfl_through_a_router_matches_the_in_memory_run(triangle, tmp_path):
     assert z["backbone_hashes"] == m["backbone_hashes"]
     assert len(set(z["backbone_hashes"].values())) == 1  # every silo ends on the server's model
     assert z["global_hash"] == m["global_hash"]
-    coordinator_rows = _records(tmp_path / "zenoh", "coordinator")
+    coordinator_rows = records(tmp_path / "zenoh", "coordinator")
     assert len(coordinator_rows) == ROUNDS and all(len(r["heard"]) == 3 for r in coordinator_rows)
 
 
@@ -111,39 +119,66 @@ def test_stopping_the_launcher_leaves_no_process_behind(triangle, tmp_path, sign
                 pass
 
 
-def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, tmp_path):
-    """Links of 1.3-2.1 s (0.0085 ms/km): with --emulate-wan no silo may mix round k before
-    each in-neighbour's round-k message could have crossed its link; without the hold a tiny
-    triangle's round takes a fraction of that."""
-    from runtime.settings import RunConfig
-    from silo.learner import exchanged_float_count, init_model
-    from runtime.session import build_run_overlay
-
+def _far_triangle_run(triangle, tmp_path, name: str, *extra: str, rounds: int = ROUNDS) -> Path:
+    """A DFL run on a triangle with links of 1.3-2.1 s under the delay model (0.0085 ms/km)."""
     _, data = triangle
     gml = tmp_path / "far.gml"
     gml.write_text(triangle_gml(150_000.0, 200_000.0, 250_000.0))
-    out = tmp_path / "run"
-    args = run_args(data, out, "dfl", "zenoh", "--emulate-wan")
+    out = tmp_path / name
+    args = run_args(data, out, "dfl", "zenoh", *extra)
     args[args.index("--topology") + 1] = str(gml)
+    args[args.index("--rounds") + 1] = str(rounds)
     result = fedcdl(*args)
     assert result.returncode == 0, result.stdout + result.stderr
+    return out
+
+
+def _mixes_before_arrival(out: Path, rounds: int) -> tuple[list[tuple[int, int, int]], int]:
+    """(i, j, k) where silo i mixed j's round-k message before it could have crossed the link
+    (j sends round k once it has ended round k-1), and how many (i, j, k) were checked."""
+    from runtime.session import build_run_overlay
+    from runtime.settings import RunConfig
+    from silo.learner import exchanged_float_count, init_model
+
     config = RunConfig.load(out / "config.toml")
-    assert config.bus.emulate_wan
     overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, 64, 0)))
     rows = {i: [json.loads(line) for line in (out / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
             for i in range(3)}
-    checked = 0
+    early, checked = [], 0
     for i in range(3):
-        for k in range(1, ROUNDS):
+        assert [r["round"] for r in rows[i]] == list(range(rounds))
+        for k in range(1, rounds):
             for j in rows[i][k]["heard"]:
                 transit_ns = overlay.transit_ms(j, i) * 1e6
                 assert transit_ns > 1.2e9
-                # j sent round k after it ended round k-1; i mixed it only once it had arrived
-                assert rows[i][k]["end_ns"] >= rows[j][k - 1]["end_ns"] + transit_ns, (i, j, k)
+                if rows[i][k]["end_ns"] < rows[j][k - 1]["end_ns"] + transit_ns:
+                    early.append((i, j, k))
                 checked += 1
-    assert checked == 3 * (ROUNDS - 1)
+    return early, checked
+
+
+def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, tmp_path):
+    """With --emulate-wan no silo may mix round k before each in-neighbour's round-k message
+    could have crossed its link (the control below shows the condition is not free)."""
+    from runtime.settings import RunConfig
+
+    out = _far_triangle_run(triangle, tmp_path, "run", "--emulate-wan")
+    assert RunConfig.load(out / "config.toml").bus.emulate_wan
+    early, checked = _mixes_before_arrival(out, ROUNDS)
+    assert early == [] and checked == 3 * (ROUNDS - 1)
     summary = summary_of(out)
     assert summary["cycle_time_ms_measured"]["p50"] > 1200 and summary["cycle_time_ms_simulated"] > 1200
+
+
+def test_without_emulate_wan_the_same_triangle_mixes_before_the_modelled_arrival(triangle, tmp_path):
+    """The control: the same run without the hold mixes a neighbour's message long before its
+    1.3 s+ link could have carried it (a tiny triangle's round takes a fraction of that)."""
+    from runtime.settings import RunConfig
+
+    out = _far_triangle_run(triangle, tmp_path, "control", rounds=2)
+    assert not RunConfig.load(out / "config.toml").bus.emulate_wan
+    early, checked = _mixes_before_arrival(out, 2)
+    assert checked == 3 and early, "without --emulate-wan every mix still waited out the modelled link"
 
 
 # Each method family once through real processes, each run against its in-memory twin. Families
@@ -177,7 +212,7 @@ def test_each_method_family_over_zenoh_matches_the_in_memory_run(triangle, tmp_p
     assert z["backbone_hashes"] == m["backbone_hashes"]
     assert z["global_hash"] == m["global_hash"] and z["rmse"] == m["rmse"]
     assert z["missed_rounds_by_silo"] == {}
-    rows = _records(tmp_path / "zenoh", "silo-0")
+    rows = records(tmp_path / "zenoh", "silo-0")
     assert [r["round"] for r in rows] == [0, 1]
     if family in ("sfl-scaffold", "dfl-tracking-matcha-fadnet"):
         assert z["bytes_per_round"]["silo_tx"] > 8 * (z["exchanged_floats"] // 2 - 1000)  # model + extra, float32
