@@ -13,21 +13,13 @@ from runtime.checkpoint import load_latest, save_checkpoint
 from runtime.settings import ConfigError, RunConfig
 from silo.cdl import (PairViews, cdl_terms, cdl_weights, divergence, gaussian_divergence, random_projection,
                       regression_loss, residual_variance, softmax_kl)
-from silo.learner import LocalLearner
 from silo.roles import check_methods
+
+from learner_support import same_state as _same, small_learner, state_copy as _state
 
 
 def _learner(toy, **train):
-    config = RunConfig(algo="cdl").with_overrides(batch_size=4, **train)
-    return LocalLearner(config, toy(12, 32), image_size=32)
-
-
-def _state(module):
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
-
-
-def _same(a, b):
-    return all(torch.equal(a[k], b[k]) for k in a) and a.keys() == b.keys()
+    return small_learner(toy, "cdl", **train)
 
 
 # -- the divergences ---------------------------------------------------------------------------

@@ -10,22 +10,14 @@ import torch
 
 from runtime.checkpoint import load_latest, save_checkpoint
 from runtime.settings import ConfigError, RunConfig
-from silo.learner import LocalLearner
 from silo.objectives import OBJECTIVES, moon_contrastive
 from silo.roles import check_methods
 
+from learner_support import same_state as _same, small_learner, state_copy as _state
+
 
 def _learner(toy, **train):
-    config = RunConfig(algo="moon").with_overrides(batch_size=4, **train)
-    return LocalLearner(config, toy(12, 32), image_size=32)
-
-
-def _state(module):
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
-
-
-def _same(a, b):
-    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    return small_learner(toy, "moon", **train)
 
 
 def test_contrastive_term_is_minus_log_of_the_positive_share():
