@@ -19,7 +19,7 @@ import numpy as np
 from runtime.rundir import RunDir, cycle_breakdown, percentiles, write_summary
 from runtime.settings import RunConfig
 from runtime.plots import save_png
-from runtime.storage import atomic_write_bytes, atomic_write_json
+from runtime.storage import atomic_write_json
 
 
 def run_meta_path(run_dir: RunDir) -> Path:
@@ -178,14 +178,22 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
     write_summary(run_dir, summary)
     if plots and os.environ.get("FEDCDL_PLOTS", "1") != "0":  # FEDCDL_PLOTS=0: no PNGs (the test suite)
         digest = plot_inputs_digest(coord_rows, silo_rows, summary)
-        stamp = run_dir.plots / PLOT_STAMP
-        if not (stamp.exists() and stamp.read_text().strip() == digest):
-            write_plots(run_dir, coord_rows, silo_rows, summary)
-            atomic_write_bytes(stamp, (digest + "\n").encode())
+        if not plots_current(run_dir, digest):
+            written = write_plots(run_dir, coord_rows, silo_rows, summary)
+            atomic_write_json(run_dir.plots / PLOT_STAMP, {"digest": digest, "plots": [p.name for p in written]})
     return summary
 
 
-PLOT_STAMP = "inputs.sha256"  # plots/: the digest of what the PNGs beside it were drawn from
+PLOT_STAMP = "inputs.sha256"  # plots/: the digest of what the PNGs beside it were drawn from, and their names
+
+
+def plots_current(run_dir: RunDir, digest: str) -> bool:
+    """Whether the PNGs of ``plots/`` were drawn from inputs with this digest and are all still there."""
+    try:
+        stamp = json.loads((run_dir.plots / PLOT_STAMP).read_text())
+        return stamp["digest"] == digest and all((run_dir.plots / name).is_file() for name in stamp["plots"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return False  # no stamp, or not one we wrote: draw
 
 
 def plot_inputs_digest(coord_rows: list[dict], silo_rows: dict[int, list[dict]], summary: dict[str, Any]) -> str:

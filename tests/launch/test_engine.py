@@ -151,7 +151,7 @@ def _check_readme_layout(run_dir, summary, n: int, rounds: int, rebuild: bool) -
     assert set(summary["cycle_time_breakdown_ms"]) == {"compute_ms", "communication_ms", "waiting_ms"}
     assert summary["status"] == "complete" and set(summary["processes"].values()) == {"finished"}
     plots = {"convergence.png", "cycle_time.png", "per_silo.png"}
-    assert {p.name for p in (root / "plots").iterdir()} == plots
+    assert {p.name for p in (root / "plots").iterdir()} == plots | {"inputs.sha256"}  # + what they were drawn from
     if not rebuild:
         return
     written = json.loads((root / "summary.json").read_text())

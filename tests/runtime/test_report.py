@@ -50,6 +50,9 @@ def test_plots_are_drawn_once_per_content_and_again_when_the_records_change(tmp_
     run_memory(config, layout, dataset=toy_dataset(silos=3, per_silo=8, size=32, test=8))
     pngs = sorted(p.name for p in layout.plots.glob("*.png"))
     assert pngs == ["convergence.png", "cycle_time.png", "per_silo.png"]
+    (layout.plots / "per_silo.png").unlink()  # the same records, but a PNG gone: drawn again
+    report.finalize(layout)
+    assert (layout.plots / "per_silo.png").stat().st_size > 1000
     drawn = []
     monkeypatch.setattr(report, "write_plots", lambda *args: drawn.append(args) or [])
     report.finalize(layout)
