@@ -49,10 +49,21 @@ def configure_torch() -> None:
     torch.set_num_threads(1)
     with contextlib.suppress(RuntimeError):
         torch.set_num_interop_threads(1)
-    torch.use_deterministic_algorithms(True)
+    deterministic_kernels()
     # Frames come from read-only memory maps and weights from read-only message buffers; they
     # are only ever read or copied into the model, never written through the tensor view.
     warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+
+
+def deterministic_kernels() -> None:
+    """torch.use_deterministic_algorithms(True) without its import of torch._inductor (and with it
+    torch._dynamo): about 2.8 s of CPU in every silo and coordinator process, for a flag that only
+    torch.compile reads. fedcdl never compiles; should it, set inductor's flag there."""
+    setter = getattr(torch._C, "_set_deterministic_algorithms", None)
+    if setter is None:  # a torch without the private setter: the public call, whatever it costs
+        torch.use_deterministic_algorithms(True)
+    else:
+        setter(True, warn_only=False)
 
 
 def model_recipe(train: TrainConfig) -> Recipe:

@@ -204,3 +204,19 @@ def test_zenoh_run_matches_the_in_memory_run_for_the_non_default_settings(triang
     assert runs["zenoh"]["rmse"] == runs["memory"]["rmse"]
     saved = RunConfig.load(tmp_path / "zenoh" / "config.toml").train
     assert (saved.precision, saved.memory_format) == (precision_, memory_format)
+
+
+def test_configure_torch_makes_kernels_deterministic_without_importing_dynamo():
+    """Deterministic kernels are what the bus-equals-memory hashes rest on; the flag is set without
+    torch.use_deterministic_algorithms' import of torch._inductor/_dynamo (2.8 s of CPU in every
+    coordinator process, which never builds an optimiser that would import it anyway)."""
+    import subprocess
+    import sys
+
+    import torch
+
+    assert torch.are_deterministic_algorithms_enabled() and not torch.is_deterministic_algorithms_warn_only_enabled()
+    probe = ("import sys, torch; from silo.learner import configure_torch; configure_torch(); "
+             "print(torch.are_deterministic_algorithms_enabled(), 'torch._dynamo' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["True", "False"], out.stdout + out.stderr
