@@ -222,6 +222,7 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
+@pytest.mark.process
 def test_run_local_of_the_committed_gaia_file_matches_the_in_memory_run(gaia_tiny, tmp_path):
     from launch.runner import execute, resolve
     from runtime.rundir import RunDir

@@ -26,6 +26,8 @@ from proto import keys
 from proto.wire import Message, encode
 from runs_support import Processes, fedcdl, records, tiny_config, wait_for
 
+pytestmark = pytest.mark.process  # every test here starts real fedcdl processes
+
 
 @contextlib.contextmanager
 def _launched(args: list[str]):

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import psutil
+import pytest
 
 from launch.launcher import big_run
 from runs_support import ROUNDS, run_args, summary_of
@@ -24,6 +25,7 @@ def test_big_runs_are_exodus_on_a_laptop_not_gaia():
     assert not big_run(RunConfig(silos=11), cores=2) and not big_run(RunConfig(silos=79), cores=32)
 
 
+@pytest.mark.process
 def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
     base = tmp_path / "base.toml"
     base.write_text("[run]\nmax_concurrent_compute = 1\n")

@@ -22,6 +22,8 @@ import pytest
 from proto.zenoh_bus import free_tcp_port
 from runs_support import ROUNDS, fedcdl, memory_twin, records, run_args, summary_of, triangle_gml, wait_for
 
+pytestmark = pytest.mark.process  # every test here starts real fedcdl processes
+
 
 
 def _triangle_args(triangle, out: Path, mode: str, *extra: str) -> list[str]:
@@ -191,7 +193,6 @@ FAMILIES = {
 }
 
 
-@pytest.mark.process
 @pytest.mark.parametrize("family", sorted(FAMILIES))
 def test_each_method_family_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, family):
     """The same seed ends on the same backbones over real Zenoh processes as on the memory bus;
