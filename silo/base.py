@@ -114,6 +114,7 @@ class SiloRole:
         self.liveness: Liveness | None = None
         self.roster: Roster | None = None
         self._closed_round = -1                # the coordinator's word: it has closed this round
+        self.first_round = 0                   # the round this process starts at (a resume: later)
         self._closed = threading.Condition()
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -130,6 +131,7 @@ class SiloRole:
         self.liveness = Liveness(self.bus, run, self.config.silos, on_return=self._peers_returned,
                                  refresh_after_s=self.config.bus.lease_ms / 1e3)
         self._subscribe()
+        self._begin_at(self.first_round)  # before our token: a resumed silo must not drop its first round's inputs
         listen(self.channel, self.config.rounds, self._on_roster, self._on_status, self._on_closed)
         self.bus.declare_alive(keys.alive(run, "silo", str(self.silo_id)))
         self.bus.alive(keys.alive_all(run))  # start tracking every token of the run now, not mid-round
@@ -186,6 +188,11 @@ class SiloRole:
 
     def _transit_ms(self, sender: str) -> float:
         raise NotImplementedError
+
+    def _begin_at(self, round_k: int) -> None:
+        """Move the round inboxes to ``round_k``: a fresh inbox buffers rounds 0..window only,
+        so a resumed silo's first inputs (round k, sent the moment our token shows) would be
+        dropped as beyond the window and the peer then seen as ahead."""
 
     def _peers_returned(self, names: set[str]) -> None:
         """A peer's token came back; by default nothing is owed to it."""

@@ -66,6 +66,9 @@ class DflSilo(SiloRole):
             [keys.metrics(run, name) for name in sorted(self._out_neighbours())], "metrics", expected_shapes={},
             window_rounds=rounds + 1)
 
+    def _begin_at(self, round_k: int) -> None:
+        self.weights_inbox.advance(round_k)
+
     def _peers_returned(self, names: set[str]) -> None:
         """A neighbour's token came back (it was stopped, or its link broke): what we published
         while it was away never reached it, so send our latest weights and metrics again. With

@@ -97,6 +97,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
         refuse_to_forget(layout.silo_records(silo_id), start_round, f"silo {silo_id}")
         truncate_records(layout.silo_records(silo_id), start_round)
     phase("learner")
+    role.first_round = start_round
     bus = ZenohBus(zenoh_config_for(config, "silo", silo_id, role.sources()))
     try:
         role.connect(bus)

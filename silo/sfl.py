@@ -44,6 +44,9 @@ class SflSilo(SiloRole):
                                                allowed_senders={keys.COORDINATOR}, sender_in_key=False,
                                                horizon_rounds=self.config.rounds + 1)
 
+    def _begin_at(self, round_k: int) -> None:
+        self.global_inbox.advance(round_k)
+
     def _transit_ms(self, sender: str) -> float:
         server = self.overlay.server  # the coordinator sits at the server node, co-located with that silo
         return 0.0 if server == self.silo_id else float(self.overlay.transit_ms(server, self.silo_id))

@@ -162,3 +162,31 @@ def _check_readme_layout(run_dir, summary, n: int, rounds: int, rebuild: bool) -
     assert result.exit_code == 0, result.output
     assert json.loads((root / "summary.json").read_text()) == written
     assert all((root / "plots" / name).stat().st_size > 1000 for name in plots)
+
+
+def test_a_silo_started_at_a_later_round_keeps_that_rounds_inputs(toy_dataset):
+    """A resumed silo starts at round k: a neighbour's round-k weights that arrive before its
+    first local steps must be kept (a fresh inbox buffered rounds 0..window only: they were
+    dropped and the neighbour later seen as 'ahead', and the resumed run left its recorded weights)."""
+    from launch.engine import build_roles
+    from proto import keys
+
+    config = RunConfig().with_overrides(run_id="late", mode="dfl", algo="plain", topology="gaia", overlay="ring",
+                                        silos=11, rounds=40, batch_size=8)
+    silos, _ = build_roles(config, toy_dataset(silos=11, per_silo=16, size=32))
+    late = silos[0]
+    assert late.first_round == 0 and late.weights_inbox.messages(30) == {}
+    source = late.sources()[0]
+    tensors = silos[source].learner.backbone_arrays()
+    fresh = type(late)(config, 0, toy_dataset(silos=11, per_silo=16, size=32).train(0), 32, late.secret, late.overlay)
+    fresh.first_round = 30  # past a fresh inbox's window (11 rounds here)
+    from proto.memory_bus import MemoryHub
+
+    hub = MemoryHub()
+    fresh.connect(hub.endpoint())
+    fresh.join()
+    sender = type(late)(config, source, toy_dataset(silos=11, per_silo=16, size=32).train(source), 32, late.secret,
+                        late.overlay)
+    sender.connect(hub.endpoint())
+    sender.channel.send(keys.weights(config.run_id, keys.silo_name(source)), "weights", 30, tensors, samples=16)
+    assert set(fresh.weights_inbox.messages(30)) == {keys.silo_name(source)}
