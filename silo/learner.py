@@ -57,8 +57,9 @@ def configure_torch() -> None:
 
 def deterministic_kernels() -> None:
     """torch.use_deterministic_algorithms(True) without its import of torch._inductor (and with it
-    torch._dynamo): about 2.8 s of CPU in every silo and coordinator process, for a flag that only
-    torch.compile reads. fedcdl never compiles; should it, set inductor's flag there."""
+    torch._dynamo), a flag only torch.compile reads: about 2.8 s of CPU saved in each coordinator
+    process (silos still import _dynamo at their optimiser's first step). fedcdl never compiles;
+    should it, set inductor's flag there."""
     setter = getattr(torch._C, "_set_deterministic_algorithms", None)
     if setter is None:  # a torch without the private setter: the public call, whatever it costs
         torch.use_deterministic_algorithms(True)
