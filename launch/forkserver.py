@@ -46,10 +46,6 @@ def warm_up(run_dir: Path) -> None:
     """Import what every silo needs and build the run's overlay once, before forking."""
     import numpy  # noqa: F401
     import torch  # noqa: F401
-    # imported lazily by every optimizer's first step (torch._dynamo) and by torch.compile
-    # (torch._inductor): CPU and private pages in each child unless imported here, once
-    import torch._dynamo  # noqa: F401
-    import torch._inductor.config  # noqa: F401
     import zenoh  # noqa: F401
 
     from proto.zenoh_bus import ZenohBus  # noqa: F401

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from runtime.settings import RunConfig, TrainConfig
-from silo import precision
+from silo import optim, precision
 from silo.models import Recipe, build_model
 from silo.objectives import Objective, objective_class
 
@@ -57,9 +57,9 @@ def configure_torch() -> None:
 
 def deterministic_kernels() -> None:
     """torch.use_deterministic_algorithms(True) without its import of torch._inductor (and with it
-    torch._dynamo), a flag only torch.compile reads: about 2.8 s of CPU saved in each coordinator
-    process (silos still import _dynamo at their optimiser's first step). fedcdl never compiles;
-    should it, set inductor's flag there."""
+    torch._dynamo), a flag only torch.compile reads: about 2.8 s of CPU saved in each process (the
+    silos' optimisers, silo/optim.py, do not import it either). fedcdl never compiles; should it,
+    set inductor's flag there."""
     setter = getattr(torch._C, "_set_deterministic_algorithms", None)
     if setter is None:  # a torch without the private setter: the public call, whatever it costs
         torch.use_deterministic_algorithms(True)
@@ -180,13 +180,13 @@ class LocalLearner:
         self.objective: Objective = objective(self)
         self.steps_done = 0
 
-    def _optimiser(self, module: nn.Module) -> torch.optim.Optimizer:
+    def _optimiser(self, module: nn.Module) -> optim.Optimizer:
         """Adam (the paper's), or plain SGD (``[train] optimizer = "sgd"``: no momentum, SCAFFOLD's
-        and DSGT's own setting)."""
+        and DSGT's own setting); silo/optim.py, torch.optim's arithmetic without its start-up."""
         cfg = self.train_cfg
         if cfg.optimizer == "sgd":
-            return torch.optim.SGD(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        return torch.optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+            return optim.SGD(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        return optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     @contextlib.contextmanager
     def _own_rng(self) -> Iterator[None]:

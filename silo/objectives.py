@@ -33,7 +33,7 @@ from torch import nn
 
 from runtime.settings import ConfigError
 
-from silo import drift
+from silo import drift, optim
 from silo.cdl import (BetaSchedule, PairViews, cdl_losses, cdl_terms, random_projection, regression_loss,
                       residual_variance)
 from silo.models import MODELS
@@ -46,8 +46,8 @@ class LocalLearner(Protocol):
     train_cfg: Any
     backbone: nn.Module
     sub_network: nn.Module | None
-    backbone_opt: torch.optim.Optimizer
-    sub_opt: torch.optim.Optimizer | None
+    backbone_opt: optim.Optimizer
+    sub_opt: optim.Optimizer | None
 
     def forward(self, module: nn.Module, images: torch.Tensor) -> torch.Tensor: ...
 
