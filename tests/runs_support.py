@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -11,9 +12,10 @@ from pathlib import Path
 ROUNDS = 3
 
 
-def fedcdl(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+def fedcdl(*args: str, timeout: float = 240, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """``fedcdl ARGS`` in a child process; ``env``: variables added to this one's environment."""
     return subprocess.run([sys.executable, "-m", "cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, env=None if env is None else {**os.environ, **env})
 
 
 def run_args(data: Path, out: Path, mode: str, bus: str, *extra: str) -> list[str]:

@@ -10,7 +10,7 @@ import sys
 import psutil
 import pytest
 
-from launch.launcher import big_run
+from launch.launcher import big_run, fork_silos_wanted
 from runs_support import ROUNDS, run_args, summary_of
 from runtime.settings import RunConfig
 from launch.forkserver import parse_ids
@@ -23,6 +23,23 @@ def test_parse_ids():
 def test_big_runs_are_exodus_on_a_laptop_not_gaia():
     assert big_run(RunConfig(silos=79), cores=2) and big_run(RunConfig(silos=79), cores=16)
     assert not big_run(RunConfig(silos=11), cores=2) and not big_run(RunConfig(silos=79), cores=32)
+
+
+def test_silos_are_forked_on_linux_unless_exec_is_asked_for(monkeypatch):
+    monkeypatch.delenv("FEDCDL_LAUNCH", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert fork_silos_wanted(RunConfig(silos=3)) and fork_silos_wanted(RunConfig(silos=79))
+    assert not fork_silos_wanted(RunConfig(silos=1))
+    monkeypatch.setattr(sys, "platform", "darwin")
+    assert not fork_silos_wanted(RunConfig(silos=11))
+    monkeypatch.setenv("FEDCDL_LAUNCH", "fork")
+    assert fork_silos_wanted(RunConfig(silos=1))
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.setenv("FEDCDL_LAUNCH", "exec")
+    assert not fork_silos_wanted(RunConfig(silos=11))
+    monkeypatch.setenv("FEDCDL_LAUNCH", "spawn")
+    with pytest.raises(ValueError, match="FEDCDL_LAUNCH='spawn'"):
+        fork_silos_wanted(RunConfig(silos=3))
 
 
 @pytest.mark.process

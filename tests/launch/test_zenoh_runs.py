@@ -35,8 +35,10 @@ def _triangle_args(triangle, out: Path, mode: str, *extra: str) -> list[str]:
 
 def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
     """Peer mode, one process per silo: the same seed ends on the in-memory run's weights. Three
-    silos say what eleven would (the 11-silo Gaia run over Zenoh is test_compose's run-local)."""
-    zenoh_run = fedcdl(*_triangle_args(triangle, tmp_path / "zenoh", "dfl"))
+    silos say what eleven would (the 11-silo Gaia run over Zenoh is test_compose's run-local).
+    Silos exec'd, each its own interpreter (FEDCDL_LAUNCH=exec; every other launcher run here
+    forks them from launch.forkserver, the default on Linux)."""
+    zenoh_run = fedcdl(*_triangle_args(triangle, tmp_path / "zenoh", "dfl"), env={"FEDCDL_LAUNCH": "exec"})
     assert zenoh_run.returncode == 0, zenoh_run.stdout + zenoh_run.stderr
     z = summary_of(tmp_path / "zenoh")
     m = memory_twin(tmp_path / "zenoh", tmp_path / "memory")
@@ -55,7 +57,7 @@ def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
     out = tmp_path / "zenoh"
     assert stat.S_IMODE((out / "secret").stat().st_mode) == 0o600
     pids = json.loads((out / "pids.json").read_text())
-    assert {"launcher", "coordinator", *(f"silo-{i}" for i in range(3))} <= pids.keys()
+    assert set(pids) == {"launcher", "coordinator", *(f"silo-{i}" for i in range(3))}
     for role in ["coordinator", *(f"silo-{i}" for i in range(3))]:
         assert (out / "logs" / f"{role}.log").is_file(), role
     for i in range(3):
@@ -102,7 +104,9 @@ def test_stopping_the_launcher_leaves_no_process_behind(triangle, tmp_path, sign
         wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
         pids = json.loads((out / "pids.json").read_text())
         children = [pid for name, pid in pids.items() if name != "launcher"]
-        assert pids["launcher"] == launcher.pid and len(children) == 4
+        # the default launch on Linux: silos forked by one launch.forkserver process
+        assert pids["launcher"] == launcher.pid and len(set(children)) == 5
+        assert set(pids) == {"launcher", "coordinator", "forkserver", *(f"silo-{i}" for i in range(3))}
         wait_for(lambda: (out / "records" / "coordinator.jsonl").exists()
                   and (out / "records" / "coordinator.jsonl").stat().st_size > 0, 120, "a first round")
         os.kill(launcher.pid, signum)
