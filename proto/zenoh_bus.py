@@ -75,14 +75,39 @@ def ephemeral_port_floor(default: int = 32768) -> int:
         return default
 
 
+PORTS_ENV = "FEDCDL_PORTS"
+"""``LO-HI``: where fedcdl picks its run ports (a firewall's opening; the test suite gives each
+worker its own slice so concurrent runs never draw the same ports)."""
+
+
+def port_window(environ: dict[str, str] | None = None) -> tuple[int, int] | None:
+    """The ``FEDCDL_PORTS`` window as (lo, hi exclusive), or None when unset."""
+    text = (os.environ if environ is None else environ).get(PORTS_ENV, "").strip()
+    if not text:
+        return None
+    try:
+        lo, hi = (int(part) for part in text.split("-"))
+    except ValueError:
+        raise ValueError(f"{PORTS_ENV}={text!r}: expected LO-HI, e.g. 20000-25999") from None
+    if not 1024 <= lo <= hi <= 65535:
+        raise ValueError(f"{PORTS_ENV}={text!r}: expected 1024 <= LO <= HI <= 65535")
+    return lo, hi + 1
+
+
 def free_port_range(count: int, host: str = "127.0.0.1", start: int = 20000, stop: int | None = None) -> int:
     """A base port such that base .. base+count-1 are all free on ``host`` right now.
 
     The range stays below the ephemeral ports: between our check and a silo's bind, any
     outgoing connection on the machine (a silo dialling its neighbours) could take a port
-    from that range, and the silo would fail with "address in use"."""
+    from that range, and the silo would fail with "address in use". ``FEDCDL_PORTS=LO-HI``
+    replaces the default window."""
     import random
 
+    window = port_window() if stop is None else None
+    if window is not None:
+        start, stop = window
+        if stop - start < count:
+            raise ValueError(f"{PORTS_ENV}: {stop - start} ports, a run here needs {count}")
     floor = ephemeral_port_floor()
     stop = stop if stop is not None else (floor if floor - start >= 4 * count else 60000)
     rng = random.Random(os.getpid() ^ time.time_ns())

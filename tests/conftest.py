@@ -20,6 +20,25 @@ configure_torch()
 # and tests/launch/test_engine.py turn it back on where the plots are the subject.
 os.environ["FEDCDL_PLOTS"] = "0"
 
+
+def _worker_ports() -> None:
+    """Under pytest-xdist each worker draws its runs' ports from its own slice of the window
+    below the ephemeral range (FEDCDL_PORTS), so two workers' runs cannot pick the same ports
+    between the check and the bind."""
+    worker, count = os.environ.get("PYTEST_XDIST_WORKER", ""), os.environ.get("PYTEST_XDIST_WORKER_COUNT", "")
+    if not worker.startswith("gw") or not count.isdigit() or os.environ.get("FEDCDL_PORTS"):
+        return
+    from proto.zenoh_bus import ephemeral_port_floor
+
+    lo, hi = 20000, ephemeral_port_floor()
+    hi = hi if hi - lo >= 2000 * int(count) else 60000
+    width = (hi - lo) // int(count)
+    first = lo + int(worker[2:]) * width
+    os.environ["FEDCDL_PORTS"] = f"{first}-{first + width - 1}"
+
+
+_worker_ports()
+
 # Hypothesis: no example database (it would write .hypothesis/ into whatever directory pytest
 # runs from, the repository included), and modest example counts so the default suite stays
 # fast; ``--hypothesis-profile=thorough`` draws 10x as many (the wire totality test: 10,000).

@@ -371,3 +371,22 @@ def test_run_ports_lie_below_the_ephemeral_range():
         assert free_tcp_port() < floor
         base = free_port_range(12)
         assert 20000 <= base and base + 12 <= floor
+
+
+def test_fedcdl_ports_bounds_where_run_ports_are_drawn(monkeypatch):
+    """FEDCDL_PORTS=LO-HI (a firewall's opening; each xdist worker's slice): every run port in it."""
+    from proto.zenoh_bus import free_port_range, port_window
+
+    monkeypatch.setenv("FEDCDL_PORTS", "23000-23019")
+    for _ in range(20):
+        base = free_port_range(4)
+        assert 23000 <= base and base + 4 <= 23020
+    assert port_window({"FEDCDL_PORTS": " 21000-21009 "}) == (21000, 21010)
+    assert port_window({}) is None
+    for bad, reason in (("21000", "expected LO-HI"), ("x-y", "expected LO-HI"), ("900-1000", "1024 <= LO"),
+                        ("22000-21000", "LO <= HI")):
+        with pytest.raises(ValueError, match=reason):
+            port_window({"FEDCDL_PORTS": bad})
+    monkeypatch.setenv("FEDCDL_PORTS", "23000-23002")
+    with pytest.raises(ValueError, match="3 ports, a run here needs 12"):
+        free_port_range(12)
