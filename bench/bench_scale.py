@@ -1,13 +1,18 @@
-"""Scale: Exodus (79 silo processes + coordinator) CDL-DFL over Zenoh on one machine.
+"""Scale: many silo processes + coordinator, CDL-DFL over Zenoh on one machine.
 
     python bench/bench_scale.py [--rounds 20] [--data DIR] [--out RUN_DIR] [--timeout 3600]
+    python bench/bench_scale.py --silos 200 --rounds 3          (random:200 underlay, 64 px)
+
+Exodus (79 silos, 200x200) by default; ``--silos N`` other than 79 runs the synthetic
+``random:N`` underlay (topologies.underlay.random_underlay) at ``--image-size`` 64 unless given.
 
 Runs ``fedcdl run --bus zenoh --topology exodus`` (Siamese ResNet-8 at 200x200, batch 32)
 as a child and samples once a second: system used memory (/proc/meminfo MemTotal -
 MemAvailable, minus what was used before the launch) and the PSS of every process of the
 run (psutil ``memory_full_info().pss``). Reports: completed or not, peak total PSS, the
 largest single-process PSS, the peak system used-memory delta, time from launch to round
-0 done by every silo (target <= 60 s), and total wall time. Peak target: <= 16 GB.
+0 done by every silo (target <= 60 s for Exodus, <= 90 s for 200 silos), and total wall time.
+Peak target: <= 16 GB.
 
 The data defaults to a synthetic 79-silo cache (made first if missing:
 ``fedcdl data synth --preset small --silos 79 --out DIR``).
@@ -77,20 +82,29 @@ def rounds_done(run_dir: Path, silos: int) -> int:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=20)
-    parser.add_argument("--topology", default="exodus")
+    parser.add_argument("--topology", default=None, help="default: exodus for 79 silos, else random:N")
     parser.add_argument("--silos", type=int, default=79)
-    parser.add_argument("--data", type=Path, default=Path("/tmp/fedcdl-bench/exodus-data"))
-    parser.add_argument("--out", type=Path, default=Path("/tmp/fedcdl-bench/exodus-run"))
+    parser.add_argument("--image-size", type=int, default=None, help="default: 200 for Exodus, else 64")
+    parser.add_argument("--data", type=Path, default=None, help="default: /tmp/fedcdl-bench/<topology>-<px>-data")
+    parser.add_argument("--out", type=Path, default=None, help="default: /tmp/fedcdl-bench/<topology>-<px>-run")
     parser.add_argument("--timeout", type=float, default=3600.0)
     parser.add_argument("--extra", default="", help="extra arguments for fedcdl run, space separated")
     args = parser.parse_args()
+    exodus = args.silos == 79 and args.topology in (None, "exodus")
+    args.topology = args.topology or ("exodus" if exodus else f"random:{args.silos}")
+    args.image_size = args.image_size or (200 if exodus else 64)
+    tag = f"{args.topology.replace(':', '')}-{args.image_size}"
+    args.data = args.data or Path(f"/tmp/fedcdl-bench/{tag}-data")
+    args.out = args.out or Path(f"/tmp/fedcdl-bench/{tag}-run")
+    target_first_round_s = 60 if exodus else 90
     exe = shutil.which("fedcdl") or "fedcdl"
     if not (args.data / "manifest.json").exists():
         print(f"making the data cache {args.data} ...", flush=True)
-        subprocess.run([exe, "data", "synth", "--preset", "small", "--silos", str(args.silos), "--out", str(args.data)],
-                       check=True)
+        subprocess.run([exe, "data", "synth", "--preset", "small", "--silos", str(args.silos),
+                        "--image-size", str(args.image_size), "--out", str(args.data)], check=True)
     if args.out.exists():
         shutil.rmtree(args.out)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     cmd = [exe, "run", "--bus", "zenoh", "--topology", args.topology, "--rounds", str(args.rounds),
            "--data", str(args.data), "--out", str(args.out), "--batch-size", "32"] + args.extra.split()
     base_used = used_memory()
@@ -176,12 +190,12 @@ def main() -> int:
     }
     (args.out.parent / "bench_scale.samples.json").write_text(json.dumps(samples))
     (args.out.parent / "bench_scale.result.json").write_text(json.dumps(result, indent=2))
-    print(f"Exodus scale run, {stamp}, {result['machine']}")
+    print(f"scale run, {args.topology}, {args.silos} silos at {args.image_size} px, {stamp}, {result['machine']}")
     for key in ("completed", "rounds_done", "exit", "wall_s", "first_round_s", "peak_total_pss_gb",
                 "peak_max_process_pss_mb", "biggest_role", "peak_pss_mb_by_role", "peak_processes", "peak_used_delta_gb", "round_s_mean", "round_s_p50",
                 "t_train_p50_s", "t_queue_p50_s"):
         print(f"  {key:24} {result[key]}")
-    print("targets: peak total PSS <= 16 GB, first round <= 60 s after launch")
+    print(f"targets: peak total PSS <= 16 GB, first round <= {target_first_round_s} s after launch")
     print(f"rerun: {result['command']}")
     return 0 if result["completed"] else 1
 

@@ -17,7 +17,7 @@ def run(
         "algo", "local objective: plain | fedprox | cdl | moon | scaffold (sfl) | tracking (dfl)")),
     model: Optional[str] = typer.Option(None, help=setting_help("model", "backbone: dronet | fadnet | ...")),
     topology: Optional[str] = typer.Option(None, help=setting_help("topology", "underlay: gaia, amazon_us (nws), "
-                                                                               "exodus, ... or a .gml path")),
+                                                                               "exodus, ..., a .gml path, or random:N[:SEED]")),
     overlay: Optional[str] = typer.Option(None, help=setting_help("overlay", "DFL overlay: ring | mst | mbst | "
                                                                              "matcha | matcha_plus | complete")),
     rounds: Optional[int] = typer.Option(None, min=1, help=setting_help("rounds", "communication rounds")),

@@ -116,3 +116,10 @@ def triangle(tmp_path_factory) -> tuple[Path, Path]:
     return root / "triangle.gml", root / "data"
 
 
+
+
+def pytest_collection_modifyitems(config, items):
+    """Multi-process runs (10-40 s each) first, the many short tests after: with xdist's work
+    stealing the short ones fill in around the long ones instead of one long run ending the
+    suite alone on one core."""
+    items.sort(key=lambda item: item.get_closest_marker("process") is None)

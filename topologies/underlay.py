@@ -265,12 +265,54 @@ def _load_path(path: str) -> Underlay:
     return underlay_from_gml(path)
 
 
+RANDOM_PREFIX = "random:"
+
+
+def random_underlay(silos: int, seed: int = 0) -> Underlay:
+    """A synthetic underlay of ``silos`` sites for scale runs (``random:N[:SEED]``): sites drawn
+    uniformly over a continental box (lat 30..50, lon -120..-70, about the contiguous US), linked
+    by their Euclidean minimum spanning tree (so it is connected) plus each site's two nearest
+    neighbours, as long-haul networks are; links are great-circle km. Same (N, SEED), same graph."""
+    if not 2 <= silos <= 1000:
+        raise ValueError(f"random underlay: {silos} silos; expected 2..1000")
+    rng = np.random.default_rng([silos, seed, 2024])
+    positions = np.column_stack([rng.uniform(30.0, 50.0, silos), rng.uniform(-120.0, -70.0, silos)])
+    km = np.array([[great_circle_km(*positions[i], *positions[j]) for j in range(silos)] for i in range(silos)])
+    complete = nx.Graph()
+    complete.add_weighted_edges_from((i, j, km[i, j]) for i in range(silos) for j in range(i + 1, silos))
+    pairs = {tuple(sorted(e)) for e in nx.minimum_spanning_edges(complete, algorithm="prim", data=False)}
+    for i in range(silos):
+        for j in np.argsort(km[i])[1:3]:
+            pairs.add((min(i, int(j)), max(i, int(j))))
+    edges = [(u, v, float(km[u, v])) for u, v in sorted(pairs)]
+    names = [f"site-{i}" for i in range(silos)]
+    return _build(f"random-{silos}-s{seed}", names, edges, positions, source=f"random:{silos}:{seed}")
+
+
+def _random_spec(text: str) -> tuple[int, int]:
+    parts = text[len(RANDOM_PREFIX):].split(":")
+    try:
+        if len(parts) > 2:
+            raise ValueError
+        return int(parts[0]), int(parts[1]) if len(parts) == 2 else 0
+    except ValueError:
+        raise ValueError(f"topology {text!r}: expected random:N or random:N:SEED (integers)") from None
+
+
+@functools.lru_cache(maxsize=8)
+def _load_random(silos: int, seed: int) -> Underlay:
+    return random_underlay(silos, seed)
+
+
 def load_underlay(network: str | Path | Underlay) -> Underlay:
     """A built-in underlay by name ("gaia", "amazon_us" or "nws", "geantdistance", "exodus",
-    "ebone") or any GML file by path. Cached: the same name gives the same object."""
+    "ebone"), a synthetic one (``random:N[:SEED]``, :func:`random_underlay`) or any GML file by
+    path. Cached: the same name gives the same object."""
     if isinstance(network, Underlay):
         return network
     text = str(network)
+    if text.lower().startswith(RANDOM_PREFIX):
+        return _load_random(*_random_spec(text.lower()))
     if isinstance(network, Path) or text.lower().endswith(".gml") or "/" in text or "\\" in text:
         resolved = Path(text).expanduser().resolve()
         if not resolved.is_file():
