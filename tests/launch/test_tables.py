@@ -273,3 +273,25 @@ def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
     assert done == [] and busy == [(run.row.name, "pid 4242") for run in runs]
     assert all((run.run_dir / "partial.txt").read_text() == "mid-run" for run in runs)
     assert not any((run.run_dir / "summary.json").exists() for run in runs)
+
+
+def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
+    """The damage table's plot: one line per (method, settings) across H, mean ± std over seeds."""
+    from launch.tables import dial_series
+
+    table = load_table("experiments/noniid.toml")
+    rmse = {"dfl": {0.0: [0.14, 0.15, 0.13], 0.5: [0.15, 0.15], 1.0: [0.22, 0.23, 0.24]},
+            "fedavg": {0.0: [0.15], 1.0: [0.2, 0.21]}}
+    found = {}
+    for row in table.rows:
+        if row.is_baseline or row.settings.get("local_steps") != 5:
+            continue
+        values = rmse[row.name.split("-")[0]].get(row.heterogeneity, [])
+        found[row.name] = [{"rmse": v, "rmse_curve": [[0, v]], "per_silo_rmse": [v]} for v in values]
+    series = dial_series(table, found)
+    assert set(series) == {"DroNet, DFL ring, u = 5", "FedAvg, SFL, u = 5"}
+    dfl = series["DroNet, DFL ring, u = 5"]
+    assert [h for h, *_ in dfl] == [0.0, 0.5, 1.0] and [n for *_, n in dfl] == [3, 2, 3]
+    assert dfl[0][1] == pytest.approx(0.14) and dfl[0][2] == pytest.approx(np.std([0.14, 0.15, 0.13]))
+    assert [h for h, *_ in series["FedAvg, SFL, u = 5"]] == [0.0, 1.0]
+    assert dial_series(table, {name: v for name, v in found.items() if "h1" not in name and "h0.5" not in name}) == {}
