@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def plain_worker(data: str, silos: list[int], rounds: int, seed: int, conn) -> None:
+def plain_worker(data: str, silos: list[int], rounds: int, seed: int, conn, algo: str = "cdl") -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
     from runtime.settings import RunConfig
     from silo.data import open_dataset
@@ -50,7 +50,7 @@ def plain_worker(data: str, silos: list[int], rounds: int, seed: int, conn) -> N
 
     configure_torch()
     dataset = open_dataset(data)
-    config = RunConfig(silos=11, rounds=rounds, seed=seed, data=data)
+    config = RunConfig(silos=11, rounds=rounds, seed=seed, data=data, algo=algo)
     learners = [LocalLearner(config, dataset.train(i), dataset.image_size, i) for i in silos]
     times = []
     for k in range(rounds):
@@ -67,13 +67,15 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def plain(data: str, rounds: int, workers: int, silos: int = 11) -> dict:
+def plain(data: str, rounds: int, workers: int, silos: int = 11, algo: str = "cdl") -> dict:
+    """The same local steps with no framework (module docstring, phase 1); ``algo`` picks the
+    objective (``cdl``: the Siamese pair; ``plain``: one backbone, FedAvg's local step)."""
     cpu0 = _children_cpu()
     ctx = mp.get_context("spawn")
     pipes, procs = [], []
     for w in range(workers):
         parent, child = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=plain_worker, args=(data, list(range(w, silos, workers)), rounds, 0, child))
+        proc = ctx.Process(target=plain_worker, args=(data, list(range(w, silos, workers)), rounds, 0, child, algo))
         proc.start()
         pipes.append(parent)
         procs.append(proc)
@@ -86,6 +88,32 @@ def plain(data: str, rounds: int, workers: int, silos: int = 11) -> dict:
     return {"slowest": slowest, "balanced": balanced, "cpu_s": _children_cpu() - cpu0}
 
 
+def silo_records(out: Path) -> dict[str, list[dict]]:
+    """Every silo's round records of the run in ``out``: ``{"silo-3": [row, ...], ...}``."""
+    rows = {}
+    for path in sorted((out / "records").glob("silo-*.jsonl")):
+        rows[path.stem] = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    return rows
+
+
+def round_ends_ns(rows: dict[str, list[dict]], rounds: int) -> list[int]:
+    """When each round 0..rounds-1 ended: the last silo's ``end_ns`` of that round."""
+    ends = []
+    for k in range(rounds):
+        stamps = [r["end_ns"] for rr in rows.values() for r in rr if r["round"] == k]
+        if not stamps:
+            raise ValueError(f"no silo recorded round {k}")
+        ends.append(max(stamps))
+    return ends
+
+
+def round_times(rows: dict[str, list[dict]], rounds: int) -> list[float]:
+    """Wall-clock seconds of rounds 1..rounds-1: each round's end minus the previous round's
+    (round 0 holds the start and is left out)."""
+    ends = round_ends_ns(rows, rounds)
+    return [(ends[k] - ends[k - 1]) / 1e9 for k in range(1, rounds)]
+
+
 def fedcdl(data: str, rounds: int, out: Path) -> dict:
     if out.exists():
         shutil.rmtree(out)
@@ -95,11 +123,8 @@ def fedcdl(data: str, rounds: int, out: Path) -> dict:
     t0, cpu0 = time.monotonic(), _children_cpu()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall, cpu = time.monotonic() - t0, _children_cpu() - cpu0
-    rows = {}
-    for path in sorted((out / "records").glob("silo-*.jsonl")):
-        rows[path.stem] = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    end = {k: max(r["end_ns"] for rr in rows.values() for r in rr if r["round"] == k) for k in range(rounds)}
-    per_round = [(end[k] - end[k - 1]) / 1e9 for k in range(1, rounds)]
+    rows = silo_records(out)
+    per_round = round_times(rows, rounds)
     parts = {}
     for col in ("t_train", "t_encode", "t_publish", "t_wait", "t_mix"):
         parts[col] = statistics.mean(r[col] for rr in rows.values() for r in rr if r["round"] >= 1)
