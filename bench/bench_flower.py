@@ -1,0 +1,380 @@
+"""Flower, back to back: the same FedAvg round in fedcdl over Zenoh and in Flower's simulation runtime.
+
+    python bench/bench_flower.py [--rounds 20] [--data DIR] [--flower-python /work/flower-venv/bin/python]
+
+Flower is an optional extra, never a fedcdl dependency: it lives in a virtual environment of its
+own, outside the repository, made once with
+
+    python3 -m venv /work/flower-venv
+    /work/flower-venv/bin/pip install "torch==2.13.0"              # the CPU wheel first: a bare torch pulls CUDA
+    /work/flower-venv/bin/pip install "flwr[simulation]==1.42.0"   # Ray comes with it
+    /work/flower-venv/bin/pip install tomli-w opencv-python-headless   # what silo.learner / silo.data import
+
+The Flower side imports fedcdl's model, step and data (silo.learner, silo.data, silo.evaluate,
+runtime.settings: none of them touches Zenoh, proto/ or the coordinator), so both frameworks run
+the same ResNet-8 (DroNet) at 200x200, the same :class:`silo.learner.LocalLearner` step (algo
+``plain``, Adam 1e-3, batch 32, u = 1) on the same silo train splits; only the framework differs.
+
+Four phases, one after the other in this one run, all on the same machine:
+
+1. plain A: the same 11 clients' steps with no framework (bench_overhead.plain, algo ``plain``):
+   one process per core, each owning every ``workers``-th client's LocalLearner, one step per
+   client per round. The *ideal* round is the balanced one: the sum of the workers' step time /
+   workers (perfect scheduling of the same steps on these cores).
+2. fedcdl: ``fedcdl run --mode sfl --algo plain --bus zenoh --topology gaia --rounds R
+   --batch-size 32 --local-steps 1 --eval-every R`` (11 silo processes + the coordinator, fedcdl's
+   defaults otherwise). Round k ends when the last silo has published its round-k update.
+3. Flower: ``flwr.simulation.run_simulation`` (Ray backend) with 11 virtual SuperNodes, the
+   Message-API ``FedAvg`` (fraction_train 1.0, no client-side evaluation), client resources
+   ``num_cpus=1`` (so two ClientApps run at once on two cores), the global model scored on the
+   test split only after the last round (as fedcdl's ``--eval-every R``). Client ``i`` trains on
+   silo ``i``'s train split (``partition-id``); each Ray worker keeps the LocalLearner of every
+   client it has run (model, Adam moments, sampler), as a fedcdl silo keeps its own -- a Flower
+   client that a different worker picks up in a later round continues from that worker's copy,
+   so the steps cost the same but are not bit-identical to fedcdl's. Round k ends when the
+   server's strategy has aggregated round k (the centralised-evaluation hook it calls next).
+   It runs under ``--flower-python`` as a child (``--flower-side``), its stamps back as JSON.
+4. plain B: as 1.
+
+Round time: each round's end minus the previous one's, over rounds 2..R-1 (fedcdl numbering;
+``--first``): round 0 holds the start, and fedcdl's round 1 also waits for its coordinator's
+evaluation of global model 1 (the coordinator always scores round 0, the first point of the
+learning curve: 256 test frames and every silo's validation frames, about 3 s here), work Flower's
+run does not do; the result also gives both frameworks' means from round 1. Overhead ratio: mean
+round / mean ideal round (plain A and B pooled).
+Start-up: launch of the run's command to the end of round 0. Peak memory: the largest sum of
+PSS over the launched process tree (psutil, sampled once a second, as bench_scale does; Ray's
+GCS, raylet and workers are descendants of the Flower driver). Target (issue 18): fedcdl's round
+at most 0.90x Flower's, and its overhead ratio below Flower's.
+
+Writes ``<out-dir>/bench_flower.result.json`` (default /tmp/fedcdl-bench/); the data cache is
+made first if missing (``fedcdl data synth --preset small --silos 11 --out DIR``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = Path(__file__).resolve().parent
+for _path in (str(ROOT), str(BENCH)):
+    if _path not in sys.path:
+        sys.path.insert(0, _path)
+
+SILOS = 11
+GB = 1e9
+
+
+# -- the Flower side (runs under --flower-python; imported as module bench_flower there so that
+#    Ray workers unpickle the ClientApp's functions by reference) -------------------------------
+_LEARNERS: dict = {}
+
+
+def _learner(data: str, partition: int, rounds: int, seed: int):
+    """This worker process's LocalLearner of client ``partition`` (built on first use)."""
+    key = (data, partition)
+    if key not in _LEARNERS:
+        from runtime.settings import RunConfig
+        from silo.data import open_dataset
+        from silo.learner import LocalLearner, configure_torch
+
+        configure_torch()
+        dataset = open_dataset(data)
+        config = RunConfig(mode="sfl", algo="plain", silos=SILOS, rounds=rounds, seed=seed, data=data)
+        _LEARNERS[key] = LocalLearner(config, dataset.train(partition), dataset.image_size, partition)
+    return _LEARNERS[key]
+
+
+def flower_train(msg, context):
+    """The ClientApp's train: load the global model, u local steps, reply with the weights."""
+    from flwr.app import ArrayRecord, Message, MetricRecord, RecordDict
+    from silo.learner import exchanged_names
+
+    cfg = msg.content["config"]
+    learner = _learner(str(cfg["data"]), int(context.node_config["partition-id"]), int(cfg["rounds"]),
+                       int(cfg["seed"]))
+    names = exchanged_names(learner.backbone)
+    learner.load_backbone(dict(zip(names, msg.content["arrays"].to_numpy_ndarrays())))
+    learner.train_round(int(cfg["server-round"]) - 1)
+    state = learner.backbone_arrays()
+    reply = RecordDict({"arrays": ArrayRecord([state[n] for n in names]),
+                        "metrics": MetricRecord({"num-examples": int(learner.samples)})})
+    return Message(reply, reply_to=msg)
+
+
+def _client_app():
+    from flwr.clientapp import ClientApp
+
+    app = ClientApp()
+    app.train()(flower_train)
+    return app
+
+
+def flower_side(data: str, rounds: int, seed: int, result_path: Path) -> int:
+    """Run the FedAvg simulation; write the per-round stamps and the final score to ``result_path``."""
+    import flwr
+    import ray
+    from flwr.app import ArrayRecord, ConfigRecord, MetricRecord
+    from flwr.serverapp import ServerApp
+    from flwr.serverapp.strategy import FedAvg
+    from flwr.simulation import run_simulation
+
+    from runtime.settings import RunConfig
+    from silo.data import open_dataset
+    from silo.evaluate import evaluate_state
+    from silo.learner import configure_torch, exchanged_names, init_model, model_recipe, state_arrays
+
+    configure_torch()
+    imported_ns = time.time_ns()
+    config = RunConfig(mode="sfl", algo="plain", silos=SILOS, rounds=rounds, seed=seed, data=data)
+    dataset = open_dataset(data)
+    model = init_model(config.model, dataset.image_size, seed, model_recipe(config.train))
+    names = exchanged_names(model)
+    initial = state_arrays(model)
+    stamps: dict[int, int] = {}
+    final: dict = {}
+
+    def evaluate_fn(server_round: int, arrays) -> MetricRecord | None:
+        stamps[server_round] = time.time_ns()  # strategy.start calls this right after round's aggregation
+        if server_round == rounds:
+            scores = evaluate_state(model, dict(zip(names, arrays.to_numpy_ndarrays())), dataset.test())
+            final.update(scores.as_dict())
+            final["eval_s"] = (time.time_ns() - stamps[server_round]) / 1e9
+            return MetricRecord({"rmse": float(scores.rmse)})
+        return None
+
+    server = ServerApp()
+
+    @server.main()
+    def main(grid, context) -> None:
+        strategy = FedAvg(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=SILOS,
+                          min_available_nodes=SILOS)
+        strategy.start(grid=grid, initial_arrays=ArrayRecord([initial[n] for n in names]), num_rounds=rounds,
+                       train_config=ConfigRecord({"data": data, "rounds": rounds, "seed": seed}),
+                       evaluate_fn=evaluate_fn)
+
+    run_simulation(server_app=server, client_app=_client_app(), num_supernodes=SILOS,
+                   backend_config={"client_resources": {"num_cpus": 1, "num_gpus": 0.0}})
+    result = {"flwr": flwr.__version__, "ray": ray.__version__, "imported_ns": imported_ns,
+              "stamps_ns": {str(k): v for k, v in sorted(stamps.items())}, "final": final}
+    result_path.write_text(json.dumps(result, indent=2))
+    return 0 if len(stamps) == rounds + 1 else 1
+
+
+# -- the measuring side (the fedcdl virtual environment) --------------------------------------
+def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float) -> dict:
+    """Run ``cmd`` to its end, sampling the PSS of its process tree once a second."""
+    import psutil
+
+    from bench_scale import pss_of, tree
+
+    launch_ns, t0 = time.time_ns(), time.monotonic()
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+    root = psutil.Process(proc.pid)
+    peak, peak_procs, samples, names = 0, 0, 0, {}
+    timed_out = False
+    while proc.poll() is None:
+        now = time.monotonic() - t0
+        if now > timeout_s:
+            timed_out = True
+            proc.terminate()
+            proc.wait(30)
+            break
+        procs = tree(root)
+        pss = pss_of(procs)
+        if sum(pss.values()) > peak:
+            names = {}
+            for p in procs:
+                try:
+                    names[p.name()] = names.get(p.name(), 0) + 1
+                except psutil.Error:
+                    pass
+        peak, peak_procs, samples = max(peak, sum(pss.values())), max(peak_procs, len(pss)), samples + 1
+        time.sleep(max(0.0, 1.0 - ((time.monotonic() - t0) - now)))
+    return {"launch_ns": launch_ns, "wall_s": time.monotonic() - t0, "exit": proc.returncode,
+            "timed_out": timed_out, "peak_pss_bytes": peak, "peak_processes": peak_procs, "samples": samples,
+            "peak_process_names": names,
+            "command": " ".join(cmd), "log": str(log_path)}
+
+
+def fedcdl_env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
+def run_fedcdl(data: str, rounds: int, out: Path, timeout_s: float) -> dict:
+    from bench_overhead import round_ends_ns, silo_records
+
+    if out.exists():
+        shutil.rmtree(out)
+    cmd = [sys.executable, "-m", "cli", "run", "--mode", "sfl", "--algo", "plain", "--bus", "zenoh",
+           "--topology", "gaia", "--rounds", str(rounds), "--batch-size", "32", "--local-steps", "1",
+           "--eval-every", str(rounds), "--data", data, "--out", str(out)]
+    watched = watch(cmd, fedcdl_env(), out.parent / "bench_flower.fedcdl.log", timeout_s)
+    if watched["exit"] != 0:
+        raise RuntimeError(f"fedcdl run failed (exit {watched['exit']}), see {watched['log']}")
+    rows = silo_records(out)
+    ends = round_ends_ns(rows, rounds)
+    coord = [json.loads(x) for x in (out / "records" / "coordinator.jsonl").read_text().splitlines() if x.strip()]
+    last = next(r for r in reversed(coord) if r.get("round") == rounds - 1)
+    parts = {col: statistics.mean(r[col] for rr in rows.values() for r in rr if r["round"] >= 1)
+             for col in ("t_train", "t_encode", "t_publish", "t_wait", "t_mix")}
+    evals = [float(r.get("t_eval") or 0.0) for r in coord if "round" in r]
+    return {**watched, "round_ends_ns": ends, "final_rmse": last.get("rmse"), "silo_parts_s": parts,
+            "coordinator_eval_s": evals}
+
+
+def run_flower(python: str, data: str, rounds: int, seed: int, out_dir: Path, timeout_s: float) -> dict:
+    result_path = out_dir / "bench_flower.flower-side.json"
+    result_path.unlink(missing_ok=True)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(BENCH), str(ROOT)])
+    env.pop("VIRTUAL_ENV", None)
+    env["RAY_DEDUP_LOGS"] = "0"
+    cmd = [python, str(Path(__file__).resolve()), "--flower-side", str(result_path), "--data", data,
+           "--rounds", str(rounds), "--seed", str(seed)]
+    watched = watch(cmd, env, out_dir / "bench_flower.flower.log", timeout_s)
+    if watched["exit"] != 0 or not result_path.exists():
+        raise RuntimeError(f"Flower run failed (exit {watched['exit']}), see {watched['log']}")
+    side = json.loads(result_path.read_text())
+    stamps = side["stamps_ns"]
+    ends = [stamps[str(k)] for k in range(1, rounds + 1)]  # Flower's round k+1 is fedcdl's round k
+    return {**watched, "round_ends_ns": ends, "final_rmse": side["final"].get("rmse"), "flwr": side["flwr"],
+            "ray": side["ray"], "imported_s": (side["imported_ns"] - watched["launch_ns"]) / 1e9,
+            "final_eval_s": side["final"].get("eval_s")}
+
+
+def per_round(ends_ns: list[int], first: int = 1) -> list[float]:
+    """Seconds of rounds ``first``..R-1 from the end stamps of rounds 0..R-1."""
+    return [(ends_ns[k] - ends_ns[k - 1]) / 1e9 for k in range(max(1, first), len(ends_ns))]
+
+
+def framework_summary(run: dict, ideal_s: float, first: int) -> dict:
+    rounds = per_round(run["round_ends_ns"], first)
+    every = per_round(run["round_ends_ns"], 1)
+    return {"round_ms_mean": round(statistics.mean(rounds) * 1e3, 1),
+            "round_ms_p50": round(statistics.median(rounds) * 1e3, 1),
+            "round_ms_stdev": round(statistics.stdev(rounds) * 1e3, 1) if len(rounds) > 1 else 0.0,
+            "overhead_vs_ideal": round(statistics.mean(rounds) / ideal_s, 3),
+            "round_ms_mean_from_round_1": round(statistics.mean(every) * 1e3, 1),
+            "overhead_vs_ideal_from_round_1": round(statistics.mean(every) / ideal_s, 3),
+            "startup_s": round((run["round_ends_ns"][0] - run["launch_ns"]) / 1e9, 2),
+            "wall_s": round(run["wall_s"], 1), "peak_pss_gb": round(run["peak_pss_bytes"] / GB, 2),
+            "peak_processes": run["peak_processes"], "peak_process_names": run["peak_process_names"],
+            "final_rmse": run["final_rmse"], "rounds_s": [round(x, 3) for x in every]}
+
+
+def load_average() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "?"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="plain-PyTorch processes")
+    parser.add_argument("--data", default="/tmp/fedcdl-bench/flower-data", help="an 11-silo data cache")
+    parser.add_argument("--out-dir", type=Path, default=Path("/tmp/fedcdl-bench"))
+    parser.add_argument("--flower-python", default="/work/flower-venv/bin/python",
+                        help="the Python of Flower's own virtual environment")
+    parser.add_argument("--first", type=int, default=2,
+                        help="first measured round (fedcdl numbering); 2 leaves out fedcdl's round 1, which "
+                             "waits for the coordinator's round-0 evaluation")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="per framework run, seconds")
+    parser.add_argument("--flower-side", type=Path, default=None, metavar="RESULT_JSON",
+                        help="internal: run only the Flower simulation (under --flower-python), stamps to RESULT_JSON")
+    args = parser.parse_args()
+    if args.flower_side is not None:
+        import bench_flower  # by its module name: Ray workers unpickle the ClientApp's functions from it
+
+        return bench_flower.flower_side(args.data, args.rounds, args.seed, args.flower_side)
+    if not 1 <= args.first <= args.rounds - 2:
+        parser.error(f"--first: 1..rounds-2 (two measured rounds at least), got {args.first} with "
+                     f"--rounds {args.rounds}")
+    if not Path(args.flower_python).exists():
+        parser.error(f"--flower-python {args.flower_python} does not exist: make Flower's environment "
+                     "first (this file's docstring)")
+    from bench_overhead import plain
+
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    if not Path(args.data, "manifest.json").exists():
+        print(f"making the data cache {args.data} ...", flush=True)
+        subprocess.run([sys.executable, "-m", "cli", "data", "synth", "--preset", "small", "--silos", str(SILOS),
+                        "--out", args.data], check=True, env=fedcdl_env())
+    loads = {"start": load_average()}
+    print(f"plain A ... (load {loads['start']})", flush=True)
+    a = plain(args.data, args.rounds, args.workers, SILOS, algo="plain")
+    print("fedcdl ...", flush=True)
+    f = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run", args.timeout)
+    loads["after_fedcdl"] = load_average()
+    print("Flower ...", flush=True)
+    w = run_flower(args.flower_python, args.data, args.rounds, args.seed, args.out_dir, args.timeout)
+    loads["after_flower"] = load_average()
+    print("plain B ...", flush=True)
+    b = plain(args.data, args.rounds, args.workers, SILOS, algo="plain")
+    loads["end"] = load_average()
+
+    ideal = a["balanced"] + b["balanced"]
+    ideal_s = statistics.mean(ideal)
+    fed, flo = framework_summary(f, ideal_s, args.first), framework_summary(w, ideal_s, args.first)
+    ratio = fed["round_ms_mean"] / flo["round_ms_mean"]
+    stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())
+    result = {
+        "date": stamp, "machine": f"{platform.node()}, {cpu}, {os.cpu_count()} CPUs", "load_average": loads,
+        "command": "python bench/bench_flower.py " + " ".join(sys.argv[1:]),
+        "setup": f"FedAvg, {SILOS} clients, DroNet (ResNet-8) 200x200, plain step, Adam 1e-3, batch 32, u=1, "
+                 f"{args.rounds} rounds (rounds {args.first}..{args.rounds - 1} measured), data {args.data}",
+        "ideal": {"round_ms_mean": round(ideal_s * 1e3, 1), "round_ms_p50": round(statistics.median(ideal) * 1e3, 1),
+                  "step_ms_mean": round(ideal_s * args.workers / SILOS * 1e3, 1), "workers": args.workers,
+                  "A_ms": round(statistics.mean(a["balanced"]) * 1e3, 1),
+                  "B_ms": round(statistics.mean(b["balanced"]) * 1e3, 1),
+                  "slowest_worker_ms": round(statistics.mean(a["slowest"] + b["slowest"]) * 1e3, 1)},
+        "fedcdl": {**fed, "command": f["command"], "coordinator_eval_s": [round(x, 2) for x in f["coordinator_eval_s"]], "silo_parts_ms": {k: round(v * 1e3, 1)
+                                                                    for k, v in f["silo_parts_s"].items()}},
+        "flower": {**flo, "flwr": w["flwr"], "ray": w["ray"], "imported_s": round(w["imported_s"], 2),
+                   "final_eval_s": w["final_eval_s"], "python": args.flower_python},
+        "round_ratio_fedcdl_over_flower": round(ratio, 3),
+        "targets": {"round_ratio_max": 0.90, "round_ratio_met": ratio <= 0.90,
+                    "overhead_below_flower": fed["overhead_vs_ideal"] < flo["overhead_vs_ideal"]},
+    }
+    path = args.out_dir / "bench_flower.result.json"
+    path.write_text(json.dumps(result, indent=2))
+    print(f"Flower back to back, {stamp}, {result['machine']}; {result['setup']}")
+    print(f"  load average (1/5/15 min): {loads}")
+    print(f"  ideal (plain PyTorch, {args.workers} workers, balanced)  {result['ideal']['round_ms_mean']:8.1f} ms a round "
+          f"(A {result['ideal']['A_ms']}, B {result['ideal']['B_ms']}; one step {result['ideal']['step_ms_mean']} ms)")
+    for name, s in (("fedcdl over Zenoh", fed), (f"Flower {w['flwr']} sim", flo)):
+        print(f"  {name:26} round {s['round_ms_mean']:8.1f} ms (p50 {s['round_ms_p50']:.1f}, sd {s['round_ms_stdev']:.1f})"
+              f"  overhead {s['overhead_vs_ideal']:.3f}x  start-up {s['startup_s']:6.1f} s  peak PSS "
+              f"{s['peak_pss_gb']:.2f} GB ({s['peak_processes']} procs)  wall {s['wall_s']} s  final RMSE "
+              f"{s['final_rmse']:.4f}")
+    print(f"  from round 1 (fedcdl's round 1 includes its coordinator's round-0 evaluation, "
+          f"{f['coordinator_eval_s'][0]:.2f} s): fedcdl {fed['round_ms_mean_from_round_1']:.1f} ms "
+          f"({fed['overhead_vs_ideal_from_round_1']:.3f}x), Flower {flo['round_ms_mean_from_round_1']:.1f} ms "
+          f"({flo['overhead_vs_ideal_from_round_1']:.3f}x)")
+    print(f"  fedcdl silo means per round: " + ", ".join(f"{k} {v} ms" for k, v in result["fedcdl"]["silo_parts_ms"].items()))
+    print(f"  results: {path}")
+    print(f"round fedcdl {fed['round_ms_mean']:.0f} ms flower {flo['round_ms_mean']:.0f} ms ratio {ratio:.2f}x "
+          f"(target <= 0.90x); overhead fedcdl {fed['overhead_vs_ideal']:.2f}x flower {flo['overhead_vs_ideal']:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
