@@ -104,12 +104,18 @@ def flower_train(msg, context):
     learner = _learner(str(cfg["data"]), int(context.node_config["partition-id"]), int(cfg["rounds"]),
                        int(cfg["seed"]))
     names = exchanged_names(learner.backbone)
+    t0 = time.perf_counter()
     learner.load_backbone(dict(zip(names, msg.content["arrays"].to_numpy_ndarrays())))
+    t1 = time.perf_counter()
     learner.train_round(int(cfg["server-round"]) - 1)
+    t2 = time.perf_counter()
     state = learner.backbone_arrays()
-    reply = RecordDict({"arrays": ArrayRecord([state[n] for n in names]),
-                        "metrics": MetricRecord({"num-examples": int(learner.samples)})})
-    return Message(reply, reply_to=msg)
+    arrays = ArrayRecord([state[n] for n in names])
+    # the client's own split of its time (means over the round's clients reach the server as
+    # FedAvg's aggregated train metrics; every client holds the same number of frames)
+    metrics = {"num-examples": int(learner.samples), "t_load": t1 - t0, "t_train": t2 - t1,
+               "t_pack": time.perf_counter() - t2}
+    return Message(RecordDict({"arrays": arrays, "metrics": MetricRecord(metrics)}), reply_to=msg)
 
 
 def _client_app():
@@ -155,18 +161,24 @@ def flower_side(data: str, rounds: int, seed: int, result_path: Path) -> int:
 
     server = ServerApp()
 
+    client_means: dict = {}
+
     @server.main()
     def main(grid, context) -> None:
         strategy = FedAvg(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=SILOS,
                           min_available_nodes=SILOS)
-        strategy.start(grid=grid, initial_arrays=ArrayRecord([initial[n] for n in names]), num_rounds=rounds,
+        outcome = strategy.start(grid=grid, initial_arrays=ArrayRecord([initial[n] for n in names]), num_rounds=rounds,
                        train_config=ConfigRecord({"data": data, "rounds": rounds, "seed": seed}),
                        evaluate_fn=evaluate_fn)
+        for key in ("t_load", "t_train", "t_pack"):
+            values = [float(m[key]) for k, m in outcome.train_metrics_clientapp.items() if k >= 2 and key in m]
+            client_means[key] = statistics.mean(values) if values else None
 
     run_simulation(server_app=server, client_app=_client_app(), num_supernodes=SILOS,
                    backend_config={"client_resources": {"num_cpus": 1, "num_gpus": 0.0}})
     result = {"flwr": flwr.__version__, "ray": ray.__version__, "imported_ns": imported_ns,
-              "stamps_ns": {str(k): v for k, v in sorted(stamps.items())}, "final": final}
+              "stamps_ns": {str(k): v for k, v in sorted(stamps.items())}, "final": final,
+              "client_means_s": client_means}
     result_path.write_text(json.dumps(result, indent=2))
     return 0 if len(stamps) == rounds + 1 else 1
 
@@ -253,7 +265,7 @@ def run_flower(python: str, data: str, rounds: int, seed: int, out_dir: Path, ti
     ends = [stamps[str(k)] for k in range(1, rounds + 1)]  # Flower's round k+1 is fedcdl's round k
     return {**watched, "round_ends_ns": ends, "final_rmse": side["final"].get("rmse"), "flwr": side["flwr"],
             "ray": side["ray"], "imported_s": (side["imported_ns"] - watched["launch_ns"]) / 1e9,
-            "final_eval_s": side["final"].get("eval_s")}
+            "final_eval_s": side["final"].get("eval_s"), "client_means_s": side.get("client_means_s", {})}
 
 
 def per_round(ends_ns: list[int], first: int = 1) -> list[float]:
@@ -349,7 +361,9 @@ def main() -> int:
         "fedcdl": {**fed, "command": f["command"], "coordinator_eval_s": [round(x, 2) for x in f["coordinator_eval_s"]], "silo_parts_ms": {k: round(v * 1e3, 1)
                                                                     for k, v in f["silo_parts_s"].items()}},
         "flower": {**flo, "flwr": w["flwr"], "ray": w["ray"], "imported_s": round(w["imported_s"], 2),
-                   "final_eval_s": w["final_eval_s"], "python": args.flower_python},
+                   "final_eval_s": w["final_eval_s"], "python": args.flower_python,
+                   "client_means_ms": {k: None if v is None else round(v * 1e3, 1)
+                                       for k, v in w["client_means_s"].items()}},
         "round_ratio_fedcdl_over_flower": round(ratio, 3),
         "targets": {"round_ratio_max": 0.90, "round_ratio_met": ratio <= 0.90,
                     "overhead_below_flower": fed["overhead_vs_ideal"] < flo["overhead_vs_ideal"]},
@@ -370,6 +384,8 @@ def main() -> int:
           f"({fed['overhead_vs_ideal_from_round_1']:.3f}x), Flower {flo['round_ms_mean_from_round_1']:.1f} ms "
           f"({flo['overhead_vs_ideal_from_round_1']:.3f}x)")
     print(f"  fedcdl silo means per round: " + ", ".join(f"{k} {v} ms" for k, v in result["fedcdl"]["silo_parts_ms"].items()))
+    print(f"  Flower client means (its rounds 2..R = fedcdl rounds 1..R-1): " + ", ".join(f"{k} {v} ms" for k, v in
+                                                            result["flower"]["client_means_ms"].items()))
     print(f"  results: {path}")
     print(f"round fedcdl {fed['round_ms_mean']:.0f} ms flower {flo['round_ms_mean']:.0f} ms ratio {ratio:.2f}x "
           f"(target <= 0.90x); overhead fedcdl {fed['overhead_vs_ideal']:.2f}x flower {flo['overhead_vs_ideal']:.2f}x")
