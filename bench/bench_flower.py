@@ -44,7 +44,9 @@ run does not do; the result also gives both frameworks' means from round 1. Over
 round / mean ideal round (plain A and B pooled).
 Start-up: launch of the run's command to the end of round 0. Peak memory: the largest sum of
 PSS over the launched process tree (psutil, sampled once a second, as bench_scale does; Ray's
-GCS, raylet and workers are descendants of the Flower driver). Target (issue 18): fedcdl's round
+GCS, raylet and workers are descendants of the Flower driver). CPU a round: every process's
+CPU time (psutil, same samples) by role, between the samples bracketing the measured rounds.
+``--fedcdl-extra`` adds arguments to the fedcdl run (a variant; the default is its defaults). Target (issue 18): fedcdl's round
 at most 0.90x Flower's, and its overhead ratio below Flower's.
 
 Writes ``<out-dir>/bench_flower.result.json`` (default /tmp/fedcdl-bench/); the data cache is
@@ -106,15 +108,15 @@ def flower_train(msg, context):
     names = exchanged_names(learner.backbone)
     t0 = time.perf_counter()
     learner.load_backbone(dict(zip(names, msg.content["arrays"].to_numpy_ndarrays())))
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     learner.train_round(int(cfg["server-round"]) - 1)
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     state = learner.backbone_arrays()
     arrays = ArrayRecord([state[n] for n in names])
     # the client's own split of its time (means over the round's clients reach the server as
     # FedAvg's aggregated train metrics; every client holds the same number of frames)
     metrics = {"num-examples": int(learner.samples), "t_load": t1 - t0, "t_train": t2 - t1,
-               "t_pack": time.perf_counter() - t2}
+               "t_train_cpu": c2 - c1, "t_pack": time.perf_counter() - t2}
     return Message(RecordDict({"arrays": arrays, "metrics": MetricRecord(metrics)}), reply_to=msg)
 
 
@@ -170,7 +172,7 @@ def flower_side(data: str, rounds: int, seed: int, result_path: Path) -> int:
         outcome = strategy.start(grid=grid, initial_arrays=ArrayRecord([initial[n] for n in names]), num_rounds=rounds,
                        train_config=ConfigRecord({"data": data, "rounds": rounds, "seed": seed}),
                        evaluate_fn=evaluate_fn)
-        for key in ("t_load", "t_train", "t_pack"):
+        for key in ("t_load", "t_train", "t_train_cpu", "t_pack"):
             values = [float(m[key]) for k, m in outcome.train_metrics_clientapp.items() if k >= 2 and key in m]
             client_means[key] = statistics.mean(values) if values else None
 
@@ -184,8 +186,28 @@ def flower_side(data: str, rounds: int, seed: int, result_path: Path) -> int:
 
 
 # -- the measuring side (the fedcdl virtual environment) --------------------------------------
+ROLE_WORDS = ("coordinator", "launch.forkserver", "log_monitor", "dashboard", "monitor.py", "default_worker")
+
+
+def role_of(proc, root_pid: int) -> str:
+    """What a process of a run is: launcher/driver, coordinator, forkserver, silo, raylet, ray::... ."""
+    if proc.pid == root_pid:
+        return "launcher"
+    name = proc.name()
+    if name.startswith("ray::") or name in ("raylet", "gcs_server"):
+        return name
+    cmdline = " ".join(proc.cmdline())
+    for word in ROLE_WORDS:
+        if word in cmdline:
+            if word == "launch.forkserver":
+                return "forkserver" if proc.ppid() == root_pid else "silo"
+            return word
+    return name
+
+
 def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float) -> dict:
-    """Run ``cmd`` to its end, sampling the PSS of its process tree once a second."""
+    """Run ``cmd`` to its end, sampling its process tree once a second: the PSS (peak of the sum)
+    and each process's CPU seconds (user + system), summed by role (:func:`role_of`)."""
     import psutil
 
     from bench_scale import pss_of, tree
@@ -194,7 +216,9 @@ def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float) -> dict:
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
     root = psutil.Process(proc.pid)
-    peak, peak_procs, samples, names = 0, 0, 0, {}
+    peak, peak_procs, names = 0, 0, {}
+    roles: dict[int, str] = {}
+    cpu_samples: list[tuple[int, dict[str, float]]] = []
     timed_out = False
     while proc.poll() is None:
         now = time.monotonic() - t0
@@ -204,20 +228,36 @@ def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float) -> dict:
             proc.wait(30)
             break
         procs = tree(root)
+        cpu: dict[str, float] = {}
+        for p in procs:
+            try:
+                if p.pid not in roles:
+                    roles[p.pid] = role_of(p, root.pid)
+                times = p.cpu_times()
+                cpu[roles[p.pid]] = cpu.get(roles[p.pid], 0.0) + times.user + times.system
+            except psutil.Error:
+                pass
+        cpu_samples.append((time.time_ns(), cpu))
         pss = pss_of(procs)
         if sum(pss.values()) > peak:
             names = {}
-            for p in procs:
-                try:
-                    names[p.name()] = names.get(p.name(), 0) + 1
-                except psutil.Error:
-                    pass
-        peak, peak_procs, samples = max(peak, sum(pss.values())), max(peak_procs, len(pss)), samples + 1
+            for pid in pss:
+                names[roles.get(pid, "?")] = names.get(roles.get(pid, "?"), 0) + 1
+        peak, peak_procs = max(peak, sum(pss.values())), max(peak_procs, len(pss))
         time.sleep(max(0.0, 1.0 - ((time.monotonic() - t0) - now)))
     return {"launch_ns": launch_ns, "wall_s": time.monotonic() - t0, "exit": proc.returncode,
-            "timed_out": timed_out, "peak_pss_bytes": peak, "peak_processes": peak_procs, "samples": samples,
-            "peak_process_names": names,
-            "command": " ".join(cmd), "log": str(log_path)}
+            "timed_out": timed_out, "peak_pss_bytes": peak, "peak_processes": peak_procs,
+            "peak_process_names": names, "cpu_samples": cpu_samples, "command": " ".join(cmd), "log": str(log_path)}
+
+
+def cpu_between(samples: list[tuple[int, dict[str, float]]], start_ns: int, end_ns: int) -> tuple[float, dict]:
+    """Seconds of wall time and CPU seconds by role between the first sample at or after
+    ``start_ns`` and the last at or before ``end_ns`` (processes alive throughout)."""
+    inside = [s for s in samples if start_ns <= s[0] <= end_ns]
+    if len(inside) < 2:
+        return 0.0, {}
+    (t_a, a), (t_b, b) = inside[0], inside[-1]
+    return (t_b - t_a) / 1e9, {role: b[role] - a.get(role, 0.0) for role in b}
 
 
 def fedcdl_env() -> dict:
@@ -226,14 +266,14 @@ def fedcdl_env() -> dict:
     return env
 
 
-def run_fedcdl(data: str, rounds: int, out: Path, timeout_s: float) -> dict:
+def run_fedcdl(data: str, rounds: int, out: Path, timeout_s: float, extra: list[str] | None = None) -> dict:
     from bench_overhead import round_ends_ns, silo_records
 
     if out.exists():
         shutil.rmtree(out)
     cmd = [sys.executable, "-m", "cli", "run", "--mode", "sfl", "--algo", "plain", "--bus", "zenoh",
            "--topology", "gaia", "--rounds", str(rounds), "--batch-size", "32", "--local-steps", "1",
-           "--eval-every", str(rounds), "--data", data, "--out", str(out)]
+           "--eval-every", str(rounds), "--data", data, "--out", str(out)] + list(extra or [])
     watched = watch(cmd, fedcdl_env(), out.parent / "bench_flower.fedcdl.log", timeout_s)
     if watched["exit"] != 0:
         raise RuntimeError(f"fedcdl run failed (exit {watched['exit']}), see {watched['log']}")
@@ -276,6 +316,9 @@ def per_round(ends_ns: list[int], first: int = 1) -> list[float]:
 def framework_summary(run: dict, ideal_s: float, first: int) -> dict:
     rounds = per_round(run["round_ends_ns"], first)
     every = per_round(run["round_ends_ns"], 1)
+    span_s, cpu = cpu_between(run["cpu_samples"], run["round_ends_ns"][first - 1], run["round_ends_ns"][-1])
+    per_round_cpu = {role: round(v / span_s * statistics.mean(rounds), 3) for role, v in sorted(cpu.items())
+                     if v > 0} if span_s else {}
     return {"round_ms_mean": round(statistics.mean(rounds) * 1e3, 1),
             "round_ms_p50": round(statistics.median(rounds) * 1e3, 1),
             "round_ms_stdev": round(statistics.stdev(rounds) * 1e3, 1) if len(rounds) > 1 else 0.0,
@@ -285,7 +328,9 @@ def framework_summary(run: dict, ideal_s: float, first: int) -> dict:
             "startup_s": round((run["round_ends_ns"][0] - run["launch_ns"]) / 1e9, 2),
             "wall_s": round(run["wall_s"], 1), "peak_pss_gb": round(run["peak_pss_bytes"] / GB, 2),
             "peak_processes": run["peak_processes"], "peak_process_names": run["peak_process_names"],
-            "final_rmse": run["final_rmse"], "rounds_s": [round(x, 3) for x in every]}
+            "final_rmse": run["final_rmse"], "rounds_s": [round(x, 3) for x in every],
+            "cpu_s_per_round": round(sum(per_round_cpu.values()), 3), "cpu_s_per_round_by_role": per_round_cpu,
+            "cores_busy": round(sum(cpu.values()) / span_s, 2) if span_s else None}
 
 
 def load_average() -> str:
@@ -308,6 +353,9 @@ def main() -> int:
                         help="first measured round (fedcdl numbering); 2 leaves out fedcdl's round 1, which "
                              "waits for the coordinator's round-0 evaluation")
     parser.add_argument("--timeout", type=float, default=1800.0, help="per framework run, seconds")
+    parser.add_argument("--fedcdl-extra", default="",
+                        help="extra arguments for fedcdl run, space separated (e.g. '--set max_concurrent_compute=2'); "
+                             "the default measures fedcdl's defaults")
     parser.add_argument("--flower-side", type=Path, default=None, metavar="RESULT_JSON",
                         help="internal: run only the Flower simulation (under --flower-python), stamps to RESULT_JSON")
     args = parser.parse_args()
@@ -332,7 +380,8 @@ def main() -> int:
     print(f"plain A ... (load {loads['start']})", flush=True)
     a = plain(args.data, args.rounds, args.workers, SILOS, algo="plain")
     print("fedcdl ...", flush=True)
-    f = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run", args.timeout)
+    f = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run", args.timeout,
+                   args.fedcdl_extra.split())
     loads["after_fedcdl"] = load_average()
     print("Flower ...", flush=True)
     w = run_flower(args.flower_python, args.data, args.rounds, args.seed, args.out_dir, args.timeout)
@@ -355,6 +404,7 @@ def main() -> int:
                  f"{args.rounds} rounds (rounds {args.first}..{args.rounds - 1} measured), data {args.data}",
         "ideal": {"round_ms_mean": round(ideal_s * 1e3, 1), "round_ms_p50": round(statistics.median(ideal) * 1e3, 1),
                   "step_ms_mean": round(ideal_s * args.workers / SILOS * 1e3, 1), "workers": args.workers,
+                  "cpu_s_per_round": round(ideal_s * args.workers, 3),
                   "A_ms": round(statistics.mean(a["balanced"]) * 1e3, 1),
                   "B_ms": round(statistics.mean(b["balanced"]) * 1e3, 1),
                   "slowest_worker_ms": round(statistics.mean(a["slowest"] + b["slowest"]) * 1e3, 1)},
@@ -373,7 +423,8 @@ def main() -> int:
     print(f"Flower back to back, {stamp}, {result['machine']}; {result['setup']}")
     print(f"  load average (1/5/15 min): {loads}")
     print(f"  ideal (plain PyTorch, {args.workers} workers, balanced)  {result['ideal']['round_ms_mean']:8.1f} ms a round "
-          f"(A {result['ideal']['A_ms']}, B {result['ideal']['B_ms']}; one step {result['ideal']['step_ms_mean']} ms)")
+          f"(A {result['ideal']['A_ms']}, B {result['ideal']['B_ms']}; one step {result['ideal']['step_ms_mean']} ms, "
+          f"{result['ideal']['cpu_s_per_round']:.2f} CPU s a round)")
     for name, s in (("fedcdl over Zenoh", fed), (f"Flower {w['flwr']} sim", flo)):
         print(f"  {name:26} round {s['round_ms_mean']:8.1f} ms (p50 {s['round_ms_p50']:.1f}, sd {s['round_ms_stdev']:.1f})"
               f"  overhead {s['overhead_vs_ideal']:.3f}x  start-up {s['startup_s']:6.1f} s  peak PSS "
@@ -383,6 +434,9 @@ def main() -> int:
           f"{f['coordinator_eval_s'][0]:.2f} s): fedcdl {fed['round_ms_mean_from_round_1']:.1f} ms "
           f"({fed['overhead_vs_ideal_from_round_1']:.3f}x), Flower {flo['round_ms_mean_from_round_1']:.1f} ms "
           f"({flo['overhead_vs_ideal_from_round_1']:.3f}x)")
+    for name, summ in (("fedcdl", fed), ("Flower", flo)):
+        print(f"  {name} CPU s a measured round {summ['cpu_s_per_round']:.2f} ({summ['cores_busy']} cores busy): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in summ["cpu_s_per_round_by_role"].items()))
     print(f"  fedcdl silo means per round: " + ", ".join(f"{k} {v} ms" for k, v in result["fedcdl"]["silo_parts_ms"].items()))
     print(f"  Flower client means (its rounds 2..R = fedcdl rounds 1..R-1): " + ", ".join(f"{k} {v} ms" for k, v in
                                                             result["flower"]["client_means_ms"].items()))

@@ -41,3 +41,11 @@ def test_per_round_leaves_out_the_rounds_before_first():
     assert bench_flower.per_round(ends) == pytest.approx([2.0, 3.0, 1.0])
     assert bench_flower.per_round(ends, first=2) == pytest.approx([3.0, 1.0])
     assert bench_flower.per_round(ends, first=0) == pytest.approx([2.0, 3.0, 1.0])  # round 0 has no start
+
+
+def test_cpu_between_takes_the_samples_inside_the_window():
+    samples = [(0, {"silo": 1.0}), (10, {"silo": 2.0}), (20, {"silo": 4.0, "coordinator": 0.5}), (30, {"silo": 9.0})]
+    span, cpu = bench_flower.cpu_between(samples, 5, 25)
+    assert span == pytest.approx(10e-9)
+    assert cpu == {"silo": 2.0, "coordinator": 0.5}
+    assert bench_flower.cpu_between(samples, 5, 15) == (0.0, {})
