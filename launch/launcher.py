@@ -91,10 +91,10 @@ def big_run(config: RunConfig, cores: int | None = None) -> bool:
 
 def fork_silos_wanted(config: RunConfig) -> bool:
     """FEDCDL_LAUNCH=fork|exec forces the choice; otherwise fork on Linux whenever there are two
-    or more silos. Forking saves each silo its interpreter's start-up (torch and torch._dynamo
-    are ~5 s of CPU per process here: a 3-silo run over Zenoh took 21.6 s of CPU exec'd,
-    10.4 s forked); each silo is still its own process with its own session opened after the
-    fork. Elsewhere (macOS: fork after importing torch is unsafe) silos are exec'd."""
+    or more silos. Forking saves each silo its interpreter's start-up (importing torch is ~2.5 s
+    of CPU: a 3-silo run over Zenoh costs 16.2 s of CPU exec'd, 9.3-10.7 s forked, docs/
+    PERFORMANCE.md section 6); each silo is still its own process with its own session opened
+    after the fork. Elsewhere (macOS: fork after importing torch is unsafe) silos are exec'd."""
     choice = os.environ.get("FEDCDL_LAUNCH", "auto")
     if choice not in ("auto", "fork", "exec"):
         raise ValueError(f"FEDCDL_LAUNCH={choice!r}: use auto, fork or exec")

@@ -112,7 +112,7 @@ def free_port_range(count: int, host: str = "127.0.0.1", start: int = 20000, sto
     stop = stop if stop is not None else (floor if floor - start >= 4 * count else 60000)
     rng = random.Random(os.getpid() ^ time.time_ns())
     for _ in range(200):
-        base = rng.randrange(start, stop - count)
+        base = rng.randrange(start, stop - count + 1)
         if _ports_free(host, range(base, base + count)):
             return base
     raise RuntimeError(f"no {count} consecutive free ports on {host}")

@@ -390,3 +390,4 @@ def test_fedcdl_ports_bounds_where_run_ports_are_drawn(monkeypatch):
     monkeypatch.setenv("FEDCDL_PORTS", "23000-23002")
     with pytest.raises(ValueError, match="3 ports, a run here needs 12"):
         free_port_range(12)
+    assert free_port_range(3) == 23000  # a window exactly as wide as the run
