@@ -190,3 +190,57 @@ def test_a_silo_started_at_a_later_round_keeps_that_rounds_inputs(toy_dataset):
     sender.connect(hub.endpoint())
     sender.channel.send(keys.weights(config.run_id, keys.silo_name(source)), "weights", 30, tensors, samples=16)
     assert set(fresh.weights_inbox.messages(30)) == {keys.silo_name(source)}
+
+
+def test_a_dfl_tracking_round_mixes_the_trackers_by_the_same_row_and_hands_the_mix_back(tmp_path, toy_dataset,
+                                                                                         monkeypatch):
+    """Gradient tracking's second mix in the DFL role: silo i's tracker after round k is
+    sum_j A_ij s_j over the trackers s_j its in-neighbours sent (their own pre-mix outgoing),
+    by the very row that mixed the backbones, and that mix is what the objective gets back."""
+    import silo.dfl
+    from silo import drift
+    from silo.objectives import GradientTracking
+
+    mixes: dict[tuple[int, int], dict] = {}
+    counts: dict[int, int] = {}
+    real_mix = silo.dfl.robust_mix
+
+    def spy(self_id, row, own, received, robustness):
+        out = real_mix(self_id, row, own, received, robustness)
+        kind = "tracker" if all(name.startswith(drift.TRACKER + "/") for name in own) else "model"
+        k = counts.get(self_id, 0)
+        if kind == "tracker":
+            counts[self_id] = k + 1
+        mixes[(self_id, k, kind)] = {"row": np.array(row), "own": {n: np.array(v) for n, v in own.items()},
+                                     "received": {j: {n: np.array(v) for n, v in w.items()} for j, w in received.items()},
+                                     "out": out}
+        return out
+
+    handed_back: list[int] = []
+    real_incoming = GradientTracking.incoming
+
+    def incoming(self, tensors):
+        handed_back.append(next(key for key, m in mixes.items() if m["out"] is tensors))
+        return real_incoming(self, tensors)
+
+    monkeypatch.setattr(silo.dfl, "robust_mix", spy)
+    monkeypatch.setattr(GradientTracking, "incoming", incoming)
+    ds = toy_dataset(silos=11, per_silo=16, size=32)
+    _run(tmp_path, "tracking", _config("dfl", "tracking", rounds=2), ds)
+    assert counts == {i: 2 for i in range(11)}
+    assert sorted(handed_back) == sorted((i, k, "tracker") for i in range(11) for k in range(2))
+    for i in range(11):
+        for k in range(2):
+            model, tracker = mixes[(i, k, "model")], mixes[(i, k, "tracker")]
+            np.testing.assert_array_equal(tracker["row"], model["row"])
+            assert set(tracker["received"]) == set(model["received"]) and len(tracker["received"]) == 1
+            for j, sent in tracker["received"].items():  # what arrived is j's own outgoing tracker
+                assert sent.keys() == mixes[(j, k, "tracker")]["own"].keys()
+                for name, array in sent.items():
+                    np.testing.assert_array_equal(array, mixes[(j, k, "tracker")]["own"][name])
+            row = tracker["row"]
+            for name, array in tracker["out"].items():
+                by_hand = row[i] * tracker["own"][name].astype(np.float64) + sum(
+                    row[j] * w[name].astype(np.float64) for j, w in tracker["received"].items())
+                np.testing.assert_allclose(array, by_hand, rtol=1e-5, atol=1e-7, err_msg=f"silo {i} round {k} {name}")
+            assert any(np.abs(v).max() > 0 for v in tracker["own"].values())  # real gradients, not zeros
