@@ -20,6 +20,7 @@ fingerprints are written where missing and checked, not rewritten, where present
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -74,8 +75,6 @@ def case_config(name: str, recording: str) -> RunConfig:
 
 def run_case(name: str, recording: str, dataset, folder: Path) -> dict[str, Any]:
     """The case's summary plus ``weights``: every silo's backbone as one float64 vector."""
-    from safetensors.numpy import load_file
-
     config = case_config(name, recording)
     layout = RunDir(folder).create()
     config.save(layout.config)
@@ -83,15 +82,27 @@ def run_case(name: str, recording: str, dataset, folder: Path) -> dict[str, Any]
     weights = {}
     for silo in summary["backbone_hashes"]:
         name = "global" if config.mode == "cll" else f"silo-{silo}"  # CLL's one model is the global one
-        state = load_file(folder / "backbones" / f"{name}.safetensors")
-        weights[silo] = np.concatenate([state[k].ravel().astype(np.float64) for k in sorted(state)])
+        weights[silo] = flat_weights(folder / "backbones" / f"{name}.safetensors")
     return {**summary, "weights": weights}
+
+
+@functools.lru_cache(maxsize=4)
+def _directions(size: int) -> np.ndarray:
+    """PROJECTIONS fixed N(0, 1) directions in R^size (drawn once per model size, not per silo)."""
+    return np.random.default_rng(2044).standard_normal((PROJECTIONS, size))
+
+
+def flat_weights(path: Path) -> np.ndarray:
+    """A saved backbone as one float64 vector, tensors in name order."""
+    from safetensors.numpy import load_file
+
+    state = load_file(path)
+    return np.concatenate([state[k].ravel().astype(np.float64) for k in sorted(state)])
 
 
 def fingerprint(weights: np.ndarray) -> dict[str, Any]:
     """A weight vector's norm and its projections on PROJECTIONS fixed N(0, 1) directions."""
-    rng = np.random.default_rng(2044)
-    directions = rng.standard_normal((PROJECTIONS, weights.size))
+    directions = _directions(weights.size)
     return {"norm": float(np.linalg.norm(weights)), "projections": [float(p) for p in directions @ weights]}
 
 
@@ -166,12 +177,9 @@ def test_the_default_cdl_seeds_the_sub_network_after_round0_and_ends_on_its_reco
 
 def test_the_fingerprint_tells_a_changed_algorithm_from_a_changed_cpu(runs, toy11, tmp_path):
     """The tolerance sits between the two: the canary with lr x 1.01 is far outside it."""
-    from safetensors.numpy import load_file
-
     config = case_config(CANARY, BEFORE).with_overrides(lr=case_config(CANARY, BEFORE).train.lr * 1.01)
     layout = RunDir(tmp_path).create()
     config.save(layout.config)
     run_cll(config, layout, dataset=toy11)
-    state = load_file(tmp_path / "backbones" / "global.safetensors")
-    nudged = np.concatenate([state[k].ravel().astype(np.float64) for k in sorted(state)])
+    nudged = flat_weights(tmp_path / "backbones" / "global.safetensors")
     assert fingerprint_gap(nudged, load(BEFORE)["fingerprints"][CANARY]["silos"]["0"]) > 10 * WEIGHT_TOL
