@@ -1,9 +1,11 @@
 """Start many silo processes of one run cheaply: import once, then fork one child per silo.
 
-    python -m launch.forkserver --run-dir D --ids 0-78 [--resume]
+    python -m launch.forkserver --run-dir D --ids 0-78 [--coordinator] [--resume]
 
 Each silo is still its own OS process running :func:`silo.process.main` (the code path of
-``fedcdl silo --run-dir D --id I``) with its own Zenoh session, opened after the fork. What
+``fedcdl silo --run-dir D --id I``) with its own Zenoh session, opened after the fork; with
+``--coordinator`` the first child is the coordinator (:func:`coordinator.process.main`, the
+code path of ``fedcdl coordinator --run-dir D``), so a run pays one interpreter in all. What
 the fork saves is the start-up: importing torch, zenoh, numpy and the topologies package
 costs about 2 s of CPU per interpreter, so 79 fresh interpreters on 2 cores spend over a
 minute importing before any silo trains, and each keeps a private copy of what the imports
@@ -26,6 +28,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 GRACE_S = 5.0
@@ -52,6 +55,7 @@ def warm_up(run_dir: Path) -> None:
     from runtime.rundir import RunDir
     from runtime.session import build_run_overlay
     from runtime.settings import RunConfig
+    from coordinator import process as coordinator_process, roles as coordinator_roles  # noqa: F401
     from silo import process, roles  # noqa: F401
     from silo.data import open_dataset
     from silo.learner import exchanged_float_count, init_model
@@ -65,8 +69,8 @@ def warm_up(run_dir: Path) -> None:
         process.PREBUILT_OVERLAYS[str(layout.root)] = overlay
 
 
-def _child(run_dir: Path, silo_id: int, resume: bool, log_path: Path) -> None:
-    """In the forked child: own log, die with the server, run the silo, never return."""
+def _child(run: Callable[[], int], log_path: Path) -> None:
+    """In the forked child: own log, die with the server, run the role, never return."""
     code = 1
     try:
         with contextlib.suppress(Exception):
@@ -82,9 +86,7 @@ def _child(run_dir: Path, silo_id: int, resume: bool, log_path: Path) -> None:
         os.close(devnull)
         sys.stdout = os.fdopen(1, "w", buffering=1)
         sys.stderr = os.fdopen(2, "w", buffering=1)
-        from silo.process import main
-
-        code = main(run_dir, silo_id, resume)
+        code = run()
     except BaseException:  # noqa: BLE001 - a child must never return into the server loop
         import traceback
 
@@ -100,7 +102,24 @@ def _status(raw: int) -> int:
     return -os.WTERMSIG(raw) if os.WIFSIGNALED(raw) else os.WEXITSTATUS(raw)
 
 
-def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger_s: float = 0.0) -> int:
+def _coordinator(run_dir: Path, resume: bool) -> Callable[[], int]:
+    def run() -> int:
+        from coordinator.process import main
+
+        return main(run_dir, resume)
+    return run
+
+
+def _silo(run_dir: Path, silo_id: int, resume: bool) -> Callable[[], int]:
+    def run() -> int:
+        from silo.process import main
+
+        return main(run_dir, silo_id, resume)
+    return run
+
+
+def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger_s: float = 0.0,
+          coordinator: bool = False) -> int:
     began = time.monotonic()
     warm_up(run_dir)
     print(f"warm-up {time.monotonic() - began:.2f} s", file=sys.stderr, flush=True)
@@ -122,17 +141,19 @@ def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger
 
     gc.collect()
     gc.freeze()  # the children's collector never touches (so never copies) what the imports built
-    for silo_id in ids:
+    roles = ([("coordinator", _coordinator(run_dir, resume))] if coordinator else []) + \
+        [(f"silo-{silo_id}", _silo(run_dir, silo_id, resume)) for silo_id in ids]
+    for name, run in roles:
         if stopping:
             break
-        name = f"silo-{silo_id}"
         out.flush()
         pid = os.fork()
         if pid == 0:
-            _child(run_dir, silo_id, resume, logs / f"{name}{suffix}.log")
+            _child(run, logs / f"{name}{suffix}.log")
         children[pid] = name
         print(f"pid {name} {pid}", file=out, flush=True)
-        if stagger_s:
+        print(f"forked {name} pid {pid}", file=sys.stderr, flush=True)
+        if stagger_s and name != "coordinator":
             time.sleep(stagger_s)
     deadline = None
     while children:
@@ -163,9 +184,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--run-dir", type=Path, required=True)
     parser.add_argument("--ids", required=True, help="silo ids, e.g. 0-78 or 0,2,5")
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--coordinator", action="store_true", help="fork the coordinator first")
     parser.add_argument("--log-suffix", default="")
     args = parser.parse_args(argv)
-    return serve(args.run_dir, parse_ids(args.ids), args.resume, args.log_suffix)
+    return serve(args.run_dir, parse_ids(args.ids), args.resume, args.log_suffix, coordinator=args.coordinator)
 
 
 if __name__ == "__main__":

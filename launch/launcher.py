@@ -1,7 +1,8 @@
 """Launch a Zenoh run locally: the coordinator and N silos as separate OS processes.
 
-Each child is a fresh interpreter running the very command an operator (or a compose
-service) runs: ``fedcdl coordinator --run-dir D`` and ``fedcdl silo --run-dir D --id I``.
+Each child runs the code path of the very command an operator (or a compose service) runs:
+``fedcdl coordinator --run-dir D`` and ``fedcdl silo --run-dir D --id I``, forked from one
+``launch.forkserver`` on Linux (one torch import per run), else each a fresh interpreter.
 Children die with the launcher (PR_SET_PDEATHSIG on Linux, and SIGTERM on Ctrl-C /
 SIGTERM); a child that fails ends the run with a non-zero status naming it.
 """
@@ -151,15 +152,19 @@ class Children:
         return proc
 
     def start_forked(self, ids: list[int], run_dir: Path, log_path: Path, env: dict[str, str],
-                     resume: bool = False, suffix: str = "", timeout_s: float = 600.0) -> None:
-        """Start silos ``ids`` through one ``launch.forkserver`` process; returns once all are forked."""
+                     resume: bool = False, suffix: str = "", timeout_s: float = 600.0,
+                     coordinator: bool = False) -> None:
+        """Start silos ``ids`` (and first the coordinator, if asked) through one ``launch.forkserver``
+        process; returns once all are forked."""
         import threading
 
         log_path.parent.mkdir(parents=True, exist_ok=True)
         log = open(log_path, "wb")
         self._logs.append(log)
         cmd = [sys.executable, "-m", "launch.forkserver", "--run-dir", str(run_dir),
-               "--ids", ",".join(map(str, ids)), "--log-suffix", suffix] + (["--resume"] if resume else [])
+               "--ids", ",".join(map(str, ids)), "--log-suffix", suffix] + (["--resume"] if resume else []) + \
+            (["--coordinator"] if coordinator else [])
+        expected = len(ids) + (1 if coordinator else 0)
         server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL,
                                   env=env, preexec_fn=_die_with_parent)
         self.procs["forkserver"] = server
@@ -172,7 +177,7 @@ class Children:
                 parts = line.decode(errors="replace").split()
                 if len(parts) == 3 and parts[0] == "pid":
                     forked[parts[1]] = self.procs[parts[1]] = ForkedChild(int(parts[2]))
-                    if len(forked) == len(ids):
+                    if len(forked) == expected:
                         started.set()
                 elif len(parts) == 3 and parts[0] == "exit" and parts[1] in forked:
                     forked[parts[1]].returncode = int(parts[2])
@@ -183,8 +188,8 @@ class Children:
             started.set()
 
         threading.Thread(target=read, name="forkserver-reader", daemon=True).start()
-        if not started.wait(timeout_s) or len(forked) != len(ids):
-            raise RuntimeError(f"the fork server started {len(forked)} of {len(ids)} silos (log {log_path})")
+        if not started.wait(timeout_s) or len(forked) != expected:
+            raise RuntimeError(f"the fork server started {len(forked)} of {expected} processes (log {log_path})")
 
     def pids(self) -> dict[str, int]:
         return {name: proc.pid for name, proc in self.procs.items()}
@@ -273,12 +278,12 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
     hung: set[str] = set()
     try:
         atomic_write_json(run_dir.failures, {})  # a stale one must not tell the coordinator who is gone
-        children.start("coordinator", child_command("coordinator", run_dir.root, resume=resume),
-                       run_dir.logs / f"coordinator{suffix}.log", env)
-        if fork_silos_wanted(config):
+        if fork_silos_wanted(config):  # the coordinator too: one interpreter (one torch import) per run
             children.start_forked(list(range(config.silos)), run_dir.root, run_dir.logs / f"forkserver{suffix}.log",
-                                  env, resume=resume, suffix=suffix)
+                                  env, resume=resume, suffix=suffix, coordinator=True)
         else:
+            children.start("coordinator", child_command("coordinator", run_dir.root, resume=resume),
+                           run_dir.logs / f"coordinator{suffix}.log", env)
             for i in range(config.silos):
                 children.start(f"silo-{i}", child_command("silo", run_dir.root, i, resume=resume),
                                run_dir.logs / f"silo-{i}{suffix}.log", env)

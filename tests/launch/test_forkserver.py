@@ -59,6 +59,9 @@ def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
     assert f["backbone_hashes"] == m["backbone_hashes"] and len(f["backbone_hashes"]) == 11
     pids = json.loads((tmp_path / "fork" / "pids.json").read_text())
     assert "forkserver" in pids and len({pids[f"silo-{i}"] for i in range(11)}) == 11
+    # the coordinator too is a child of the fork server (one interpreter, one torch import per run)
+    forked_log = (tmp_path / "fork" / "logs" / "forkserver.log").read_text()
+    assert f"forked coordinator pid {pids['coordinator']}\n" in forked_log, forked_log
     assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
                    for name, pid in pids.items() if name != "launcher")
     assert (tmp_path / "fork" / "slots" / "compute-0.lock").exists()
