@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.settings import RunConfig
+from launch.data import topology_slug
 
 ROUTER_IMAGE = "eclipse/zenoh:1.6.2"   # zenohd; any 1.x router speaks to the 1.x Python clients
 FEDCDL_IMAGE = "fedcdl:latest"         # built from the top-level Dockerfile by the `init` service
@@ -79,7 +80,7 @@ class ComposeSpec:
     def run_id(self) -> str:
         """Deterministic (the committed file must not change), and names the run directory."""
         config = self.config
-        parts = [config.mode, config.algo, config.model, self.topology]
+        parts = [config.mode, config.algo, config.model, topology_slug(self.topology)]
         if config.mode == "dfl":
             parts.append(config.overlay)
         return "-".join(parts + [f"s{config.seed}"])
@@ -177,7 +178,8 @@ def compose_file(spec: ComposeSpec) -> dict[str, Any]:
         services[f"silo-{i}"] = _fedcdl_service(
             spec, ["silo", "--run-dir", spec.run_dir, "--id", str(i)],
             f"{spec.run_dir}/records/silo-{i}.jsonl", True)
-    document: dict[str, Any] = {"name": f"fedcdl-{spec.topology}".lower().replace("_", "-"), "services": services}
+    document: dict[str, Any] = {"name": f"fedcdl-{topology_slug(spec.topology)}".replace("_", "-"),
+                                "services": services}
     document["volumes"] = {"runs": {}} if spec.data is not None else {"runs": {}, "data": {}}
     return document
 
@@ -470,6 +472,9 @@ def validate_compose(document: dict[str, Any]) -> list[str]:
     allowed_top = {"name", "services", "volumes", "networks", "configs", "secrets", "version"}
     problems += [f"unknown top-level key {key!r}" for key in document if key not in allowed_top
                  and not str(key).startswith("x-")]
+    project = document.get("name")
+    if project is not None and not re.fullmatch(r"[a-z0-9][a-z0-9_-]*", str(project)):
+        problems.append(f"project name {project!r}: lowercase letters, digits, '-' and '_' only")
     services = document.get("services") or {}
     volumes = document.get("volumes") or {}
     for name, service in services.items():

@@ -8,6 +8,7 @@ and `fedcdl table` share one copy of each and never mistake one set for another.
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,12 @@ DATA_SEED = 0  # the synthetic set is the same for every run seed; seeds vary in
 
 def default_cache_dir() -> Path:
     return Path(os.environ.get("FEDCDL_CACHE", Path.home() / ".cache" / "fedcdl"))
+
+
+def topology_slug(topology: str) -> str:
+    """A topology's name as a run id, path and compose project may carry it: ``gaia``,
+    ``random-200-7`` for ``random:200:7``, ``campus`` for ``/srv/nets/Campus.gml``."""
+    return re.sub(r"[^a-z0-9_-]+", "-", Path(topology).stem.lower()).strip("-") or "topology"
 
 
 def topology_silos(topology: str) -> int:

@@ -1,8 +1,11 @@
 """docker-compose topologies: the generated files, `fedcdl prepare`, and a real `--run-local`.
 
 No Docker engine is needed: the files are checked against the compose-spec essentials and
-parsed back, and the committed Gaia file is run as local processes (13 of them: router,
-init, coordinator, 11 silos) and compared with the in-memory engine.
+parsed back; the committed Gaia file is pinned to the generator byte for byte, and a file
+the same generator writes for a 3-site underlay is run as local processes (6 of them:
+router, init, coordinator, 3 silos) and compared with the in-memory engine. The Gaia file
+differs from it only in its count of silo services (11, checked above), which adds nothing
+a real run could show but ~40 s of CPU.
 """
 
 from __future__ import annotations
@@ -91,6 +94,17 @@ def test_exodus_file_has_79_silo_services():
     assert services["silo-78"]["command"] == ["silo", "--run-dir", run_dir, "--id", "78"]
     assert option_value(services["init"]["command"], "--topology") == "exodus"
     assert all(services[name]["depends_on"]["router"] == {"condition": "service_healthy"} for name in silos)
+
+
+def test_a_random_or_file_topology_gets_a_project_name_and_run_id_compose_accepts():
+    from launch.data import topology_slug
+
+    assert topology_slug("random:200:7") == "random-200-7" and topology_slug("/srv/nets/Campus.gml") == "campus"
+    spec = compose.ComposeSpec(topology="random:3", settings=(("overlay", "ring"),))
+    document = compose.compose_file(spec)
+    assert document["name"] == "fedcdl-random-3" and spec.run_id == "dfl-cdl-dronet-random-3-ring-s0"
+    assert sorted(n for n in document["services"] if n.startswith("silo-")) == ["silo-0", "silo-1", "silo-2"]
+    assert compose.validate_compose(document) == []
 
 
 def test_sfl_and_a_host_data_folder():
@@ -223,14 +237,18 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 @pytest.mark.process
-def test_run_local_of_the_committed_gaia_file_matches_the_in_memory_run(gaia_tiny, tmp_path):
+def test_run_local_of_a_generated_file_matches_the_in_memory_run(triangle, tmp_path):
     from launch.runner import execute, resolve
     from runtime.rundir import RunDir
 
+    _, data = triangle
+    spec = compose.ComposeSpec(topology="random:3", settings=(("overlay", "ring"),))
+    path = tmp_path / "docker-compose.yml"
+    path.write_text(compose.render(spec))
     started = time.monotonic()
     workdir = tmp_path / "local"
-    command = [sys.executable, "-m", "cli", "compose", "--run-local", str(REPO / "docker-compose.yml"),
-               "--rounds", "2", "--batch-size", "8", "--data", str(gaia_tiny), "--deadline", "30",
+    command = [sys.executable, "-m", "cli", "compose", "--run-local", str(path),
+               "--rounds", "2", "--batch-size", "8", "--data", str(data), "--deadline", "30",
                "--workdir", str(workdir), "--timeout", "150"]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -241,7 +259,7 @@ def test_run_local_of_the_committed_gaia_file_matches_the_in_memory_run(gaia_tin
         pytest.fail(f"run-local did not finish:\n{output}")
     finally:
         _stop(proc)
-    run_dir = workdir / "runs" / "dfl-cdl-dronet-gaia-ring-s0"
+    run_dir = workdir / "runs" / "dfl-cdl-dronet-random-3-ring-s0"
     logs = "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted((run_dir / "logs").glob("*.log"))) \
         if (run_dir / "logs").is_dir() else ""
     assert proc.returncode == 0, output + logs
@@ -250,20 +268,21 @@ def test_run_local_of_the_committed_gaia_file_matches_the_in_memory_run(gaia_tin
     # the layout of a local launch: config, secret, records, backbones, logs, pids
     assert (run_dir / "config.toml").exists() and (run_dir / "pids.json").exists()
     assert sorted(p.name for p in (run_dir / "backbones").glob("silo-*.safetensors")) == \
-        sorted(f"silo-{i}.safetensors" for i in range(11))
+        [f"silo-{i}.safetensors" for i in range(3)]
     config = RunConfig.load(run_dir / "config.toml")
-    assert config.bus.zenoh_mode == "client" and config.rounds == 2
+    assert config.bus.zenoh_mode == "client" and config.rounds == 2 and config.topology == "random:3"
     # every process the run started is gone
     pids = json.loads((run_dir / "pids.json").read_text())
+    assert {"router", "coordinator", "silo-0", "silo-1", "silo-2"} <= set(pids)
     for name, pid in pids.items():
         if name != "launcher":
             assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text(), name
 
-    settings = resolve(RunConfig().with_overrides(topology="gaia", overlay="ring", rounds=2, seed=0, data=str(gaia_tiny),
+    settings = resolve(RunConfig().with_overrides(topology="random:3", overlay="ring", rounds=2, seed=0, data=str(data),
                                                   batch_size=8, **{"bus.kind": "memory"}))
     assert execute(settings, RunDir(tmp_path / "memory"))[0] == 0
     memory = json.loads((tmp_path / "memory" / "summary.json").read_text())
-    assert len(local["backbone_hashes"]) == 11
+    assert len(local["backbone_hashes"]) == 3
     assert local["backbone_hashes"] == memory["backbone_hashes"]
     assert local["rmse"] == memory["rmse"]
     print(f"run-local + memory run: {time.monotonic() - started:.1f} s")
