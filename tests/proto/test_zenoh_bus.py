@@ -321,7 +321,9 @@ def test_weights_publishers_block_and_a_slow_subscriber_back_pressures_instead_o
     key = keys.weights(RUN, "silo-1")
     release, sent_all = threading.Event(), threading.Event()
     received: list[int] = []
-    n, size = 32, 1 << 20  # 32 MB in all: far more than the socket and transport buffers hold (~7 MB)
+    # 64 MB in all: far more than the socket, transport and queue buffers hold (16 frames were
+    # seen in flight once on a loaded machine, so the bound is half of 64, not of 32)
+    n, size = 64, 1 << 20
     sent = [0]
 
     def slow(_key: str, payload: bytes) -> None:
