@@ -6,13 +6,19 @@ import os
 import tempfile
 from pathlib import Path
 
-import numpy as np
-import pytest
-from hypothesis import settings
-from hypothesis.configuration import set_hypothesis_home_dir
+# One thread per BLAS / OpenMP pool in every test process (and what it starts), set before numpy
+# and torch load: the suite runs 4 xdist workers on 2 cores, where a second thread only spins
+# (OpenBLAS and OpenMP busy-wait): eigh on Exodus cost 3.5x its single-thread CPU that way.
+for _pool in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_pool, "1")
 
-from runs_support import triangle_gml
-from silo.learner import ArraySplit, configure_torch
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
+from hypothesis.configuration import set_hypothesis_home_dir  # noqa: E402
+
+from runs_support import triangle_gml  # noqa: E402
+from silo.learner import ArraySplit, configure_torch  # noqa: E402
 
 configure_torch()
 # Runs in tests (and the processes they start, which inherit this) draw no PNGs: drawing costs a
