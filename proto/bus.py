@@ -44,6 +44,12 @@ class Bus(abc.ABC):
         """Wait until every key in ``token_keys`` holds a token, at most ``timeout_s``
         (finite); returns the keys still missing."""
 
+    @abc.abstractmethod
+    def token_arrivals(self, token_key: str) -> int:
+        """How many times a token on ``token_key`` has been declared, as this endpoint heard it
+        (watching it if not yet). A count that moved means its holder came back, even when it
+        went and returned between two looks at :meth:`alive` (a fast restart)."""
+
     def refresh_alive(self, key_expr: str, timeout_s: float = 1.0) -> None:
         """Re-read which tokens under ``key_expr`` exist now, dropping any whose going-away
         event was lost. A no-op where :meth:`alive` is exact (the in-memory bus)."""

@@ -23,6 +23,7 @@ class MemoryHub:
 
     subscriptions: list[tuple[str, Callback, "MemoryBus"]] = field(default_factory=list)
     tokens: set[str] = field(default_factory=set)
+    arrivals: dict[str, int] = field(default_factory=dict)
     lock: threading.RLock = field(default_factory=threading.RLock)
     changed: threading.Condition = field(init=False)
 
@@ -66,8 +67,13 @@ class MemoryBus(Bus):
     def declare_alive(self, token_key: str) -> None:
         with self.hub.changed:
             self.hub.tokens.add(token_key)
+            self.hub.arrivals[token_key] = self.hub.arrivals.get(token_key, 0) + 1
             self.hub.changed.notify_all()
         self._own_tokens.add(token_key)
+
+    def token_arrivals(self, token_key: str) -> int:
+        with self.hub.lock:
+            return self.hub.arrivals.get(token_key, 0)
 
     def alive(self, key_expr: str) -> set[str]:
         with self.hub.lock:

@@ -198,6 +198,7 @@ class ZenohBus(Bus):
         self._tokens: dict[str, zenoh.LivelinessToken] = {}
         self._alive_watch: dict[str, zenoh.Subscriber] = {}
         self._alive: set[str] = set()
+        self._arrivals: dict[str, int] = {}  # token key -> PUT samples heard (declarations)
         self._alive_changed = threading.Condition(self._lock)
         self._closed = False
         self.bytes_tx = 0
@@ -302,6 +303,7 @@ class ZenohBus(Bus):
                 with self._alive_changed:
                     if sample.kind == zenoh.SampleKind.PUT:
                         self._alive.add(key)
+                        self._arrivals[key] = self._arrivals.get(key, 0) + 1
                     else:
                         self._alive.discard(key)
                     self._alive_changed.notify_all()
@@ -336,6 +338,12 @@ class ZenohBus(Bus):
 
     def _watched(self, key_expr: str) -> bool:
         return any(zenoh.KeyExpr(w).includes(zenoh.KeyExpr(key_expr)) for w in self._alive_watch)
+
+    def token_arrivals(self, token_key: str) -> int:
+        if not self._watched(token_key):
+            self.watch_alive(token_key)
+        with self._lock:
+            return self._arrivals.get(token_key, 0)
 
     def alive(self, key_expr: str) -> set[str]:
         if not self._watched(key_expr):

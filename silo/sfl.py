@@ -32,6 +32,7 @@ class SflSilo(SiloRole):
         self.global_inbox: Inbox | None = None
         self.first_deadline_s: float | None = None  # round 0 may wait longer: the server starts last
         self._record: RoundRecord | None = None
+        self._server_declarations: int | None = None  # the server token's declarations seen so far
 
     def allow_slow_start(self, seconds: float) -> None:
         self.first_deadline_s = seconds  # the first global model comes once every process is up
@@ -94,24 +95,27 @@ class SflSilo(SiloRole):
         """Wait for global model k, through a server restart if need be.
 
         The server is waited for up to ``max(deadline, STALL_S)`` even while its token is gone
-        (it may be restarted with --resume). When its token comes back our last update is
-        published again: a resumed server may need the round it lost. Returns None when the
-        server is already past round k (it republishes the current global model while it waits).
+        (it may be restarted with --resume). When its token is declared again our last update
+        is published again: a resumed server may need the round it lost. A restart is told by
+        the token's declarations, not by its absence: one within a second (a forked or
+        supervised restart) comes and goes between two looks. Returns None when the server is
+        already past round k (it republishes the current global model while it waits).
         """
         run = self.config.run_id
         token = keys.alive(run, "coordinator", "0")
         stall_end = time.monotonic() + max(deadline_s, STALL_S)
-        server_was_alive = True
+        if self._server_declarations is None:  # kept across rounds: a restart between two waits counts
+            self._server_declarations = self.bus.token_arrivals(token)
         while True:
             got = self.global_inbox.wait(round_k, {keys.COORDINATOR}, min(deadline_s, 1.0), alive=None)
             if keys.COORDINATOR in got:
                 return got[keys.COORDINATOR]
             if self.global_inbox.newest_round({keys.COORDINATOR}) > round_k:
                 return None
-            server_alive = token in self.bus.alive(keys.alive_all(run))
-            if server_alive and not server_was_alive:
+            now = self.bus.token_arrivals(token)
+            if now != self._server_declarations and token in self.bus.alive(keys.alive_all(run)):
                 self.channel.republish()
-            server_was_alive = server_alive
+                self._server_declarations = now
             if time.monotonic() >= stall_end:
                 raise TimeoutError(f"{self.name}: no global model for round {round_k} "
                                    f"within {max(deadline_s, STALL_S):.0f} s")

@@ -81,7 +81,7 @@ def case_liveliness(a: Bus, b: Bus) -> None:
     b.declare_alive(_token("b"))
     assert a.wait_for_alive([_token("b")], WAIT_S) == set()
     assert _token("b") in a.alive(f"fedcdl/{RUN}/alive/**")
-    a.refresh_alive(f"fedcdl/{RUN}/alive/**", timeout_s=1.0)
+    a.refresh_alive(f"fedcdl/{RUN}/alive/**", timeout_s=WAIT_S)  # ends when every reply is in
     assert _token("b") in a.alive(f"fedcdl/{RUN}/alive/**")
     b.close()
     end = time.monotonic() + WAIT_S

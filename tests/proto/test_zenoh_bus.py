@@ -393,3 +393,47 @@ def test_fedcdl_ports_bounds_where_run_ports_are_drawn(monkeypatch):
     with pytest.raises(ValueError, match="3 ports, a run here needs 12"):
         free_port_range(12)
     assert free_port_range(3) == 23000  # a window exactly as wide as the run
+
+
+def _wait_until(check, timeout_s: float = 10.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while not check() and time.monotonic() < end:
+        threading.Event().wait(0.01)
+    return check()
+
+
+@pytest.mark.parametrize("bus_kind", ["memory", "zenoh"])
+def test_a_token_declared_again_is_counted_even_if_its_absence_was_never_seen(bus_kind):
+    """A server restarted within one look at ``alive`` (a forked or supervised restart) is still
+    told apart from one that never left: its token's declarations are counted. (The SFL silo
+    republishes its last update on that count moving; a kill -9 and a warm restart of the
+    server within 0.7 s stalled a run before.)"""
+    from proto.memory_bus import MemoryHub
+
+    token = keys.alive(RUN, "coordinator", "0")
+    opened = []
+    if bus_kind == "memory":
+        hub = MemoryHub()
+        watcher, new_holder = hub.endpoint(), hub.endpoint
+    else:
+        port = free_tcp_port()
+        watcher = ZenohBus(ZenohConfig(listen=(loopback(port),), shared_memory=False))
+
+        def new_holder():
+            return ZenohBus(ZenohConfig(connect=(loopback(port),), shared_memory=False))
+    opened.append(watcher)
+    try:
+        assert watcher.token_arrivals(token) == 0
+        first = new_holder()
+        opened.append(first)
+        first.declare_alive(token)
+        assert _wait_until(lambda: watcher.token_arrivals(token) == 1), watcher.token_arrivals(token)
+        first.close()
+        second = new_holder()
+        opened.append(second)
+        second.declare_alive(token)
+        assert _wait_until(lambda: watcher.token_arrivals(token) == 2), watcher.token_arrivals(token)
+        assert token in watcher.alive(keys.alive_all(RUN))
+    finally:
+        for bus in reversed(opened):
+            bus.close()
