@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -151,7 +152,9 @@ def main(run_dir: Path, resume: bool = False) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s coordinator %(levelname)s %(message)s")
     try:
-        return run_coordinator(run_dir, resume)
+        code = run_coordinator(run_dir, resume)
+        log.info("coordinator exits (pid %d, %.1f s CPU)", os.getpid(), time.process_time())
+        return code
     except SystemExit as exit_:
         log.warning("coordinator stopped by signal")
         return int(exit_.code or 1)

@@ -166,5 +166,6 @@ def main(run_dir: Path, silo_id: int, resume: bool = False) -> int:
     except Exception:
         log.exception("silo %d failed", silo_id)
         return 1
-    log.info("silo %d exits after %.1f s (pid %d)", silo_id, time.perf_counter() - start, os.getpid())
+    log.info("silo %d exits after %.1f s (pid %d, %.1f s CPU)", silo_id, time.perf_counter() - start, os.getpid(),
+             time.process_time())
     return code

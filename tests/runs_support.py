@@ -2,20 +2,67 @@
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 ROUNDS = 3
 
+_WARM: list = []
+
+
+def warm():
+    """This test process's warm `fedcdl` (cli.warm, started on first use): each command a
+    forked child of one interpreter that imported torch once, not a fresh interpreter paying
+    ~2 s of CPU; the command, its argv, environment, files and process are the same."""
+    if not _WARM:
+        from cli.warm import WarmFedcdl
+
+        _WARM.append(WarmFedcdl())
+        atexit.register(_WARM[0].close)
+    return _WARM[0]
+
 
 def fedcdl(*args: str, timeout: float = 240, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    """``fedcdl ARGS`` in a child process; ``env``: variables added to this one's environment."""
-    return subprocess.run([sys.executable, "-m", "cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=None if env is None else {**os.environ, **env})
+    """``fedcdl ARGS`` in a child process to its end; ``env``: variables added to this one's environment."""
+    return warm().run(list(args), tempfile.gettempdir(), timeout=timeout,
+                      env=None if env is None else {**os.environ, **env})
+
+
+class Launched:
+    """A `fedcdl` command started through the warm server, its stdout and stderr in one file:
+    the subset of Popen the tests use (pid, poll, wait, send_signal, kill, communicate)."""
+
+    def __init__(self, args: list[str], output: Path, env: dict[str, str] | None = None,
+                 fsize_limit: int | None = None) -> None:
+        self.output = output
+        self._child = warm().start(args, output, env=env, fsize_limit=fsize_limit)
+        self.pid = self._child.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self._child.returncode
+
+    def poll(self) -> int | None:
+        return self._child.poll()
+
+    def wait(self, timeout: float | None = None) -> int:
+        return self._child.wait(timeout)
+
+    def send_signal(self, signum: int) -> None:
+        self._child.send_signal(signum)
+
+    def kill(self) -> None:
+        self._child.kill()
+
+    def communicate(self, timeout: float | None = None) -> tuple[str, None]:
+        self.wait(timeout)
+        return self.output.read_text(errors="replace"), None
 
 
 def run_args(data: Path, out: Path, mode: str, bus: str, *extra: str) -> list[str]:
@@ -79,12 +126,12 @@ class Processes:
 
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = run_dir
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, Launched] = {}
 
-    def start(self, name: str, *args: str, preexec_fn=None) -> subprocess.Popen:
-        log = open(self.run_dir / "logs" / f"{name}.{len(self.procs)}.log", "wb")
-        proc = subprocess.Popen([sys.executable, "-m", "cli", *args, "--run-dir", str(self.run_dir)],
-                                stdout=log, stderr=subprocess.STDOUT, preexec_fn=preexec_fn)
+    def start(self, name: str, *args: str, fsize_limit: int | None = None) -> Launched:
+        """``fedcdl ARGS --run-dir D`` as process ``name`` (``fsize_limit``: RLIMIT_FSIZE, bytes)."""
+        log = self.run_dir / "logs" / f"{name}.{len(self.procs)}.log"
+        proc = Launched([*args, "--run-dir", str(self.run_dir)], log, fsize_limit=fsize_limit)
         self.procs[name] = proc
         return proc
 

@@ -24,7 +24,7 @@ from runtime.rundir import RunDir
 from runtime.settings import RunConfig
 from proto import keys
 from proto.wire import Message, encode
-from runs_support import Processes, fedcdl, records, tiny_config, wait_for
+from runs_support import Launched, Processes, fedcdl, records, tiny_config, wait_for
 
 pytestmark = pytest.mark.process  # every test here starts real fedcdl processes
 
@@ -32,8 +32,9 @@ pytestmark = pytest.mark.process  # every test here starts real fedcdl processes
 @contextlib.contextmanager
 def _launched(args: list[str]):
     """`fedcdl ARGS` as a launcher process with its output captured; killed at the end if still running."""
-    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True)
+    out = Path(args[args.index("--out") + 1])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    launcher = Launched(args, out.parent / f"{out.name}.launcher.log")
     try:
         yield launcher
     finally:
@@ -204,7 +205,6 @@ def test_a_silo_that_cannot_write_its_records_fails_alone_and_says_where(triangl
     """A full disk, as far as one process can tell (RLIMIT_FSIZE: its record file may not
     grow past 1.5 kB): that silo exits with one line naming its records file; the others run
     every round; the summary counts only the rounds on disk."""
-    import resource
 
     gml, data = triangle
     run_dir = RunDir(tmp_path / "run")
@@ -212,14 +212,10 @@ def test_a_silo_that_cannot_write_its_records_fails_alone_and_says_where(triangl
     prepare(run_dir, tiny_config(gml, data, rounds=5, checkpoint_every=0, shared_memory=False))
     procs = Processes(run_dir.root)
 
-    def small_disk() -> None:
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
-        resource.setrlimit(resource.RLIMIT_FSIZE, (1500, 1500))
-
     try:
         procs.start("coordinator", "coordinator")
         procs.start("silo-0", "silo", "--id", "0")
-        procs.start("silo-1", "silo", "--id", "1", preexec_fn=small_disk)
+        procs.start("silo-1", "silo", "--id", "1", fsize_limit=1500)  # SIGXFSZ ignored: EFBIG
         procs.start("silo-2", "silo", "--id", "2")
         codes = procs.wait_all(240)
     finally:
@@ -298,8 +294,7 @@ def test_run_resume_continues_a_stopped_run_with_no_round_lost(triangle, tmp_pat
     args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", str(gml), "--overlay", "ring", "--rounds", "12",
             "--seed", "4", "--batch-size", "8", "--data", str(data), "--bus", "zenoh", "--deadline", "30",
             "--checkpoint-every", "1", "--out", str(out)]
-    first = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT)
+    first = Launched(args, tmp_path / "first.log")
     try:
         wait_for(lambda: len(records(out, "coordinator", torn_last_ok=True)) >= 4, 180, "four rounds")
         first.send_signal(signal.SIGTERM)  # an operator's Ctrl-C: every process of the run stops
@@ -441,7 +436,6 @@ def test_a_process_refuses_a_world_readable_secret_before_it_joins(triangle, tmp
     prepare(run_dir, tiny_config(gml, data, rounds=1))
     run_dir.secret.chmod(0o644)
     args = ["--id", "0"] if role == "silo" else []
-    result = subprocess.run([sys.executable, "-m", "cli", role, "--run-dir", str(run_dir.root), *args],
-                            capture_output=True, text=True, timeout=120)
+    result = fedcdl(role, "--run-dir", str(run_dir.root), *args, timeout=120)
     assert result.returncode != 0
     assert f"{run_dir.secret}: must not be readable by group or others" in result.stdout + result.stderr

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 
 import psutil
 import pytest
 
 from launch.launcher import big_run, fork_silos_wanted
-from runs_support import ROUNDS, run_args, summary_of
+from runs_support import ROUNDS, fedcdl, run_args, summary_of
 from runtime.settings import RunConfig
 from launch.forkserver import parse_ids
 
@@ -46,14 +44,10 @@ def test_silos_are_forked_on_linux_unless_exec_is_asked_for(monkeypatch):
 def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
     base = tmp_path / "base.toml"
     base.write_text("[run]\nmax_concurrent_compute = 1\n")
-    env = dict(os.environ, FEDCDL_LAUNCH="fork")
-    forked = subprocess.run([sys.executable, "-m", "cli",
-                             *run_args(gaia_tiny, tmp_path / "fork", "dfl", "zenoh", "--config", str(base))],
-                            capture_output=True, text=True, timeout=300, env=env)
+    forked = fedcdl(*run_args(gaia_tiny, tmp_path / "fork", "dfl", "zenoh", "--config", str(base)),
+                    timeout=300, env={"FEDCDL_LAUNCH": "fork"})
     assert forked.returncode == 0, forked.stdout + forked.stderr
-    memory = subprocess.run([sys.executable, "-m", "cli",
-                             *run_args(gaia_tiny, tmp_path / "memory", "dfl", "memory")],
-                            capture_output=True, text=True, timeout=300)
+    memory = fedcdl(*run_args(gaia_tiny, tmp_path / "memory", "dfl", "memory"), timeout=300)
     assert memory.returncode == 0, memory.stdout + memory.stderr
     f, m = summary_of(tmp_path / "fork"), summary_of(tmp_path / "memory")
     assert f["backbone_hashes"] == m["backbone_hashes"] and len(f["backbone_hashes"]) == 11

@@ -1,0 +1,245 @@
+"""A warm `fedcdl`: one interpreter that has imported what every command needs, forking one
+child per command line it is sent.
+
+    python -m cli.warm        # then one JSON request per line on stdin
+
+Each child runs ``fedcdl ARGV`` exactly as the console script would (the same typer app, the
+same argv, its own environment, working directory and output files) in its own OS process;
+what it skips is the interpreter's start-up, about 2 s of CPU for torch, zenoh and numpy.
+That is what a harness starting dozens of `fedcdl silo` / `fedcdl run` processes pays most
+of its time for (the test suite: ~45 of them). Nothing here is a different code path: a
+child is the command, forked instead of exec'd, as :mod:`launch.forkserver` forks silos.
+
+Request (one line): ``{"token": T, "argv": [...], "env": {...}, "cwd": D, "stdout": PATH,
+"stderr": PATH | null (= stdout), "fsize_limit": BYTES | null}``. Replies on stdout: ``pid T
+PID`` once forked, ``exit T STATUS`` once reaped (negative: killed by that signal). A child
+gets SIGTERM when this server dies (PR_SET_PDEATHSIG); the server ends when stdin closes and
+its children have exited.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import resource
+import select
+import signal
+import sys
+from typing import Any
+
+
+class WarmFedcdl:
+    """The harness side: start ``python -m cli.warm`` once, then start commands through it.
+
+    ``start`` returns the child as a :class:`launch.launcher.ForkedChild` (poll, wait, signals,
+    by pid), ``run`` waits for it and returns what ``subprocess.run(capture_output=True)``
+    would. Not thread-safe across ``start`` calls (one harness thread sends requests)."""
+
+    def __init__(self, env: dict[str, str] | None = None) -> None:
+        import subprocess
+        import threading
+
+        self._server = subprocess.Popen([sys.executable, "-m", "cli.warm"], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, env=env)
+        self._children: dict[str, Any] = {}
+        self._forked: dict[str, threading.Event] = {}
+        self._lock = threading.Lock()
+        self._count = 0
+        threading.Thread(target=self._read, name="warm-fedcdl-reader", daemon=True).start()
+
+    def _read(self) -> None:
+        assert self._server.stdout is not None
+        for line in self._server.stdout:
+            parts = line.decode(errors="replace").split()
+            if len(parts) != 3:
+                continue
+            with self._lock:
+                child = self._children.get(parts[1])
+            if child is None:
+                continue
+            if parts[0] == "pid":
+                child.pid = int(parts[2])
+                self._forked[parts[1]].set()
+            elif parts[0] == "exit":
+                child.returncode = int(parts[2])
+        self._server.wait()
+        with self._lock:
+            for token, child in self._children.items():
+                if child.returncode is None:
+                    child.returncode = -signal.SIGTERM
+                self._forked[token].set()
+
+    def start(self, argv: list[str], stdout: str | os.PathLike, stderr: str | os.PathLike | None = None,
+              env: dict[str, str] | None = None, cwd: str | os.PathLike | None = None,
+              fsize_limit: int | None = None, timeout_s: float = 60.0):
+        """Fork ``fedcdl ARGV`` (output appended to ``stdout`` / ``stderr``); returns once it runs."""
+        import threading
+
+        from launch.launcher import ForkedChild
+
+        with self._lock:
+            self._count += 1
+            token = f"c{self._count}"
+            child = self._children[token] = ForkedChild(-1)
+            self._forked[token] = threading.Event()
+        request = {"token": token, "argv": [str(a) for a in argv], "env": dict(os.environ if env is None else env),
+                   "cwd": str(cwd or os.getcwd()), "stdout": str(stdout), "stderr": None if stderr is None else str(stderr),
+                   "fsize_limit": fsize_limit}
+        assert self._server.stdin is not None
+        self._server.stdin.write((json.dumps(request) + "\n").encode())
+        self._server.stdin.flush()
+        if not self._forked[token].wait(timeout_s) or child.pid < 0:
+            raise RuntimeError(f"the warm fedcdl did not start {argv!r} (exit {self._server.poll()})")
+        return child
+
+    def run(self, argv: list[str], workdir: str | os.PathLike, timeout: float = 240.0,
+            env: dict[str, str] | None = None, cwd: str | os.PathLike | None = None):
+        """``fedcdl ARGV`` to completion: a CompletedProcess with its stdout and stderr as text."""
+        import subprocess
+        import tempfile
+
+        with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+            out, err = os.path.join(tmp, "stdout"), os.path.join(tmp, "stderr")
+            child = self.start(argv, out, err, env=env, cwd=cwd)
+            try:
+                child.wait(timeout)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait(10)
+                raise
+            with open(out, errors="replace") as o, open(err, errors="replace") as e:
+                return subprocess.CompletedProcess(["fedcdl", *argv], child.returncode, o.read(), e.read())
+
+    def close(self) -> None:
+        """Close stdin (the server ends once its children have) and wait for it, bounded."""
+        import subprocess
+
+        with contextlib.suppress(OSError, ValueError):
+            assert self._server.stdin is not None
+            self._server.stdin.close()
+        try:
+            self._server.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self._server.kill()
+            self._server.wait()
+
+
+def warm_up() -> None:
+    """Import what the commands need, so that every child finds it loaded."""
+    import numpy  # noqa: F401
+    import torch  # noqa: F401
+    import zenoh  # noqa: F401
+
+    import cli.app  # noqa: F401
+    from coordinator import process as coordinator_process, roles as coordinator_roles  # noqa: F401
+    from launch import launcher, runner  # noqa: F401
+    from proto import zenoh_bus  # noqa: F401
+    from runtime import report  # noqa: F401
+    from silo import process, roles  # noqa: F401
+    import topologies  # noqa: F401
+
+
+def _redirect(fd: int, path: str, flags: int) -> None:
+    opened = os.open(path, flags, 0o644)
+    os.dup2(opened, fd)
+    os.close(opened)
+
+
+def _child(request: dict[str, Any]) -> None:
+    """In the forked child: the request's world, then the command; never returns."""
+    code = 1
+    try:
+        with contextlib.suppress(Exception):
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGCHLD):
+            signal.signal(signum, signal.SIG_DFL)
+        _redirect(0, os.devnull, os.O_RDONLY)
+        out = os.O_WRONLY | os.O_CREAT | os.O_APPEND
+        _redirect(1, request["stdout"], out)
+        if request.get("stderr"):
+            _redirect(2, request["stderr"], out)
+        else:
+            os.dup2(1, 2)
+        sys.stdin = open(0, closefd=False)
+        sys.stdout = os.fdopen(1, "w", buffering=1)
+        sys.stderr = os.fdopen(2, "w", buffering=1)
+        if request.get("fsize_limit") is not None:  # a full disk, as the process sees it
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past it fails with EFBIG
+            limit = int(request["fsize_limit"])
+            resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+        os.chdir(request.get("cwd") or os.getcwd())
+        os.environ.clear()
+        os.environ.update(request["env"])
+        sys.argv = ["fedcdl", *request["argv"]]
+        from cli.app import app
+
+        try:
+            app(args=list(request["argv"]), prog_name="fedcdl")
+            code = 0
+        except SystemExit as exit_:
+            code = exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 1)
+    except BaseException:  # noqa: BLE001 - a child must never return into the server loop
+        import traceback
+
+        traceback.print_exc()
+    finally:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+        os._exit(code)
+
+
+def _status(raw: int) -> int:
+    return -os.WTERMSIG(raw) if os.WIFSIGNALED(raw) else os.WEXITSTATUS(raw)
+
+
+def serve() -> int:
+    warm_up()
+    import gc
+
+    gc.collect()
+    gc.freeze()  # children never copy what the imports built just to scan it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the harness ends us by closing stdin
+    children: dict[int, str] = {}
+    pending = b""
+    stdin_open = True
+    out = sys.stdout
+    while stdin_open or children:
+        if stdin_open:
+            ready, _, _ = select.select([0], [], [], 0.05)
+            if ready:
+                chunk = os.read(0, 65536)
+                if not chunk:
+                    stdin_open = False
+                pending += chunk
+                while b"\n" in pending:
+                    line, pending = pending.split(b"\n", 1)
+                    if not line.strip():
+                        continue
+                    request = json.loads(line)
+                    out.flush()
+                    pid = os.fork()
+                    if pid == 0:
+                        _child(request)
+                    children[pid] = str(request["token"])
+                    print(f"pid {request['token']} {pid}", file=out, flush=True)
+        else:
+            select.select([], [], [], 0.05)
+        while children:
+            try:
+                pid, raw = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                children.clear()
+                break
+            if pid == 0:
+                break
+            token = children.pop(pid, None)
+            if token is not None:
+                print(f"exit {token} {_status(raw)}", file=out, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(serve())
