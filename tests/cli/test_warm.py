@@ -1,0 +1,53 @@
+"""cli.warm: a command forked from the warm interpreter behaves as the command exec'd."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import threading
+
+import pytest
+
+from cli.warm import WarmFedcdl
+from proto.zenoh_bus import free_tcp_port
+
+
+@pytest.fixture(scope="module")
+def warm():
+    server = WarmFedcdl()
+    yield server
+    server.close()
+
+
+def test_output_exit_status_env_and_cwd_are_the_commands(warm, tmp_path):
+    ok = warm.run(["--version"], tmp_path)
+    assert ok.returncode == 0 and ok.stdout.startswith("fedcdl ") and ok.stderr == ""
+    bad = warm.run(["run", "--no-such-option"], tmp_path)
+    assert bad.returncode == 2 and "No such option: --no-such-option" in bad.stderr and bad.stdout == ""
+    # its own environment and working directory: a relative config path is read from cwd
+    (tmp_path / "bad.toml").write_text("[run]\nrounds = -1\n")
+    wrong = warm.run(["run", "--config", "bad.toml", "--bus", "memory"], tmp_path, cwd=tmp_path)
+    assert wrong.returncode != 0 and "rounds" in wrong.stdout + wrong.stderr
+    # the child's environment is the one sent: rich lays the help out to COLUMNS
+    narrow = warm.run(["--help"], tmp_path, env={**os.environ, "COLUMNS": "60"})
+    wide = warm.run(["--help"], tmp_path, env={**os.environ, "COLUMNS": "160"})
+    assert max(map(len, narrow.stdout.splitlines())) <= 60 < max(map(len, wide.stdout.splitlines()))
+
+
+def test_a_long_command_is_a_process_that_signals_reach(warm, tmp_path):
+    port = free_tcp_port()
+    log = tmp_path / "router.log"
+    child = warm.start(["router", "--listen", f"tcp/127.0.0.1:{port}"], log)
+    assert child.pid > 0 and child.poll() is None
+    listening = False
+    for _ in range(300):  # bounded: the router listens within a few seconds
+        with socket.socket() as sock:
+            listening = sock.connect_ex(("127.0.0.1", port)) == 0
+        if listening or child.poll() is not None:
+            break
+        threading.Event().wait(0.05)
+    assert listening and child.poll() is None, log.read_text()
+    child.send_signal(signal.SIGTERM)
+    code = child.wait(30)
+    assert code in (0, -signal.SIGTERM), (code, log.read_text())
