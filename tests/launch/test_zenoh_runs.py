@@ -35,7 +35,7 @@ def _triangle_args(triangle, out: Path, mode: str, *extra: str) -> list[str]:
 
 def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
     """Peer mode, one process per silo: the same seed ends on the in-memory run's weights. Three
-    silos say what eleven would (the 11-silo Gaia run over Zenoh is test_compose's run-local).
+    silos say what eleven would (the 11-silo Gaia run over Zenoh is test_forkserver's capped run).
     Silos exec'd, each its own interpreter (FEDCDL_LAUNCH=exec; every other launcher run here
     forks them from launch.forkserver, the default on Linux)."""
     zenoh_run = fedcdl(*_triangle_args(triangle, tmp_path / "zenoh", "dfl"), env={"FEDCDL_LAUNCH": "exec"})
