@@ -21,6 +21,19 @@ def test_median_and_trimmed_mean_are_coordinatewise():
     assert coordinatewise(states, "trimmed_mean", 0.0)["w"].tolist() == [202, -180]
 
 
+@pytest.mark.parametrize("count", [1, 2, 3, 4, 10, 11])
+def test_the_median_is_numpys_bit_for_bit_with_ties_and_even_counts(count):
+    rng = np.random.default_rng(count)
+    states = {j: {"w": rng.standard_normal(5003).astype(np.float32)} for j in range(count)}
+    for j in states:
+        states[j]["w"][:40] = 0.5  # ties
+    expected = np.median(np.stack([states[j]["w"] for j in sorted(states)]), axis=0).astype(np.float32)
+    got = coordinatewise(states, "median")["w"]
+    assert got.dtype == np.float32 and np.array_equal(got, expected)
+    states[0]["w"][7] = np.nan  # never past the inbox; if it were, it stays NaN as in np.median
+    assert np.isnan(coordinatewise(states, "median")["w"][7])
+
+
 def test_clipping_pulls_inputs_within_the_radius_of_the_center():
     center = {"w": np.zeros(2, np.float32)}
     states = {0: {"w": np.array([3, 4], np.float32)}, 1: {"w": np.array([0, 1], np.float32)},
