@@ -20,14 +20,16 @@ its children have exited.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import json
 import os
 import resource
 import select
 import signal
 import sys
+from collections.abc import Callable
 from typing import Any
+
+from launch.forkserver import exit_status, forked_child
 
 
 class WarmFedcdl:
@@ -147,14 +149,9 @@ def _redirect(fd: int, path: str, flags: int) -> None:
     os.close(opened)
 
 
-def _child(request: dict[str, Any]) -> None:
-    """In the forked child: the request's world, then the command; never returns."""
-    code = 1
-    try:
-        with contextlib.suppress(Exception):
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-        for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGCHLD):
-            signal.signal(signum, signal.SIG_DFL)
+def _setup(request: dict[str, Any]) -> Callable[[], None]:
+    """The request's world in the forked child: its files, limit, directory, env and argv."""
+    def setup() -> None:
         _redirect(0, os.devnull, os.O_RDONLY)
         out = os.O_WRONLY | os.O_CREAT | os.O_APPEND
         _redirect(1, request["stdout"], out)
@@ -173,26 +170,19 @@ def _child(request: dict[str, Any]) -> None:
         os.environ.clear()
         os.environ.update(request["env"])
         sys.argv = ["fedcdl", *request["argv"]]
+    return setup
+
+
+def _command(argv: list[str]) -> Callable[[], int]:
+    def run() -> int:
         from cli.app import app
 
         try:
-            app(args=list(request["argv"]), prog_name="fedcdl")
-            code = 0
+            app(args=list(argv), prog_name="fedcdl")
+            return 0
         except SystemExit as exit_:
-            code = exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 1)
-    except BaseException:  # noqa: BLE001 - a child must never return into the server loop
-        import traceback
-
-        traceback.print_exc()
-    finally:
-        with contextlib.suppress(Exception):
-            sys.stdout.flush()
-            sys.stderr.flush()
-        os._exit(code)
-
-
-def _status(raw: int) -> int:
-    return -os.WTERMSIG(raw) if os.WIFSIGNALED(raw) else os.WEXITSTATUS(raw)
+            return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 1)
+    return run
 
 
 def serve() -> int:
@@ -222,7 +212,7 @@ def serve() -> int:
                     out.flush()
                     pid = os.fork()
                     if pid == 0:
-                        _child(request)
+                        forked_child(_setup(request), _command(request["argv"]))
                     children[pid] = str(request["token"])
                     print(f"pid {request['token']} {pid}", file=out, flush=True)
         else:
@@ -237,7 +227,7 @@ def serve() -> int:
                 break
             token = children.pop(pid, None)
             if token is not None:
-                print(f"exit {token} {_status(raw)}", file=out, flush=True)
+                print(f"exit {token} {exit_status(raw)}", file=out, flush=True)
     return 0
 
 

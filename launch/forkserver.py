@@ -30,6 +30,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 GRACE_S = 5.0
 
@@ -69,14 +70,37 @@ def warm_up(run_dir: Path) -> None:
         process.PREBUILT_OVERLAYS[str(layout.root)] = overlay
 
 
-def _child(run: Callable[[], int], log_path: Path) -> None:
-    """In the forked child: own log, die with the server, run the role, never return."""
+def forked_child(setup: Callable[[], None], run: Callable[[], int]) -> NoReturn:
+    """The body of a forked child: die with the server (PR_SET_PDEATHSIG), default signal
+    handlers, ``setup`` (its files, its world), then ``run``; never returns into the server's
+    loop: exits with ``run``'s status, or 1 with the traceback in its own log."""
     code = 1
     try:
         with contextlib.suppress(Exception):
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGCHLD):
+            signal.signal(signum, signal.SIG_DFL)
+        setup()
+        result = run()
+        code = result if isinstance(result, int) else 1
+    except BaseException:  # noqa: BLE001 - a child must never return into the server loop
+        import traceback
+
+        traceback.print_exc()
+    finally:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+        os._exit(code)
+
+
+def exit_status(raw: int) -> int:
+    """A waitpid status as ``subprocess`` reports it: negative for a signal."""
+    return -os.WTERMSIG(raw) if os.WIFSIGNALED(raw) else os.WEXITSTATUS(raw)
+
+
+def _own_log(log_path: Path) -> Callable[[], None]:
+    def setup() -> None:
         fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         os.dup2(fd, 1)
         os.dup2(fd, 2)
@@ -86,20 +110,7 @@ def _child(run: Callable[[], int], log_path: Path) -> None:
         os.close(devnull)
         sys.stdout = os.fdopen(1, "w", buffering=1)
         sys.stderr = os.fdopen(2, "w", buffering=1)
-        code = run()
-    except BaseException:  # noqa: BLE001 - a child must never return into the server loop
-        import traceback
-
-        traceback.print_exc()
-    finally:
-        with contextlib.suppress(Exception):
-            sys.stdout.flush()
-            sys.stderr.flush()
-        os._exit(code if isinstance(code, int) else 1)
-
-
-def _status(raw: int) -> int:
-    return -os.WTERMSIG(raw) if os.WIFSIGNALED(raw) else os.WEXITSTATUS(raw)
+    return setup
 
 
 def _coordinator(run_dir: Path, resume: bool) -> Callable[[], int]:
@@ -149,7 +160,7 @@ def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger
         out.flush()
         pid = os.fork()
         if pid == 0:
-            _child(run, logs / f"{name}{suffix}.log")
+            forked_child(_own_log(logs / f"{name}{suffix}.log"), run)
         children[pid] = name
         print(f"pid {name} {pid}", file=out, flush=True)
         print(f"forked {name} pid {pid}", file=sys.stderr, flush=True)
@@ -175,7 +186,7 @@ def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger
             continue
         name = children.pop(pid, None)
         if name is not None:
-            print(f"exit {name} {_status(raw)}", file=out, flush=True)
+            print(f"exit {name} {exit_status(raw)}", file=out, flush=True)
     return 0
 
 
