@@ -37,7 +37,7 @@ class WarmFedcdl:
 
     ``start`` returns the child as a :class:`launch.launcher.ForkedChild` (poll, wait, signals,
     by pid), ``run`` waits for it and returns what ``subprocess.run(capture_output=True)``
-    would. Not thread-safe across ``start`` calls (one harness thread sends requests)."""
+    would. Safe to call from several threads (a request is written whole, under the lock)."""
 
     def __init__(self, env: dict[str, str] | None = None) -> None:
         import subprocess
@@ -81,17 +81,18 @@ class WarmFedcdl:
 
         from launch.launcher import ForkedChild
 
+        assert self._server.stdin is not None
         with self._lock:
             self._count += 1
             token = f"c{self._count}"
             child = self._children[token] = ForkedChild(-1)
             self._forked[token] = threading.Event()
-        request = {"token": token, "argv": [str(a) for a in argv], "env": dict(os.environ if env is None else env),
-                   "cwd": str(cwd or os.getcwd()), "stdout": str(stdout), "stderr": None if stderr is None else str(stderr),
-                   "fsize_limit": fsize_limit}
-        assert self._server.stdin is not None
-        self._server.stdin.write((json.dumps(request) + "\n").encode())
-        self._server.stdin.flush()
+            request = {"token": token, "argv": [str(a) for a in argv],
+                       "env": dict(os.environ if env is None else env), "cwd": str(cwd or os.getcwd()),
+                       "stdout": str(stdout), "stderr": None if stderr is None else str(stderr),
+                       "fsize_limit": fsize_limit}
+            self._server.stdin.write((json.dumps(request) + "\n").encode())
+            self._server.stdin.flush()
         if not self._forked[token].wait(timeout_s) or child.pid < 0:
             raise RuntimeError(f"the warm fedcdl did not start {argv!r} (exit {self._server.poll()})")
         return child
