@@ -231,14 +231,15 @@ def test_a_silo_that_cannot_write_its_records_fails_alone_and_says_where(triangl
 @contextlib.contextmanager
 def _triangle_run_three_rounds_in(triangle, tmp_path):
     """A long triangle DFL run (1 s lease) as separate processes, three rounds in; every
-    process is killed on the way out (SIGKILL ends a stopped one too). A dead peer is waited
-    for once, so the others' rounds then take their compute alone (u = 4 steps): the run
-    outlasts a restart (an interpreter, torch, the overlay: 10-30 s) by far, and the tests
-    end it once they have seen what they look for."""
+    process is killed on the way out (SIGKILL ends a stopped one too). 2,000 rounds of at
+    least 150 ms outlast any restart by far, and the tests end the run once they have seen
+    what they look for."""
     gml, data = triangle
     run_dir = RunDir(tmp_path / "run")
-    prepare(run_dir, tiny_config(gml, data, rounds=2000, lease_ms=1000, local_steps=4, algo="plain",
-                                 checkpoint_every=1))
+    # every message held 150 ms (the emulated WAN): the silos idle most of each round instead
+    # of training flat out for as long as the test watches (a third of the suite's fault CPU)
+    prepare(run_dir, tiny_config(gml, data, rounds=2000, lease_ms=1000, local_steps=1, algo="plain",
+                                 checkpoint_every=1, **{"bus.emulate_wan": True, "bus.wan_extra_latency_ms": 150.0}))
     procs = Processes(run_dir.root)
     try:
         procs.start_run(3)
