@@ -57,17 +57,24 @@ def test_mean_is_exactly_the_plain_rules():
     assert robust_fedavg(states, samples, states[0], Robustness())["w"].tolist() == fedavg(states, samples)["w"].tolist()
 
 
+# DFL on the complete graph: five sites, the fewest where every rule outvotes one insider (a
+# trimmed mean of 0.2 cuts one input of five, of three none); at Gaia's eleven each of 11 silos
+# aggregates 10 inputs, ~5x the CPU. SFL: Gaia, one aggregation a round.
+SITES = {"dfl": ("random:5", 5), "sfl": ("gaia", 11)}
+
+
 def _attacked_run(toy_dataset, mode, overlay, aggregator, attacker: int | None):
-    """A whole in-memory run of 11 silos (the same roles and driver a Zenoh run uses) where
+    """A whole in-memory run (the same roles and driver a Zenoh run uses) where
     silo ``attacker`` holds the key and publishes weights of 1e6 every round."""
     from coordinator.roles import coordinator_role
     from launch.engine import build_roles
     from runtime.driver import drive
     from runtime.settings import RunConfig
 
-    config = RunConfig().with_overrides(run_id="insider", mode=mode, algo="plain", topology="gaia", overlay=overlay,
-                                        silos=11, rounds=3, seed=1, batch_size=8, aggregator=aggregator)
-    ds = toy_dataset(silos=11, per_silo=16, size=32)
+    topology, silos = SITES[mode]
+    config = RunConfig().with_overrides(run_id="insider", mode=mode, algo="plain", topology=topology, overlay=overlay,
+                                        silos=silos, rounds=3, seed=1, batch_size=8, aggregator=aggregator)
+    ds = toy_dataset(silos=silos, per_silo=16, size=32)
     silos, coordinator = build_roles(config, ds)
     if attacker is not None:  # it signs with the run's key, so every receiver accepts its frames
         evil = silos[attacker].channel
