@@ -166,6 +166,7 @@ class Overlay:
         self._expected = static_matrix if schedule is None else schedule.expected_matrix()
         self.spectral_gap = spectral_gap(self._expected)
         self._transit: dict[tuple[int, int], float] | None = None
+        self._recent: dict[int, np.ndarray] = {}  # round -> validated, read-only A(k) (time-varying)
 
     def __repr__(self) -> str:
         return (f"Overlay(network={self.network!r}, name={self.name!r}, silos={self.num_silos}, "
@@ -173,14 +174,26 @@ class Overlay:
 
     def consensus_matrix(self, round_k: int = 0) -> np.ndarray:
         """A(k), (N, N) float64, rows sum to 1; the same every round for static overlays."""
+        return np.array(self._matrix_of(round_k))
+
+    def _matrix_of(self, round_k: int) -> np.ndarray:
+        """A(k), read-only: drawn and validated once per round for a time-varying overlay (a
+        silo asks for it, its in- and its out-neighbours each round; the last 8 rounds kept)."""
         if isinstance(round_k, bool) or not isinstance(round_k, (int, np.integer)) or round_k < 0:
             raise ValueError(f"round_k must be a non-negative integer, got {round_k!r}")
         if self.schedule is None:
-            return np.array(self._static_matrix)
-        matrix = self.schedule.matrix(int(round_k))
-        active = self.schedule.active_edges(int(round_k))
-        validate_consensus(matrix, active + [(v, u) for u, v in active], doubly_stochastic=True,
-                           positive_diagonal=False, what=f"{self.network}/{self.name} round {round_k}")
+            return self._static_matrix
+        round_k = int(round_k)
+        matrix = self._recent.get(round_k)
+        if matrix is None:
+            matrix = self.schedule.matrix(round_k)
+            active = self.schedule.active_edges(round_k)
+            validate_consensus(matrix, active + [(v, u) for u, v in active], doubly_stochastic=True,
+                               positive_diagonal=False, what=f"{self.network}/{self.name} round {round_k}")
+            matrix.setflags(write=False)
+            if len(self._recent) >= 8:
+                self._recent.pop(next(iter(self._recent)))
+            self._recent[round_k] = matrix
         return matrix
 
     def expected_matrix(self) -> np.ndarray:
@@ -189,12 +202,12 @@ class Overlay:
 
     def in_neighbours(self, i: int, round_k: int = 0) -> list[int]:
         """Silos j != i whose model i mixes in round k (A_ij > 0), sorted."""
-        row = self.consensus_matrix(round_k)[self._silo(i)]
+        row = self._matrix_of(round_k)[self._silo(i)]
         return [int(j) for j in np.flatnonzero(row > _ATOL) if j != i]
 
     def out_neighbours(self, i: int, round_k: int = 0) -> list[int]:
         """Silos j != i that mix i's model in round k (A_ji > 0), sorted."""
-        column = self.consensus_matrix(round_k)[:, self._silo(i)]
+        column = self._matrix_of(round_k)[:, self._silo(i)]
         return [int(j) for j in np.flatnonzero(column > _ATOL) if j != i]
 
     def transit_ms(self, sender: int, receiver: int) -> float:

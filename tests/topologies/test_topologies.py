@@ -299,6 +299,19 @@ def test_cycle_time_monotone_in_capacities_and_shifts_with_compute(name):
 # ------------------------------------------------------------------ consensus matrices
 
 
+def test_a_time_varying_matrix_is_drawn_once_per_round_and_handed_out_as_a_copy():
+    built = build_overlay("gaia", "matcha", MARFOQ_DELAY)
+    first = built.consensus_matrix(4)
+    first[:] = 0.0  # the caller's copy; the overlay's A(4) is not touched
+    again = built.consensus_matrix(4)
+    np.testing.assert_allclose(again.sum(axis=1), 1.0, atol=1e-12)
+    assert np.array_equal(again, built.schedule.matrix(4))
+    assert built.in_neighbours(0, 4) == [j for j in range(built.num_silos) if j != 0 and again[0, j] > 1e-9]
+    for k in range(20):  # a bounded cache: old rounds are drawn again, identically
+        built.consensus_matrix(k)
+    assert len(built._recent) <= 8 and np.array_equal(built.consensus_matrix(4), again)
+
+
 @pytest.mark.parametrize("name", NETWORKS)
 def test_every_consensus_matrix(name):
     for overlay in OVERLAYS:
