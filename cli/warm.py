@@ -43,13 +43,21 @@ class WarmFedcdl:
         import subprocess
         import threading
 
+        from launch.launcher import die_with_parent
+
+        # it dies with its harness (and its children with it), as an exec'd child would
         self._server = subprocess.Popen([sys.executable, "-m", "cli.warm"], stdin=subprocess.PIPE,
-                                        stdout=subprocess.PIPE, env=env)
+                                        stdout=subprocess.PIPE, env=env, preexec_fn=die_with_parent)
         self._children: dict[str, Any] = {}
         self._forked: dict[str, threading.Event] = {}
         self._lock = threading.Lock()
         self._count = 0
         threading.Thread(target=self._read, name="warm-fedcdl-reader", daemon=True).start()
+
+    @property
+    def pid(self) -> int:
+        """The warm interpreter's own pid."""
+        return self._server.pid
 
     def _read(self) -> None:
         assert self._server.stdout is not None

@@ -225,9 +225,15 @@ class _State:
 
 def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), workdir: Path | None = None,
                         timeout_s: float = DEFAULT_RUN_LOCAL_TIMEOUT_S,
-                        say: Callable[[str], None] = print) -> tuple[int, Path | None, Path]:
+                        say: Callable[[str], None] = print,
+                        fork: Callable[[list[str], Path, dict[str, str]], Any] | None = None,
+                        ) -> tuple[int, Path | None, Path]:
     """Start the services of compose file ``path`` as local processes, until all but the
-    routers exit 0; returns (exit status, run directory, workdir of the volumes and logs)."""
+    routers exit 0; returns (exit status, run directory, workdir of the volumes and logs).
+
+    ``fork(fedcdl_argv, log, env)``, if given, starts each `fedcdl` service (router, prepare,
+    coordinator, silos) as a process forked from one warm interpreter, returning it
+    Popen-shaped; other services, and every service without it, are exec'd."""
     from launch.launcher import Children
     from runtime.storage import atomic_write_json
 
@@ -283,7 +289,13 @@ def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), wo
                 if service.name not in children.procs and _ready(service, by_name, children, state):
                     if service.log.parent == (run_dir / "logs" if run_dir else None):
                         service.log.parent.mkdir(parents=True, exist_ok=True)
-                    children.start(service.name, service.argv, service.log, {**base_env, **service.env})
+                    env = {**base_env, **service.env}
+                    if fork is not None and service.argv[:len(FEDCDL)] == FEDCDL:
+                        service.log.parent.mkdir(parents=True, exist_ok=True)
+                        service.log.write_bytes(b"")
+                        children.adopt(service.name, fork(service.argv[len(FEDCDL):], service.log, env))
+                    else:
+                        children.start(service.name, service.argv, service.log, env)
                     started_now = True
             if started_now and run_dir is not None and run_dir.is_dir() and (run_dir / "config.toml").exists():
                 atomic_write_json(run_dir / "pids.json", {"launcher": os.getpid(), **children.pids()})

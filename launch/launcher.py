@@ -32,7 +32,7 @@ from runtime.storage import atomic_write_json
 GRACE_S = 5.0
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """preexec_fn: ask the kernel to SIGTERM this child when the launcher dies (Linux)."""
     with contextlib.suppress(Exception):
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
@@ -96,12 +96,18 @@ def fork_silos_wanted(config: RunConfig) -> bool:
     of CPU: a 3-silo run over Zenoh costs 16.2 s of CPU exec'd, 9.3-10.7 s forked, docs/
     PERFORMANCE.md section 6); each silo is still its own process with its own session opened
     after the fork. Elsewhere (macOS: fork after importing torch is unsafe) silos are exec'd."""
+    return forking_wanted(config.silos)
+
+
+def forking_wanted(processes: int = 2) -> bool:
+    """Whether to fork ``processes`` `fedcdl` processes from one warm interpreter (see
+    :func:`fork_silos_wanted`); FEDCDL_LAUNCH=fork|exec decides, else Linux and two or more."""
     choice = os.environ.get("FEDCDL_LAUNCH", "auto")
     if choice not in ("auto", "fork", "exec"):
         raise ValueError(f"FEDCDL_LAUNCH={choice!r}: use auto, fork or exec")
     if choice != "auto":
         return choice == "fork"
-    return sys.platform.startswith("linux") and config.silos >= 2
+    return sys.platform.startswith("linux") and processes >= 2
 
 
 class ForkedChild:
@@ -147,9 +153,14 @@ class Children:
         log = open(log_path, "wb")
         self._logs.append(log)
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                env=env, preexec_fn=_die_with_parent)
+                                env=env, preexec_fn=die_with_parent)
         self.procs[name] = proc
         return proc
+
+    def adopt(self, name: str, child: "ForkedChild") -> "ForkedChild":
+        """Count a child someone else forked (a warm ``fedcdl``) as one of this run's processes."""
+        self.procs[name] = child  # type: ignore[assignment]
+        return child
 
     def start_forked(self, ids: list[int], run_dir: Path, log_path: Path, env: dict[str, str],
                      resume: bool = False, suffix: str = "", timeout_s: float = 600.0,
@@ -166,7 +177,7 @@ class Children:
             (["--coordinator"] if coordinator else [])
         expected = len(ids) + (1 if coordinator else 0)
         server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL,
-                                  env=env, preexec_fn=_die_with_parent)
+                                  env=env, preexec_fn=die_with_parent)
         self.procs["forkserver"] = server
         started = threading.Event()
         forked: dict[str, ForkedChild] = {}

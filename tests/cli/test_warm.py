@@ -5,7 +5,10 @@ from __future__ import annotations
 import os
 import signal
 import socket
+import subprocess
+import sys
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -51,3 +54,42 @@ def test_a_long_command_is_a_process_that_signals_reach(warm, tmp_path):
     child.send_signal(signal.SIGTERM)
     code = child.wait(30)
     assert code in (0, -signal.SIGTERM), (code, log.read_text())
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return "zombie" in Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return True
+
+
+def test_the_warm_interpreter_and_its_children_die_with_their_harness(tmp_path):
+    """`fedcdl compose --run-local` forks its services through a warm interpreter: a kill -9 of
+    the launcher must not leave them running (PR_SET_PDEATHSIG), as with exec'd children."""
+    started: list[int] = []
+    harness = subprocess.Popen([sys.executable, "-c", f"""
+import sys, time
+from cli.warm import WarmFedcdl
+warm = WarmFedcdl()
+child = warm.start(["router", "--listen", "tcp/127.0.0.1:{free_tcp_port()}"], {str(tmp_path / 'router.log')!r})
+print(warm.pid, child.pid, flush=True)
+time.sleep(120)
+"""], stdout=subprocess.PIPE, text=True)
+    try:
+        line = harness.stdout.readline()
+        server, child = map(int, line.split())
+        started += [child, server]
+        assert not _gone(server) and not _gone(child)
+        harness.kill()
+        harness.wait(10)
+        for _ in range(200):  # bounded: the kernel signals them at once
+            if _gone(server) and _gone(child):
+                break
+            threading.Event().wait(0.05)
+        assert _gone(server) and _gone(child), (line, (tmp_path / "router.log").read_text())
+    finally:
+        harness.kill()
+        harness.wait()
+        for pid in started:  # only if the test failed: end what it started, by pid
+            if not _gone(pid):
+                os.kill(pid, signal.SIGKILL)
