@@ -140,24 +140,8 @@ def _run_local(path: Path, rounds, batch_size, image_size, data, deadline, workd
 
     overrides = RunOverrides(rounds=rounds, batch_size=batch_size, image_size=image_size,
                              data=str(data.resolve()) if data is not None else None, deadline_s=deadline)
-    from launch.launcher import forking_wanted
-
-    warm = None
-    try:
-        with one_line_errors():
-            fork = None
-            if forking_wanted():  # the fedcdl services forked from one warm interpreter (FEDCDL_LAUNCH)
-                from cli.warm import WarmFedcdl
-
-                warm = WarmFedcdl()
-
-                def fork(argv, log, env):
-                    return warm.start(argv, log, env=env)
-            code, run_dir, volumes = run_compose_locally(path, overrides, workdir, timeout, say=errors.print,
-                                                         fork=fork)
-    finally:
-        if warm is not None:
-            warm.close()
+    with one_line_errors():
+        code, run_dir, volumes = run_compose_locally(path, overrides, workdir, timeout, say=errors.print)
     if code == 0 and run_dir is not None and (run_dir / "summary.json").exists():
         print_summary(json.loads((run_dir / "summary.json").read_text()), run_dir)
     if run_dir is not None:

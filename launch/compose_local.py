@@ -225,16 +225,15 @@ class _State:
 
 def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), workdir: Path | None = None,
                         timeout_s: float = DEFAULT_RUN_LOCAL_TIMEOUT_S,
-                        say: Callable[[str], None] = print,
-                        fork: Callable[[list[str], Path, dict[str, str]], Any] | None = None,
-                        ) -> tuple[int, Path | None, Path]:
+                        say: Callable[[str], None] = print) -> tuple[int, Path | None, Path]:
     """Start the services of compose file ``path`` as local processes, until all but the
     routers exit 0; returns (exit status, run directory, workdir of the volumes and logs).
 
-    ``fork(fedcdl_argv, log, env)``, if given, starts each `fedcdl` service (router, prepare,
-    coordinator, silos) as a process forked from one warm interpreter, returning it
-    Popen-shaped; other services, and every service without it, are exec'd."""
-    from launch.launcher import Children
+    Where forking is wanted (Linux; FEDCDL_LAUNCH) each `fedcdl` service (router, prepare,
+    coordinator, silos) is forked from one warm interpreter (:mod:`launch.warm`) instead of
+    exec'd; other services are always exec'd."""
+    from launch.launcher import Children, forking_wanted
+    from launch.warm import WarmFedcdl
     from runtime.storage import atomic_write_json
 
     document = compose_spec.load_compose(path)
@@ -254,6 +253,7 @@ def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), wo
     say(f"run-local {path}: {len(plan)} services, volumes under {workdir}")
 
     children = Children()
+    warm = WarmFedcdl() if forking_wanted() else None
     state = _State()
     interrupted: list[int] = []
     previous = {s: signal.signal(s, lambda signum, _frame: interrupted.append(signum))
@@ -290,10 +290,10 @@ def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), wo
                     if service.log.parent == (run_dir / "logs" if run_dir else None):
                         service.log.parent.mkdir(parents=True, exist_ok=True)
                     env = {**base_env, **service.env}
-                    if fork is not None and service.argv[:len(FEDCDL)] == FEDCDL:
+                    if warm is not None and service.argv[:len(FEDCDL)] == FEDCDL:
                         service.log.parent.mkdir(parents=True, exist_ok=True)
                         service.log.write_bytes(b"")
-                        children.adopt(service.name, fork(service.argv[len(FEDCDL):], service.log, env))
+                        children.adopt(service.name, warm.start(service.argv[len(FEDCDL):], service.log, env=env))
                     else:
                         children.start(service.name, service.argv, service.log, env)
                     started_now = True
@@ -305,6 +305,8 @@ def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), wo
             time.sleep(0.1)
     finally:
         children.stop_all()
+        if warm is not None:
+            warm.close()
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     return code, run_dir, workdir

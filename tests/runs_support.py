@@ -21,7 +21,7 @@ def warm():
     forked child of one interpreter that imported torch once, not a fresh interpreter paying
     ~2 s of CPU; the command, its argv, environment, files and process are the same."""
     if not _WARM:
-        from cli.warm import WarmFedcdl
+        from launch.warm import WarmFedcdl
 
         _WARM.append(WarmFedcdl())
         atexit.register(_WARM[0].close)
