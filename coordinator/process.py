@@ -151,6 +151,9 @@ def observer_resume_round(observer, wait_s: float) -> int:
 def main(run_dir: Path, resume: bool = False) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s coordinator %(levelname)s %(message)s")
+    from proto.zenoh_bus import log_zenoh_warnings
+
+    log_zenoh_warnings()
     try:
         code = run_coordinator(run_dir, resume)
         log.info("coordinator exits (pid %d, %.1f s CPU)", os.getpid(), time.process_time())

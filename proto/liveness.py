@@ -11,14 +11,19 @@ from proto.bus import Bus
 from proto.inbox import DEAD_GRACE_S
 
 
-def alive_silos(bus: Bus, run_id: str) -> set[str]:
-    """Sender names of the silos whose liveliness token is held."""
-    names = set()
+def silo_tokens(bus: Bus, run_id: str) -> dict[str, str]:
+    """Sender name -> token key, for the silos whose liveliness token is held."""
+    names = {}
     for token in bus.alive(keys.alive_all(run_id)):
         parts = token.split("/")
         if len(parts) >= 2 and parts[-2] == "silo" and parts[-1].isdigit():
-            names.add(keys.silo_name(int(parts[-1])))
+            names[keys.silo_name(int(parts[-1]))] = token
     return names
+
+
+def alive_silos(bus: Bus, run_id: str) -> set[str]:
+    """Sender names of the silos whose liveliness token is held."""
+    return set(silo_tokens(bus, run_id))
 
 
 class Liveness:
@@ -40,10 +45,20 @@ class Liveness:
         self.clock = clock
         self.refresh_after_s = refresh_after_s  # the lease: no live session's token is gone longer
         self._gone_since: dict[str, float] = {}
+        self._declared: dict[str, int] = {}  # name -> its token's declarations heard, at the last look
 
     def __call__(self) -> set[str]:
-        current = alive_silos(self.bus, self.run_id) - set(self.out)
-        returned = self.gone & current
+        tokens = silo_tokens(self.bus, self.run_id)
+        current = set(tokens) - set(self.out)
+        # A token declared again since the last look came back even if we never saw it gone: a
+        # link that broke and re-formed between two looks (what was sent meanwhile is lost, as
+        # after a longer absence). A first count of 0 (seen by a get before its declaration
+        # arrived) is not a return.
+        declared = {name: self.bus.token_arrivals(tokens[name]) for name in current}
+        redeclared = {name for name in current & self.seen
+                      if self._declared.get(name, 0) >= 1 and declared[name] > self._declared[name]}
+        self._declared.update(declared)
+        returned = (self.gone & current) | redeclared
         now = self.clock()
         for name in (self.seen - current) - self.gone:
             self._gone_since.setdefault(name, now)

@@ -31,6 +31,7 @@ every peer you publish to and expect from, (4) publish round 0.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -183,6 +184,16 @@ class ZenohConfig:
         for key, value in self.extra:
             conf.insert_json5(key, value)
         return conf
+
+
+def log_zenoh_warnings() -> None:
+    """Zenoh's own warnings (a link closed, a lease expired, a connect failing) into this
+    process's stderr, plain text (its log is a file), or what RUST_LOG asks for. Gossip is
+    off on purpose, so its warning about that is not one. Once per process; later calls
+    are no-ops."""
+    os.environ.setdefault("NO_COLOR", "1")
+    with contextlib.suppress(Exception):  # a second initialisation raises
+        zenoh.init_log_from_env_or("warn,zenoh::net::routing::hat::peer=error")
 
 
 class ZenohBus(Bus):

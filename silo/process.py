@@ -145,6 +145,9 @@ def main(run_dir: Path, silo_id: int, resume: bool = False) -> int:
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s silo-{silo_id} %(levelname)s %(message)s")
+    from proto.zenoh_bus import log_zenoh_warnings
+
+    log_zenoh_warnings()
     start = time.perf_counter()
     try:
         code = run_silo(run_dir, silo_id, resume)

@@ -85,6 +85,23 @@ def summary_of(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
+def missed_and_logs(out: Path, lines: int = 12) -> str:
+    """For a failure message: the run's missed rounds, and the log tail of every silo named in
+    them and of every silo that missed one (Zenoh's own warnings are in those logs)."""
+    summary = summary_of(out)
+    missed = summary.get("missed_rounds_by_silo") or {}
+    names = set(missed)
+    for path in sorted((out / "records").glob("silo-*.jsonl")):
+        if any(row.get("missed") for row in records(out, path.stem, torn_last_ok=True)):
+            names.add(path.stem.split("-")[1])
+    tails = []
+    for name in sorted(names, key=int):
+        log = out / "logs" / f"silo-{name}.log"
+        text = log.read_text(errors="replace").splitlines()[-lines:] if log.exists() else ["(no log)"]
+        tails.append(f"--- silo-{name}.log\n" + "\n".join(text))
+    return f"missed rounds by silo: {missed}\n" + "\n".join(tails)
+
+
 def memory_twin(run: Path, twin: Path) -> dict:
     """The run recorded in ``run`` (its config.toml, same run id and seed) again on the in-memory
     bus, in this process; returns the twin's summary. In-process because pytest already holds

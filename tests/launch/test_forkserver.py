@@ -9,7 +9,7 @@ import psutil
 import pytest
 
 from launch.launcher import big_run, fork_silos_wanted
-from runs_support import ROUNDS, fedcdl, run_args, summary_of
+from runs_support import ROUNDS, fedcdl, missed_and_logs, run_args, summary_of
 from runtime.settings import RunConfig
 from launch.forkserver import parse_ids
 
@@ -50,7 +50,8 @@ def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
     memory = fedcdl(*run_args(gaia_tiny, tmp_path / "memory", "dfl", "memory"), timeout=300)
     assert memory.returncode == 0, memory.stdout + memory.stderr
     f, m = summary_of(tmp_path / "fork"), summary_of(tmp_path / "memory")
-    assert f["backbone_hashes"] == m["backbone_hashes"] and len(f["backbone_hashes"]) == 11
+    assert len(f["backbone_hashes"]) == 11
+    assert f["backbone_hashes"] == m["backbone_hashes"], missed_and_logs(tmp_path / "fork")
     pids = json.loads((tmp_path / "fork" / "pids.json").read_text())
     assert "forkserver" in pids and len({pids[f"silo-{i}"] for i in range(11)}) == 11
     # the coordinator too is a child of the fork server (one interpreter, one torch import per run)

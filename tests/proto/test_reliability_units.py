@@ -131,6 +131,9 @@ class _StaleView:
         self.refreshes += 1
         self.view = self.inner.alive(key_expr)
 
+    def token_arrivals(self, token_key: str) -> int:
+        return self.inner.token_arrivals(token_key)
+
 
 def test_a_lost_going_away_event_costs_a_lease_not_the_deadline():
     hub = MemoryHub()
@@ -212,3 +215,21 @@ def test_a_token_never_seen_is_not_guessed_dead():
     clock.now += 1000.0
     assert "silo-2" in liveness() and "silo-1" not in liveness()
     assert liveness.dead() == {"silo-1"} and liveness.settled_dead() == {"silo-1"}
+
+
+def test_a_token_declared_again_between_two_looks_is_a_return():
+    """A link that breaks and re-forms between two looks: the token is back before we saw it
+    go, but what was published meanwhile is lost all the same, so it counts as returned (the
+    DFL silo republishes to it). Its first sighting, and a look with no new declaration, are not."""
+    hub = MemoryHub()
+    bus, peer = hub.endpoint(), hub.endpoint()
+    returns: list[set[str]] = []
+    liveness = Liveness(bus, RUN, 3, on_return=returns.append, clock=FakeClock())
+    peer.declare_alive(keys.alive(RUN, "silo", "1"))
+    assert "silo-1" in liveness() and returns == []
+    assert "silo-1" in liveness() and returns == []
+    peer.close()
+    again = hub.endpoint()
+    again.declare_alive(keys.alive(RUN, "silo", "1"))  # gone and back, unseen
+    assert "silo-1" in liveness() and returns == [{"silo-1"}]
+    assert "silo-1" in liveness() and returns == [{"silo-1"}]  # once
