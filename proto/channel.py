@@ -9,6 +9,7 @@ delay-model arrival time.
 
 from __future__ import annotations
 
+import collections
 import random
 import time
 from collections.abc import Callable, Iterable
@@ -23,6 +24,7 @@ from proto.liveness import Liveness
 from proto.secret import check_secret
 from proto.wire import Message, WireError, encode, peek_header
 
+KEEP_FRAMES = 2  # frames kept per key for republish()
 WAN_HOLD_TOLERANCE_S = 0.5
 """How much longer than its link's model delay a message may be held (clock skew between
 hosts); a sender clock further ahead than that is not believed."""
@@ -85,7 +87,7 @@ class Channel:
         self.clock = clock
         self.sleep = sleep
         self.lost = 0  # weight messages the emulated WAN dropped
-        self._last: dict[str, bytes] = {}
+        self._last: dict[str, collections.deque[bytes]] = {}  # key -> its last KEEP_FRAMES frames
 
     # ------------------------------------------------------------------ send side
     def send(self, key: str, kind: str, round_k: int, tensors: dict[str, np.ndarray], *, samples: int = 0,
@@ -98,16 +100,19 @@ class Channel:
         data = encode(message, self.secret)
         t_encode = self.clock() - start
         start = self.clock()
-        self._last[key] = data
+        self._last.setdefault(key, collections.deque(maxlen=KEEP_FRAMES)).append(data)
         self.bus.publish(key, data)
         return Sent(len(data), t_encode, self.clock() - start)
 
-    def republish(self, keys_: Iterable[str] | None = None) -> None:
-        """Send the last frame of each key again (all keys by default): a peer that was away
-        never got them, and Zenoh does not replay."""
+    def republish(self, keys_: Iterable[str] | None = None, frames: int = 1) -> None:
+        """Send the last ``frames`` frames of each key again, oldest first (all keys by
+        default): a peer that was away never got them, and Zenoh does not replay. Two frames
+        cover a link that was down across one of our rounds (the receiver drops what it has
+        moved past as stale)."""
+        if not 1 <= frames <= KEEP_FRAMES:
+            raise ValueError(f"frames: 1 to {KEEP_FRAMES}, not {frames}")
         for key in list(self._last) if keys_ is None else keys_:
-            data = self._last.get(key)
-            if data is not None:
+            for data in list(self._last.get(key, ()))[-frames:]:
                 self.bus.publish(key, data)
 
     # ------------------------------------------------------------------ receive side

@@ -71,12 +71,14 @@ class DflSilo(SiloRole):
 
     def _peers_returned(self, names: set[str]) -> None:
         """A neighbour's token came back (it was stopped, or its link broke): what we published
-        while it was away never reached it, so send our latest weights and metrics again. With
-        them it can prove its lost round and catch up instead of timing out while we wait on it."""
+        while it was away never reached it, so send our last two rounds' weights and metrics
+        again. A link down across one of our rounds loses nothing then (the neighbour takes the
+        round it is in); after a longer absence it can prove its lost round and catch up instead
+        of timing out while we wait on it."""
         if not names & self.expected_peers():
             return
-        log.info("%s: %s back, republishing our latest weights and metrics", self.name, sorted(names))
-        self.channel.republish()
+        log.info("%s: %s back, republishing our last weights and metrics", self.name, sorted(names))
+        self.channel.republish(frames=2)
 
     # -- a round ---------------------------------------------------------------------------
     def catch_up(self, round_k: int) -> int:

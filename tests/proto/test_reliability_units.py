@@ -12,7 +12,7 @@ from proto.control import Roster, listen, send_roster, send_status
 from proto.inbox import DEAD_GRACE_S, Inbox
 from proto.liveness import Liveness
 from proto.memory_bus import MemoryHub
-from proto.wire import Message, encode
+from proto.wire import Message, encode, peek_header
 from wire_support import SECRET
 
 RUN = "rel"
@@ -233,3 +233,24 @@ def test_a_token_declared_again_between_two_looks_is_a_return():
     again.declare_alive(keys.alive(RUN, "silo", "1"))  # gone and back, unseen
     assert "silo-1" in liveness() and returns == [{"silo-1"}]
     assert "silo-1" in liveness() and returns == [{"silo-1"}]  # once
+
+
+def test_republish_sends_the_last_frames_of_each_key_oldest_first():
+    """A DFL silo republishes its last two rounds: a link down across one of them loses nothing."""
+    hub = MemoryHub()
+    sender = Channel(hub.endpoint(), SECRET, RUN, "silo-1")
+    receiver = Channel(hub.endpoint(), SECRET, RUN, "silo-2")
+    key = keys.weights(RUN, "silo-1")
+    got: list[int] = []
+    for round_k in range(3):
+        sender.send(key, "weights", round_k, {"w": np.full(2, round_k, np.float32)})
+    hub.endpoint().subscribe(key, lambda _key, payload: got.append(peek_header(payload)["round"]))
+    sender.republish()
+    assert got == [2]
+    sender.republish(frames=2)
+    assert got == [2, 1, 2]
+    inbox = receiver.inbox([key], "weights", window_rounds=3)
+    sender.republish([key], frames=2)
+    assert sorted(inbox.messages(1)) == ["silo-1"] and sorted(inbox.messages(2)) == ["silo-1"]
+    with pytest.raises(ValueError, match="frames"):
+        sender.republish(frames=3)
