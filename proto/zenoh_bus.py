@@ -188,12 +188,14 @@ class ZenohConfig:
 
 def log_zenoh_warnings() -> None:
     """Zenoh's own warnings (a link closed, a lease expired, a connect failing) into this
-    process's stderr, plain text (its log is a file), or what RUST_LOG asks for. Gossip is
-    off on purpose, so its warning about that is not one. Once per process; later calls
-    are no-ops."""
+    process's stderr, plain text (its log is a file), or what RUST_LOG asks for. Two are
+    expected and left out: gossip is off on purpose, and a peer opening before its
+    neighbours listen is what start-up looks like (open() waits for them). Once per
+    process; later calls are no-ops."""
     os.environ.setdefault("NO_COLOR", "1")
     with contextlib.suppress(Exception):  # a second initialisation raises
-        zenoh.init_log_from_env_or("warn,zenoh::net::routing::hat::peer=error")
+        zenoh.init_log_from_env_or("warn,zenoh::net::routing::hat::peer=error,"
+                                   "zenoh::net::runtime::orchestrator=error")
 
 
 class ZenohBus(Bus):
