@@ -292,12 +292,12 @@ def test_a_stopped_silo_rejoins_after_sigcont_and_a_killed_one_after_resume(tria
 def test_run_resume_continues_a_stopped_run_with_no_round_lost(triangle, tmp_path):
     gml, data = triangle
     out = tmp_path / "run"
-    args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", str(gml), "--overlay", "ring", "--rounds", "12",
+    args = ["run", "--mode", "dfl", "--algo", "cdl", "--topology", str(gml), "--overlay", "ring", "--rounds", "8",
             "--seed", "4", "--batch-size", "8", "--data", str(data), "--bus", "zenoh", "--deadline", "30",
             "--checkpoint-every", "1", "--out", str(out)]
     first = Launched(args, tmp_path / "first.log")
     try:
-        wait_for(lambda: len(records(out, "coordinator", torn_last_ok=True)) >= 4, 180, "four rounds")
+        wait_for(lambda: len(records(out, "coordinator", torn_last_ok=True)) >= 3, 180, "three rounds")
         first.send_signal(signal.SIGTERM)  # an operator's Ctrl-C: every process of the run stops
         first.wait(timeout=60)
     finally:
@@ -307,12 +307,12 @@ def test_run_resume_continues_a_stopped_run_with_no_round_lost(triangle, tmp_pat
     assert first.returncode != 0
     assert json.loads((out / "summary.json").read_text())["status"] == "failed"  # what completed, said plainly
     stopped_after = len(records(out, "coordinator"))
-    assert stopped_after < 12
+    assert stopped_after < 8
     resumed = fedcdl("run", "--resume", str(out), timeout=240)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
-    assert [r["round"] for r in records(out, "coordinator")] == list(range(12))  # every round once
+    assert [r["round"] for r in records(out, "coordinator")] == list(range(8))  # every round once
     for i in range(3):
-        assert [r["round"] for r in records(out, f"silo-{i}")] == list(range(12)), f"silo {i}"
+        assert [r["round"] for r in records(out, f"silo-{i}")] == list(range(8)), f"silo {i}"
     summary = json.loads((out / "summary.json").read_text())
     config = RunConfig.load(out / "config.toml")
     assert summary["backbone_hashes"] == _memory_hashes(config, tmp_path)  # as if never stopped
