@@ -353,6 +353,10 @@ class ZenohBus(Bus):
         return any(zenoh.KeyExpr(w).includes(zenoh.KeyExpr(key_expr)) for w in self._alive_watch)
 
     def token_arrivals(self, token_key: str) -> int:
+        with self._lock:  # a counted token is watched already: skip the key-expression check
+            count = self._arrivals.get(token_key)
+        if count is not None:
+            return count
         if not self._watched(token_key):
             self.watch_alive(token_key)
         with self._lock:
