@@ -28,6 +28,7 @@ from runtime.rundir import RunDir
 from runtime.session import exit_reason
 from runtime.settings import RunConfig
 from runtime.storage import atomic_write_json
+from runtime.slots import many_per_core, usable_cores
 
 GRACE_S = 5.0
 
@@ -85,9 +86,9 @@ def plan_resume(run_dir: RunDir, config: RunConfig) -> int:
 
 
 def big_run(config: RunConfig, cores: int | None = None) -> bool:
-    """Many more silos than cores (Exodus on a laptop): cap concurrent compute, fork the silos."""
-    cores = cores or os.cpu_count() or 1
-    return config.silos > max(16, 4 * cores)
+    """Many more silos than cores (Exodus on a laptop): cap concurrent compute, no shared-memory
+    pool per silo."""
+    return many_per_core(config.silos, cores)
 
 
 def fork_silos_wanted(config: RunConfig) -> bool:
@@ -239,10 +240,12 @@ def prepare(run_dir: RunDir, config: RunConfig) -> RunConfig:
         bus = dataclasses.replace(bus, base_port=free_port_range(config.silos + 1, bus.host))
     config = dataclasses.replace(config, bus=dataclasses.replace(bus, kind="zenoh")).validate()
     if big_run(config):
-        # many silos per core: N steps at a time, and no 64 MB Zenoh shared-memory pool in each of
-        # 80 processes (5 GB of /dev/shm for 1.26 MB messages over loopback)
+        # many silos per core: N steps at a time (peak memory N steps' working sets, not 80), and
+        # no 64 MB Zenoh shared-memory pool in each of 80 processes (5 GB of /dev/shm for 1.26 MB
+        # messages over loopback). Not for 11 silos on 2 cores: there the queue's tail idles a
+        # core for about what time-slicing costs (docs/PERFORMANCE.md section 7).
         if not config.max_concurrent_compute:
-            config = dataclasses.replace(config, max_concurrent_compute=os.cpu_count() or 1)
+            config = dataclasses.replace(config, max_concurrent_compute=usable_cores())
         config = dataclasses.replace(config, bus=dataclasses.replace(config.bus, shared_memory=False))
     run_dir.create()
     config.save(run_dir.config)

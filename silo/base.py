@@ -259,6 +259,9 @@ class SiloRole:
         else:
             with slots.hold():
                 record.t_queue = slots.waited_s
+                if slots.overrun:
+                    log.warning("%s: no compute slot freed in %.0f s (a hung holder?); round %d steps without one",
+                                self.name, slots.waited_s, round_k)
                 start = self.clock()
                 losses = self.learner.train_round(round_k)
                 record.t_train = self.clock() - start

@@ -90,7 +90,8 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
     if config.max_concurrent_compute:
         from runtime.slots import ComputeSlots
 
-        role.compute_slots = ComputeSlots(layout.root / "slots", config.max_concurrent_compute, preferred=silo_id)
+        role.compute_slots = ComputeSlots(layout.root / "slots", config.max_concurrent_compute, preferred=silo_id,
+                                          max_wait_s=config.bus.deadline_s)
     start_round = 0
     if resume:
         start_round = role.restore(layout.checkpoints(f"silo-{silo_id}"), layout.resume_round_limit(config.run_id))

@@ -23,6 +23,21 @@ def test_big_runs_are_exodus_on_a_laptop_not_gaia():
     assert not big_run(RunConfig(silos=11), cores=2) and not big_run(RunConfig(silos=79), cores=32)
 
 
+def test_a_launch_caps_concurrent_steps_at_the_cores_for_many_silos_per_core(tmp_path, monkeypatch):
+    """What the launcher writes into the run's config.toml (the silos read it from there)."""
+    import launch.launcher
+    import runtime.slots
+    from launch.launcher import prepare
+    from runtime.rundir import RunDir
+
+    for module in (runtime.slots, launch.launcher):
+        monkeypatch.setattr(module, "usable_cores", lambda: 2)
+    for silos, asked, written in [(79, 0, 2), (11, 0, 0), (79, 5, 5)]:
+        run_dir = RunDir(tmp_path / f"run-{silos}-{asked}")
+        prepare(run_dir, RunConfig(silos=silos, max_concurrent_compute=asked))
+        assert RunConfig.load(run_dir.config).max_concurrent_compute == written, (silos, asked)
+
+
 def test_silos_are_forked_on_linux_unless_exec_is_asked_for(monkeypatch):
     monkeypatch.delenv("FEDCDL_LAUNCH", raising=False)
     monkeypatch.setattr(sys, "platform", "linux")

@@ -86,6 +86,74 @@ def test_a_killed_holder_gives_its_slot_back(tmp_path: Path) -> None:
         pass
 
 
+def _hold_in_child(folder: Path, slots: int, me: int, log: Path, hold_s: float) -> subprocess.Popen:
+    """A process that holds one slot for ``hold_s`` once; 'in' is logged when it has it."""
+    code = textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {str(ROOT)!r})
+        from runtime.slots import ComputeSlots
+        cap = ComputeSlots({str(folder)!r}, {slots}, preferred={me})
+        with cap.hold():
+            open({str(log)!r}, "a").write("in {me}\\n")
+            time.sleep({hold_s})
+    """)
+    return subprocess.Popen([sys.executable, "-c", code])
+
+
+def _wait_for_lines(log: Path, n: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not (log.exists() and len(log.read_text().splitlines()) >= n):
+        assert time.monotonic() < deadline, log.read_text() if log.exists() else "no log"
+        time.sleep(0.02)
+
+
+@pytest.mark.timeout(60)
+def test_a_waiter_takes_whichever_slot_frees_first(tmp_path: Path) -> None:
+    """Slot 0 is held for a minute, slot 1 for a moment: a waiter whose preferred slot is 0
+    gets slot 1 when it frees, not after the minute (the old cap queued on its preferred slot)."""
+    folder, log = tmp_path / "slots", tmp_path / "held.log"
+    long = _hold_in_child(folder, 2, 0, log, 60)
+    _wait_for_lines(log, 1)
+    short = _hold_in_child(folder, 2, 0, log, 0.3)  # slot 0 taken: it gets slot 1
+    _wait_for_lines(log, 2)
+    try:
+        cap = ComputeSlots(folder, 2, preferred=0, release_memory=False)
+        start = time.monotonic()
+        with cap.hold():
+            took = time.monotonic() - start
+            assert not cap.overrun
+        assert short.wait(timeout=30) == 0
+        assert took < 20, f"waited {took:.1f} s for a slot freed after 0.3 s"
+        assert cap.waited_s > 0.05  # it did wait for the short holder
+    finally:
+        long.kill()
+        long.wait(timeout=10)
+
+
+@pytest.mark.timeout(60)
+def test_the_wait_for_a_slot_is_bounded(tmp_path: Path) -> None:
+    """A holder that never lets go (hung) costs the others max_wait_s, then they step without
+    a slot and say so (overrun), instead of stalling the run."""
+    folder, log = tmp_path / "slots", tmp_path / "held.log"
+    hung = _hold_in_child(folder, 1, 0, log, 60)
+    _wait_for_lines(log, 1)
+    try:
+        cap = ComputeSlots(folder, 1, release_memory=False, max_wait_s=0.5)
+        start = time.monotonic()
+        with cap.hold():
+            assert cap.overrun
+        assert 0.5 <= time.monotonic() - start < 10
+        # a second waiter queued behind the gate is bounded too
+        other = ComputeSlots(folder, 1, release_memory=False, max_wait_s=0.3)
+        with other.hold():
+            assert other.overrun
+    finally:
+        hung.kill()
+        hung.wait(timeout=10)
+    with cap.hold():  # the hung holder's death frees the slot
+        assert not cap.overrun
+
+
 def test_no_cap_is_a_no_op(tmp_path: Path) -> None:
     cap = ComputeSlots(tmp_path / "none", 0)
     with cap.hold():
