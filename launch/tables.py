@@ -544,44 +544,64 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
         ax.grid(alpha=0.3, axis="y")
         paths["per_silo"] = save_png(fig, out / f"{table.name}-{scale}-per_silo.png")
         plt.close(fig)
-    dial = dial_series(table, found)
-    if dial:
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for label, points in dial.items():
-            hs = [h for h, _, _, _ in points]
-            ax.errorbar(hs, [m for _, m, _, _ in points], yerr=[sd for _, _, sd, _ in points], marker="o",
-                        capsize=3, label=label)
+    panels = dial_panels(table, found)
+    if panels:
         constant = next((e for e in table_rows(table, scale, seeds, out) if e["method"] == "Constant"
                          and e["rmse_mean"] is not None), None)
-        if constant is not None:
-            ax.axhline(constant["rmse_mean"], color="grey", linestyle=":", label="Constant")
-        ax.set_xlabel("heterogeneity H (0: frames dealt IID; 1: the strongest preset)")
-        ax.set_ylabel("RMSE, whole test set (mean ± std over seeds)")
-        ax.set_title(f"{table.title} — {scale}: RMSE against the dial", fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ncols = min(2, len(panels))
+        nrows = -(-len(panels) // ncols)
+        fig, axes = plt.subplots(nrows, ncols, figsize=(6.5 * ncols, 4.2 * nrows), sharey=True, squeeze=False)
+        for ax, (scheme, series) in zip(axes.flat, panels.items()):
+            for method, points in series.items():
+                counts = [n for *_, n in points]
+                label = method if set(counts) == {len(seeds)} else \
+                    f"{method} (seeds at each H: {'/'.join(map(str, counts))})"
+                ax.errorbar([h for h, *_ in points], [m for _, m, _, _ in points],
+                            yerr=[sd for _, _, sd, _ in points], marker="o", capsize=3, label=label)
+            if constant is not None:
+                ax.axhline(constant["rmse_mean"], color="grey", linestyle=":", label="Constant")
+            ax.set_title(scheme, fontsize=9)
+            ax.set_xlabel("heterogeneity H (0: frames dealt IID; 1: the strongest preset)", fontsize=8)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=6)
+        for ax in axes[:, 0]:
+            ax.set_ylabel("RMSE, whole test set (mean ± std over seeds)", fontsize=8)
+        for ax in list(axes.flat)[len(panels):]:
+            ax.set_visible(False)
+        fig.suptitle(f"{table.title} — {scale}: RMSE against the dial, one panel per scheme "
+                     f"(seeds {', '.join(map(str, seeds))})", fontsize=9)
+        fig.tight_layout(rect=(0, 0, 1, 0.97))
         paths["dial"] = save_png(fig, out / f"{table.name}-{scale}-dial.png")
         plt.close(fig)
     return paths
 
 
-def dial_series(table: Table, found: dict[str, list[dict]]) -> dict[str, list[tuple[float, float, float, int]]]:
-    """Rows that differ only in heterogeneity, as one series each: label -> [(H, mean RMSE, std
-    over seeds, seeds)] sorted by H. Empty unless some series has two or more H values."""
+def dial_panels(table: Table, found: dict[str, list[dict]]) -> dict[str, dict[str, list[tuple[float, float, float, int]]]]:
+    """Rows that differ only in heterogeneity, as one series each, grouped by their scheme with H
+    left out: scheme -> method -> [(H, mean RMSE, std over seeds, seeds)] sorted by H. Only
+    series with two or more H values."""
     groups: dict[tuple, dict[str, Any]] = {}
     for row in table.rows:
         summaries = found.get(row.name, [])
         if row.is_baseline or row.heterogeneity is None or not summaries:
             continue
         key = (row.method, row.data, tuple(sorted((k, repr(v)) for k, v in row.settings.items())))
-        label = f"{row.method}, " + re.sub(r",?\s*H\s*=\s*[0-9.]+", "", row.scheme).strip(" ,")
+        scheme = re.sub(r",?\s*H\s*=\s*[0-9.]+", "", row.scheme).strip(" ,")
         mean, std = _mean_std([s.get("rmse") for s in summaries])
         if mean is not None:
-            groups.setdefault(key, {"label": label, "points": []})["points"].append(
+            groups.setdefault(key, {"scheme": scheme, "method": row.method, "points": []})["points"].append(
                 (row.heterogeneity, mean, std, len(summaries)))
-    return {g["label"]: sorted(g["points"]) for g in groups.values() if len(g["points"]) >= 2}
+    panels: dict[str, dict[str, list]] = {}
+    for g in groups.values():
+        if len(g["points"]) >= 2:
+            panels.setdefault(g["scheme"], {})[g["method"]] = sorted(g["points"])
+    return panels
 
 
+def dial_series(table: Table, found: dict[str, list[dict]]) -> dict[str, list[tuple[float, float, float, int]]]:
+    """The dial's series flat: "method, scheme without H" -> points (see ``dial_panels``)."""
+    return {f"{method}, {scheme}": points for scheme, series in dial_panels(table, found).items()
+            for method, points in series.items()}
 
 
 def parse_seeds(text: str) -> list[int]:

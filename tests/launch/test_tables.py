@@ -277,7 +277,7 @@ def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
 
 def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
     """The damage table's plot: one line per (method, settings) across H, mean ± std over seeds."""
-    from launch.tables import dial_series
+    from launch.tables import dial_panels, dial_series
 
     table = load_table("experiments/noniid.toml")
     rmse = {"dfl": {0.0: [0.14, 0.15, 0.13], 0.5: [0.15, 0.15], 1.0: [0.22, 0.23, 0.24]},
@@ -294,4 +294,8 @@ def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
     assert [h for h, *_ in dfl] == [0.0, 0.5, 1.0] and [n for *_, n in dfl] == [3, 2, 3]
     assert dfl[0][1] == pytest.approx(0.14) and dfl[0][2] == pytest.approx(np.std([0.14, 0.15, 0.13]))
     assert [h for h, *_ in series["FedAvg, SFL, u = 5"]] == [0.0, 1.0]
+    panels = dial_panels(table, found)  # the plot: one panel per scheme, one line per method in it
+    assert {scheme: list(methods) for scheme, methods in panels.items()} == \
+        {"DFL ring, u = 5": ["DroNet"], "SFL, u = 5": ["FedAvg"]}
+    assert panels["DFL ring, u = 5"]["DroNet"] == dfl
     assert dial_series(table, {name: v for name, v in found.items() if "h1" not in name and "h0.5" not in name}) == {}
