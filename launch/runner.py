@@ -8,7 +8,6 @@ the method registries, and executed over the bus they name.
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -25,8 +24,10 @@ DEFAULT_PRESET = "small"
 
 
 def new_run_id(config: RunConfig) -> str:
-    network = re.sub(r"[^A-Za-z0-9_.-]", "_", Path(config.topology).stem)
-    return f"{config.mode}-{config.algo}-{config.model}-{network}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    from launch.data import topology_slug
+
+    return (f"{config.mode}-{config.algo}-{config.model}-{topology_slug(config.topology)}-s{config.seed}-"
+            f"{time.strftime('%Y%m%d-%H%M%S')}")
 
 
 def resolve(config: RunConfig, *, run_id: str | None = None, image_size: int | None = None,

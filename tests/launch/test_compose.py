@@ -100,6 +100,10 @@ def test_a_random_or_file_topology_gets_a_project_name_and_run_id_compose_accept
     from launch.data import topology_slug
 
     assert topology_slug("random:200:7") == "random-200-7" and topology_slug("/srv/nets/Campus.gml") == "campus"
+    from launch.runner import new_run_id  # `fedcdl run`'s ids name the topology the same way
+    from runtime.settings import RunConfig
+
+    assert new_run_id(RunConfig(topology="/srv/nets/Campus.gml", seed=3)).startswith("dfl-cdl-dronet-campus-s3-")
     spec = compose.ComposeSpec(topology="random:3", settings=(("overlay", "ring"),))
     document = compose.compose_file(spec)
     assert document["name"] == "fedcdl-random-3" and spec.run_id == "dfl-cdl-dronet-random-3-ring-s0"
