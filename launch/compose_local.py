@@ -232,7 +232,7 @@ def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), wo
     Where forking is wanted (Linux; FEDCDL_LAUNCH) each `fedcdl` service (router, prepare,
     coordinator, silos) is forked from one warm interpreter (:mod:`launch.warm`) instead of
     exec'd; other services are always exec'd."""
-    from launch.launcher import Children, forking_wanted
+    from launch.launcher import Children, forking_wanted, fresh_log
     from launch.warm import WarmFedcdl
     from runtime.storage import atomic_write_json
 
@@ -287,13 +287,10 @@ def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), wo
             started_now = False
             for service in plan:
                 if service.name not in children.procs and _ready(service, by_name, children, state):
-                    if service.log.parent == (run_dir / "logs" if run_dir else None):
-                        service.log.parent.mkdir(parents=True, exist_ok=True)
                     env = {**base_env, **service.env}
                     if warm is not None and service.argv[:len(FEDCDL)] == FEDCDL:
-                        service.log.parent.mkdir(parents=True, exist_ok=True)
-                        service.log.write_bytes(b"")
-                        children.adopt(service.name, warm.start(service.argv[len(FEDCDL):], service.log, env=env))
+                        children.adopt(service.name,
+                                       warm.start(service.argv[len(FEDCDL):], fresh_log(service.log), env=env))
                     else:
                         children.start(service.name, service.argv, service.log, env)
                     started_now = True

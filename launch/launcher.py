@@ -142,6 +142,13 @@ class ForkedChild:
             self.send_signal(signal.SIGKILL)
 
 
+def fresh_log(path: Path) -> Path:
+    """``path`` made empty (its folder created): a process's log starts with its start."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"")
+    return path
+
+
 class Children:
     """The processes of one run, by name (``coordinator``, ``silo-<i>``)."""
 
@@ -149,10 +156,13 @@ class Children:
         self.procs: dict[str, subprocess.Popen] = {}
         self._logs: list[Any] = []
 
-    def start(self, name: str, cmd: list[str], log_path: Path, env: dict[str, str]) -> subprocess.Popen:
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        log = open(log_path, "wb")
+    def _log(self, path: Path) -> Any:
+        log = open(fresh_log(path), "ab")
         self._logs.append(log)
+        return log
+
+    def start(self, name: str, cmd: list[str], log_path: Path, env: dict[str, str]) -> subprocess.Popen:
+        log = self._log(log_path)
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 env=env, preexec_fn=die_with_parent)
         self.procs[name] = proc
@@ -170,9 +180,7 @@ class Children:
         process; returns once all are forked."""
         import threading
 
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        log = open(log_path, "wb")
-        self._logs.append(log)
+        log = self._log(log_path)
         cmd = [sys.executable, "-m", "launch.forkserver", "--run-dir", str(run_dir),
                "--ids", ",".join(map(str, ids)), "--log-suffix", suffix] + (["--resume"] if resume else []) + \
             (["--coordinator"] if coordinator else [])
