@@ -193,7 +193,7 @@ def run_id_for(table: Table, row: Row, scale: str, seed: int) -> str:
 def row_config(table: Table, row: Row, scale: str, seed: int, data: str | Path) -> RunConfig:
     """The RunConfig of one row at one scale and seed, validated (the error names the row)."""
     from launch.data import topology_silos
-    from silo.roles import check_methods
+    from silo.catalog import check_methods
 
     if row.is_baseline:
         raise TableError(f"row {row.name}: a {row.baseline} baseline has no run")

@@ -5,7 +5,7 @@ writes it, ``fedcdl silo`` and ``fedcdl coordinator`` load it. The dataclass def
 are the only defaults of a run: command-line flags, experiment tables and compose files
 start from them (or from a config file) and change only what they were given, through
 :meth:`RunConfig.with_overrides`. Which algorithm, model and codec names exist is the
-registries' business (``silo.roles.check_methods``), not this file's.
+catalog's business (``silo.catalog.check_methods``), not this file's.
 """
 
 from __future__ import annotations

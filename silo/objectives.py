@@ -31,12 +31,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from runtime.settings import ConfigError
 
 from silo import drift, optim
 from silo.cdl import (BetaSchedule, PairViews, cdl_losses, cdl_terms, random_projection, regression_loss,
                       residual_variance)
-from silo.models import MODELS
 
 
 class LocalLearner(Protocol):
@@ -80,10 +78,6 @@ class Objective:
         """Whether the sub-network (if any) has an optimiser of its own."""
         return cls.siamese
 
-    @classmethod
-    def check_config(cls, config: Any) -> None:
-        """Refuse, with one line, settings this objective cannot run (checked in the launcher)."""
-
     def checkpoint_state(self, learner: LocalLearner) -> tuple[dict[str, torch.Tensor], dict]:
         """State beyond the learner's (tensors, JSON meta) needed to continue bit-identically."""
         return {}, {}
@@ -96,7 +90,6 @@ class Objective:
     # named ``<extra_state>/<parameter>``, in the same signed message; the roles put them in and take
     # them out (silo/exchange.py), the wire only sees more tensors of declared names and shapes.
     extra_state: ClassVar[str] = ""          # name prefix of the extra tensors; "": none
-    modes: ClassVar[tuple[str, ...]] = ("cll", "sfl", "dfl")  # the run modes the objective makes sense in
     server_rule: ClassVar[type | None] = None  # SFL: the server's half of the extra state (silo/drift.py)
 
     @classmethod
@@ -178,11 +171,6 @@ class Cdl(Objective):
     @classmethod
     def trains_sub_network(cls, train_cfg):
         return train_cfg.cdl_sub != "snapshot"
-
-    @classmethod
-    def check_config(cls, config):
-        if config.train.cdl_on != "output":
-            require_representation(config.model, f"[train] cdl_on = {config.train.cdl_on!r}")
 
     # -- what H reads -----------------------------------------------------------------------
     def _views(self, learner, module, images) -> tuple[torch.Tensor, torch.Tensor]:
@@ -277,10 +265,6 @@ class Moon(Objective):
         self.round_start: nn.Module | None = None
         self.previous: nn.Module | None = None
 
-    @classmethod
-    def check_config(cls, config):
-        require_representation(config.model, "[run] algo = 'moon'")
-
     def begin_round(self, learner, round_k):
         self.round_start = frozen_copy(learner.backbone)
 
@@ -321,14 +305,6 @@ class Moon(Objective):
                                  f"{len(wanted)} tensors")
             self.previous = frozen_copy(learner.backbone)
             self.previous.load_state_dict(state)
-
-
-def require_representation(model: str, why: str) -> None:
-    """Refuse a model whose head reads no feature vector we can take (one line)."""
-    if not hasattr(MODELS.get(model), "forward_with_representation"):
-        have = sorted(name for name, cls in MODELS.items() if hasattr(cls, "forward_with_representation"))
-        raise ConfigError(f"{why} needs the features before the head; model {model!r} does not expose them "
-                          f"(models that do: {', '.join(have)})")
 
 
 def frozen_copy(module: nn.Module) -> nn.Module:
@@ -433,7 +409,6 @@ class Scaffold(_DriftCorrected):
     c_i+ = c_i - c + (x - y_i) / (K lr) (option II); the update carries delta c_i = c_i+ - c_i."""
 
     name = "scaffold"
-    modes = ("sfl",)
     extra_state = drift.CONTROL
     server_rule = drift.ScaffoldServer
 
@@ -477,7 +452,6 @@ class GradientTracking(_DriftCorrected):
     message carries y_i + g_i^new - g_i^old, and the role hands back its mix by row i of A(k)."""
 
     name = "tracking"
-    modes = ("dfl",)
     extra_state = drift.TRACKER
 
     def __init__(self, learner):

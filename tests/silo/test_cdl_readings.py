@@ -13,7 +13,7 @@ from runtime.checkpoint import load_latest, save_checkpoint
 from runtime.settings import ConfigError, RunConfig
 from silo.cdl import (PairViews, cdl_terms, cdl_weights, divergence, gaussian_divergence, random_projection,
                       regression_loss, residual_variance, softmax_kl)
-from silo.roles import check_methods
+from silo.catalog import check_methods
 
 from learner_support import same_state as _same, small_learner, state_copy as _state
 

@@ -11,7 +11,7 @@ import torch
 from runtime.checkpoint import load_latest, save_checkpoint
 from runtime.settings import ConfigError, RunConfig
 from silo.objectives import OBJECTIVES, moon_contrastive
-from silo.roles import check_methods
+from silo.catalog import check_methods
 
 from learner_support import same_state as _same, small_learner, state_copy as _state
 
