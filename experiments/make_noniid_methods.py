@@ -45,7 +45,7 @@ rounds = 6
 batch_size = 8
 eval_every = 3
 
-[scale.small]          # the scale: a 2-core laptop, ~2 CPU-minutes a run at u = 1
+[scale.small]          # the scale: one core a run, u = 1: ~1 min (DroNet) to ~2.5 (CDL); u = 5: ~4.5 to ~8
 data_preset = "small"
 image_size = 64
 rounds = 100
