@@ -491,43 +491,53 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
 
     found = summaries_of(table, scale, seeds, out)
     paths: dict[str, Path] = {}
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    drawn, every_value = 0, []
-    for row in table.rows:
-        curves = [s.get("rmse_curve") or [] for s in found.get(row.name, [])]
-        curves = [c for c in curves if c]
-        if not curves:
-            continue
-        rounds = [r for r, _ in curves[0]]
-        values = np.asarray([[v for _, v in c] for c in curves if len(c) == len(rounds)], dtype=np.float64)
-        mean = values.mean(axis=0)
-        every_value.extend(mean.tolist())
-        # x: SGD steps over all silos (a CLL round is silos x u steps too), so rows with other
-        # round budgets (FedProx's u = 5, the big CLL models) sit on one axis
-        first = found[row.name][0]
-        per_round = int(first.get("local_steps") or 1) * int(first.get("silos") or 1)
-        steps = [(r + 1) * per_round for r in rounds]
-        line, = ax.plot(steps, mean, marker=".", linestyle="-" if drawn < 10 else "--",
-                        label=f"{row.method} ({row.scheme})")
-        if len(values) > 1:
-            ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.15)
-        finals = [s.get("rmse") for s in found[row.name] if s.get("rmse") is not None]
-        if finals and first.get("curve_frames") not in (None, first.get("test_frames")):
-            ax.plot([steps[-1]], [float(np.mean(finals))], marker="*", markersize=10, linestyle="none",
-                    color=line.get_color())
-            every_value.append(float(np.mean(finals)))
-        drawn += 1
-    if drawn:
+    series = convergence_series(table, found)
+    if series:
+        every_value = [v for line in series for v in line["mean"]] + \
+            [line["final"] for line in series if line["final"] is not None]
         # an untrained model's first evaluation can be far off: keep the y range on the curves' bulk
         low, high = float(np.min(every_value)), float(np.percentile(every_value, 90))
-        ax.set_ylim(max(0.0, low * 0.9), max(high * 1.25, low * 1.1))
-        ax.set_xlabel("SGD steps, all silos together (rounds x u x silos)")
-        ax.set_ylabel("RMSE on a fixed test subset (* whole test set, final)")
-        ax.set_title(f"{table.title} — {scale}: convergence (mean over seeds, band = min..max)", fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=2)
+        if len(series) <= ONE_AXIS_SERIES:
+            panels = {"": series}
+        else:  # one panel per scheme (H left out), a colour per method, H = 0 solid, H > 0 dashed
+            panels = {}
+            for line in series:
+                panels.setdefault(without_h(line["row"].scheme), []).append(line)
+        ncols = min(2, len(panels))
+        nrows = -(-len(panels) // ncols)
+        fig, axes = plt.subplots(nrows, ncols, figsize=(8 if len(panels) == 1 else 6.5 * ncols, 4.5 * nrows),
+                                 sharey=True, squeeze=False)
+        for ax, (scheme, lines) in zip(axes.flat, panels.items()):
+            colours: dict[str, Any] = {}
+            for k, line in enumerate(lines):
+                row = line["row"]
+                if scheme:  # a method keeps its colour across H; the legend names it once
+                    label = "_nolegend_" if row.method in colours else row.method
+                    colour = colours.setdefault(row.method, PALETTE[len(colours) % len(PALETTE)])
+                    style = "-" if not row.heterogeneity else "--"
+                else:
+                    colour, style, label = f"C{k % 10}", "-" if k < 10 else "--", f"{row.method} ({row.scheme})"
+                ax.plot(line["steps"], line["mean"], marker=".", linestyle=style, color=colour, label=label)
+                if len(line["values"]) > 1:
+                    ax.fill_between(line["steps"], line["values"].min(axis=0), line["values"].max(axis=0),
+                                    color=colour, alpha=0.15)
+                if line["final"] is not None:
+                    ax.plot([line["steps"][-1]], [line["final"]], marker="*", markersize=10, linestyle="none",
+                            color=colour)
+            ax.set_ylim(max(0.0, low * 0.9), max(high * 1.25, low * 1.1))
+            ax.set_xlabel("SGD steps, all silos together (rounds x u x silos)", fontsize=8)
+            if scheme:
+                ax.set_title(f"{scheme} (solid: H = 0, dashed: H > 0)", fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=6 if scheme else 7, ncol=1 if scheme else 2)
+        for ax in axes[:, 0]:
+            ax.set_ylabel("RMSE on a fixed test subset (* whole test set, final)", fontsize=8)
+        for ax in list(axes.flat)[len(panels):]:
+            ax.set_visible(False)
+        fig.suptitle(f"{table.title} — {scale}: convergence (mean over seeds, band = min..max)", fontsize=9)
+        fig.tight_layout(rect=(0, 0, 1, 0.97))
         paths["convergence"] = save_png(fig, out / f"{table.name}-{scale}-convergence.png")
-    plt.close(fig)
+        plt.close(fig)
     labels, data = [], []
     for row in table.rows:
         per_silo = [v for s in found.get(row.name, []) for v in (s.get("per_silo_rmse") or [])
@@ -576,6 +586,38 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
     return paths
 
 
+ONE_AXIS_SERIES = 12  # a convergence plot with more lines than this gets one panel per scheme
+PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
+           "#17becf", "#000000", "#a6761d"]  # tab10, then black and brown: 12 methods in a panel
+
+
+def without_h(scheme: str) -> str:
+    """A row's scheme with its heterogeneity left out: "DFL ring, H = 1, u = 5" -> "DFL ring, u = 5"."""
+    return re.sub(r",?\s*H\s*=\s*[0-9.]+", "", scheme).strip(" ,")
+
+
+def convergence_series(table: Table, found: dict[str, list[dict]]) -> list[dict[str, Any]]:
+    """One learning curve per row with runs: its row, x (SGD steps over all silos), the mean
+    over seeds, every seed's values, and the final whole-test-set RMSE where the curve points
+    were scored on a subset (None otherwise)."""
+    series = []
+    for row in table.rows:
+        curves = [c for c in (s.get("rmse_curve") or [] for s in found.get(row.name, [])) if c]
+        if not curves:
+            continue
+        rounds = [r for r, _ in curves[0]]
+        values = np.asarray([[v for _, v in c] for c in curves if len(c) == len(rounds)], dtype=np.float64)
+        # x: SGD steps over all silos (a CLL round is silos x u steps too), so rows with other
+        # round budgets (FedProx's u = 5, the big CLL models) sit on one axis
+        first = found[row.name][0]
+        per_round = int(first.get("local_steps") or 1) * int(first.get("silos") or 1)
+        finals = [s.get("rmse") for s in found[row.name] if s.get("rmse") is not None]
+        subset = first.get("curve_frames") not in (None, first.get("test_frames"))
+        series.append({"row": row, "steps": [(r + 1) * per_round for r in rounds], "mean": values.mean(axis=0),
+                       "values": values, "final": float(np.mean(finals)) if finals and subset else None})
+    return series
+
+
 def dial_panels(table: Table, found: dict[str, list[dict]]) -> dict[str, dict[str, list[tuple[float, float, float, int]]]]:
     """Rows that differ only in heterogeneity, as one series each, grouped by their scheme with H
     left out: scheme -> method -> [(H, mean RMSE, std over seeds, seeds)] sorted by H. Only
@@ -586,7 +628,7 @@ def dial_panels(table: Table, found: dict[str, list[dict]]) -> dict[str, dict[st
         if row.is_baseline or row.heterogeneity is None or not summaries:
             continue
         key = (row.method, row.data, tuple(sorted((k, repr(v)) for k, v in row.settings.items())))
-        scheme = re.sub(r",?\s*H\s*=\s*[0-9.]+", "", row.scheme).strip(" ,")
+        scheme = without_h(row.scheme)
         mean, std = _mean_std([s.get("rmse") for s in summaries])
         if mean is not None:
             groups.setdefault(key, {"scheme": scheme, "method": row.method, "points": []})["points"].append(

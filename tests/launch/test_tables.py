@@ -299,3 +299,21 @@ def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
         {"DFL ring, u = 5": ["DroNet"], "SFL, u = 5": ["FedAvg"]}
     assert panels["DFL ring, u = 5"]["DroNet"] == dfl
     assert dial_series(table, {name: v for name, v in found.items() if "h1" not in name and "h0.5" not in name}) == {}
+
+
+def test_learning_curves_sit_on_one_step_axis_and_panel_by_scheme(tmp_path):
+    """x is SGD steps over all silos (u = 5 rows end 5x further than u = 1); a scheme's panel
+    name leaves H out, so a method's H = 0 and H = 1 curves share one panel."""
+    from launch.tables import convergence_series, without_h
+
+    assert without_h("DFL ring, H = 1, u = 5") == "DFL ring, u = 5" and without_h("SFL, H = 0.5") == "SFL"
+    table = load_table("experiments/noniid_methods.toml")
+    found = {}
+    for name, u in (("dronet-h0-u1", 1), ("dronet-h1-u5", 5)):
+        found[name] = [{"rmse": 0.2 + k / 100, "rmse_curve": [[0, 0.3], [9, 0.2 + k / 100]], "local_steps": u,
+                        "silos": 11, "curve_frames": 256, "test_frames": 1100} for k in range(3)]
+    series = {line["row"].name: line for line in convergence_series(table, found)}
+    assert set(series) == {"dronet-h0-u1", "dronet-h1-u5"}
+    assert series["dronet-h0-u1"]["steps"] == [11, 110] and series["dronet-h1-u5"]["steps"] == [55, 550]
+    assert series["dronet-h1-u5"]["values"].shape == (3, 2)
+    assert series["dronet-h1-u5"]["final"] == pytest.approx(0.21)  # whole-test-set RMSE, curve on a subset
