@@ -562,12 +562,13 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
         nrows = -(-len(panels) // ncols)
         fig, axes = plt.subplots(nrows, ncols, figsize=(6.5 * ncols, 4.2 * nrows), sharey=True, squeeze=False)
         for ax, (scheme, series) in zip(axes.flat, panels.items()):
-            for method, points in series.items():
+            for k, (method, points) in enumerate(series.items()):
                 counts = [n for *_, n in points]
                 label = method if set(counts) == {len(seeds)} else \
                     f"{method} (seeds at each H: {'/'.join(map(str, counts))})"
                 ax.errorbar([h for h, *_ in points], [m for _, m, _, _ in points],
-                            yerr=[sd for _, _, sd, _ in points], marker="o", capsize=3, label=label)
+                            yerr=[sd for _, _, sd, _ in points], marker="o", capsize=3, label=label,
+                            color=PALETTE[k % len(PALETTE)])
             if constant is not None:
                 ax.axhline(constant["rmse_mean"], color="grey", linestyle=":", label="Constant")
             ax.set_title(scheme, fontsize=9)
