@@ -503,10 +503,7 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
             panels = {}
             for line in series:
                 panels.setdefault(without_h(line["row"].scheme), []).append(line)
-        ncols = min(2, len(panels))
-        nrows = -(-len(panels) // ncols)
-        fig, axes = plt.subplots(nrows, ncols, figsize=(8 if len(panels) == 1 else 6.5 * ncols, 4.5 * nrows),
-                                 sharey=True, squeeze=False)
+        fig, axes = panel_grid(plt, len(panels), (6.5, 4.5), alone=(8, 4.5))
         for ax, (scheme, lines) in zip(axes.flat, panels.items()):
             colours: dict[str, Any] = {}
             for k, line in enumerate(lines):
@@ -530,14 +527,9 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
                 ax.set_title(f"{scheme} (solid: H = 0, dashed: H > 0)", fontsize=9)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6 if scheme else 7, ncol=1 if scheme else 2)
-        for ax in axes[:, 0]:
-            ax.set_ylabel("RMSE on a fixed test subset (* whole test set, final)", fontsize=8)
-        for ax in list(axes.flat)[len(panels):]:
-            ax.set_visible(False)
-        fig.suptitle(f"{table.title} — {scale}: convergence (mean over seeds, band = min..max)", fontsize=9)
-        fig.tight_layout(rect=(0, 0, 1, 0.97))
-        paths["convergence"] = save_png(fig, out / f"{table.name}-{scale}-convergence.png")
-        plt.close(fig)
+        paths["convergence"] = finish_grid(plt, fig, axes, "RMSE on a fixed test subset (* whole test set, final)",
+                                           f"{table.title} — {scale}: convergence (mean over seeds, band = min..max)",
+                                           out / f"{table.name}-{scale}-convergence.png")
     labels, data = [], []
     for row in table.rows:
         per_silo = [v for s in found.get(row.name, []) for v in (s.get("per_silo_rmse") or [])
@@ -558,9 +550,7 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
     if panels:
         constant = next((e for e in table_rows(table, scale, seeds, out) if e["method"] == "Constant"
                          and e["rmse_mean"] is not None), None)
-        ncols = min(2, len(panels))
-        nrows = -(-len(panels) // ncols)
-        fig, axes = plt.subplots(nrows, ncols, figsize=(6.5 * ncols, 4.2 * nrows), sharey=True, squeeze=False)
+        fig, axes = panel_grid(plt, len(panels), (6.5, 4.2))
         for ax, (scheme, series) in zip(axes.flat, panels.items()):
             for k, (method, points) in enumerate(series.items()):
                 counts = [n for *_, n in points]
@@ -575,16 +565,33 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
             ax.set_xlabel("heterogeneity H (0: frames dealt IID; 1: the strongest preset)", fontsize=8)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6)
-        for ax in axes[:, 0]:
-            ax.set_ylabel("RMSE, whole test set (mean ± std over seeds)", fontsize=8)
-        for ax in list(axes.flat)[len(panels):]:
-            ax.set_visible(False)
-        fig.suptitle(f"{table.title} — {scale}: RMSE against the dial, one panel per scheme "
-                     f"(seeds {', '.join(map(str, seeds))})", fontsize=9)
-        fig.tight_layout(rect=(0, 0, 1, 0.97))
-        paths["dial"] = save_png(fig, out / f"{table.name}-{scale}-dial.png")
-        plt.close(fig)
+        paths["dial"] = finish_grid(plt, fig, axes, "RMSE, whole test set (mean ± std over seeds)",
+                                    f"{table.title} — {scale}: RMSE against the dial, one panel per scheme "
+                                    f"(seeds {', '.join(map(str, seeds))})", out / f"{table.name}-{scale}-dial.png")
     return paths
+
+
+def panel_grid(plt: Any, panels: int, size: tuple[float, float], alone: tuple[float, float] | None = None):
+    """Axes for ``panels`` panels, two a row, sharing y (the spare one hidden); ``size`` is one
+    panel's, ``alone`` the figure's when there is a single panel."""
+    ncols = min(2, panels)
+    nrows = -(-panels // ncols)
+    figsize = alone if panels == 1 and alone else (size[0] * ncols, size[1] * nrows)
+    fig, axes = plt.subplots(nrows, ncols, figsize=figsize, sharey=True, squeeze=False)
+    for ax in list(axes.flat)[panels:]:
+        ax.set_visible(False)
+    return fig, axes
+
+
+def finish_grid(plt: Any, fig: Any, axes: Any, ylabel: str, title: str, path: Path) -> Path:
+    """The grid's y label, title and layout, saved to ``path`` (returned) and closed."""
+    for ax in axes[:, 0]:
+        ax.set_ylabel(ylabel, fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    saved = save_png(fig, path)
+    plt.close(fig)
+    return saved
 
 
 ONE_AXIS_SERIES = 12  # a convergence plot with more lines than this gets one panel per scheme
@@ -639,12 +646,6 @@ def dial_panels(table: Table, found: dict[str, list[dict]]) -> dict[str, dict[st
         if len(g["points"]) >= 2:
             panels.setdefault(g["scheme"], {})[g["method"]] = sorted(g["points"])
     return panels
-
-
-def dial_series(table: Table, found: dict[str, list[dict]]) -> dict[str, list[tuple[float, float, float, int]]]:
-    """The dial's series flat: "method, scheme without H" -> points (see ``dial_panels``)."""
-    return {f"{method}, {scheme}": points for scheme, series in dial_panels(table, found).items()
-            for method, points in series.items()}
 
 
 def parse_seeds(text: str) -> list[int]:

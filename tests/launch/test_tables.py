@@ -277,7 +277,7 @@ def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
 
 def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
     """The damage table's plot: one line per (method, settings) across H, mean ± std over seeds."""
-    from launch.tables import dial_panels, dial_series
+    from launch.tables import dial_panels
 
     table = load_table("experiments/noniid.toml")
     rmse = {"dfl": {0.0: [0.14, 0.15, 0.13], 0.5: [0.15, 0.15], 1.0: [0.22, 0.23, 0.24]},
@@ -288,7 +288,8 @@ def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
             continue
         values = rmse[row.name.split("-")[0]].get(row.heterogeneity, [])
         found[row.name] = [{"rmse": v, "rmse_curve": [[0, v]], "per_silo_rmse": [v]} for v in values]
-    series = dial_series(table, found)
+    series = {f"{method}, {scheme}": points for scheme, methods in dial_panels(table, found).items()
+              for method, points in methods.items()}
     assert set(series) == {"DroNet, DFL ring, u = 5", "FedAvg, SFL, u = 5"}
     dfl = series["DroNet, DFL ring, u = 5"]
     assert [h for h, *_ in dfl] == [0.0, 0.5, 1.0] and [n for *_, n in dfl] == [3, 2, 3]
@@ -298,7 +299,7 @@ def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
     assert {scheme: list(methods) for scheme, methods in panels.items()} == \
         {"DFL ring, u = 5": ["DroNet"], "SFL, u = 5": ["FedAvg"]}
     assert panels["DFL ring, u = 5"]["DroNet"] == dfl
-    assert dial_series(table, {name: v for name, v in found.items() if "h1" not in name and "h0.5" not in name}) == {}
+    assert dial_panels(table, {name: v for name, v in found.items() if "h1" not in name and "h0.5" not in name}) == {}
 
 
 def test_learning_curves_sit_on_one_step_axis_and_panel_by_scheme(tmp_path):
