@@ -73,8 +73,8 @@ class ComputeSlots:
     """``with slots.hold(): ...`` runs the body while holding one of ``slots`` lock files.
 
     A waiter takes whichever slot frees first: the waiters queue on one gate lock, and the one
-    holding the gate polls the slots every ``poll_s`` (a slot's ``flock`` cannot be waited on
-    together with the others). ``max_wait_s`` bounds the wait: past it the body runs without a
+    holding the gate polls the slots every ``poll_s``, the others the gate every 10 ``poll_s``
+    (a slot's ``flock`` cannot be waited on together with the others). ``max_wait_s`` bounds the wait: past it the body runs without a
     slot (the cap is advisory; a hung holder must not stall every other silo), and
     ``overrun`` says so. ``release_memory`` frees the step's activations after each hold, so
     that 79 silos hold N steps' memory, not 79."""
@@ -145,14 +145,14 @@ class ComputeSlots:
         if give_up is None:
             fcntl.flock(self._gate, fcntl.LOCK_EX)  # releases the GIL while it waits
             return True
-        while True:  # bounded: poll the gate too (the waiters behind it sleep, one polls)
-            try:
+        while True:  # bounded: poll the gate too, but 10x less often than the gate's holder polls
+            try:     # the slots (77 Exodus waiters at 1 ms would be 77k wake-ups a second)
                 fcntl.flock(self._gate, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 return True
             except BlockingIOError:
                 if time.monotonic() >= give_up:
                     return False
-                time.sleep(self.poll_s)
+                time.sleep(10 * self.poll_s)
 
     def release(self, index: int) -> None:
         fcntl.flock(self._fds[index], fcntl.LOCK_UN)
