@@ -346,10 +346,11 @@ def stale_reason(run_dir: Path, wanted: RunConfig) -> str | None:
 # --------------------------------------------------------------------------- the written table
 
 def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
+    """Mean and sample std (n - 1) of the finite values; one value has spread 0."""
     clean = [float(v) for v in values if v is not None and math.isfinite(float(v))]
     if not clean:
         return None, None
-    return float(np.mean(clean)), float(np.std(clean))
+    return float(np.mean(clean)), float(np.std(clean, ddof=1)) if len(clean) > 1 else 0.0
 
 
 def _pm(mean: float | None, std: float | None, n: int, digits: int = 4) -> str:
@@ -449,7 +450,7 @@ def write_table(table: Table, scale: str, seeds: list[int], out: Path) -> dict[s
         writer.writerow({k: ("" if v is None else v) for k, v in entry.items()})
     paths = {"csv": atomic_write_text(stem.with_suffix(".csv"), buffer.getvalue())}
     lines = [f"# {table.title} — scale `{scale}`", "",
-             f"Seeds {', '.join(map(str, seeds))}; mean ± std over seeds. RMSE/MAE of the global model on the "
+             f"Seeds {', '.join(map(str, seeds))}; mean ± sample std (n - 1) over seeds. RMSE/MAE of the global model on the "
              "test set; per-silo spread = std (max-min) over silos of the global model's RMSE on each silo's "
              "held-out frames. Measured cycle time: memory-bus runs step every silo in one process, one after "
              "the other (so it is the sum of the silos' work), Zenoh runs are one process per silo. Simulated: the "
@@ -565,7 +566,7 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
             ax.set_xlabel("heterogeneity H (0: frames dealt IID; 1: the strongest preset)", fontsize=8)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6)
-        paths["dial"] = finish_grid(plt, fig, axes, "RMSE, whole test set (mean ± std over seeds)",
+        paths["dial"] = finish_grid(plt, fig, axes, "RMSE, whole test set (mean ± sample std over seeds)",
                                     f"{table.title} — {scale}: RMSE against the dial, one panel per scheme "
                                     f"(seeds {', '.join(map(str, seeds))})", out / f"{table.name}-{scale}-dial.png")
     return paths

@@ -276,7 +276,7 @@ def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
 
 
 def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
-    """The damage table's plot: one line per (method, settings) across H, mean ± std over seeds."""
+    """The damage table's plot: one line per (method, settings) across H, mean ± sample std over seeds."""
     from launch.tables import dial_panels
 
     table = load_table("experiments/noniid.toml")
@@ -293,7 +293,7 @@ def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
     assert set(series) == {"DroNet, DFL ring, u = 5", "FedAvg, SFL, u = 5"}
     dfl = series["DroNet, DFL ring, u = 5"]
     assert [h for h, *_ in dfl] == [0.0, 0.5, 1.0] and [n for *_, n in dfl] == [3, 2, 3]
-    assert dfl[0][1] == pytest.approx(0.14) and dfl[0][2] == pytest.approx(np.std([0.14, 0.15, 0.13]))
+    assert dfl[0][1] == pytest.approx(0.14) and dfl[0][2] == pytest.approx(0.01)  # sample std (n - 1)
     assert [h for h, *_ in series["FedAvg, SFL, u = 5"]] == [0.0, 1.0]
     panels = dial_panels(table, found)  # the plot: one panel per scheme, one line per method in it
     assert {scheme: list(methods) for scheme, methods in panels.items()} == \
