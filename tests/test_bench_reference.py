@@ -56,7 +56,7 @@ def test_a_reference_without_an_anchor_is_named_not_half_edited(tmp_path):
     assert result.returncode != 0 and "main.py" in result.stderr and "torch.manual_seed(1204)" in result.stderr
 
 
-def test_the_parity_table_gives_mean_sample_std_and_paired_differences(tmp_path):
+def test_the_parity_table_gives_mean_sample_std_and_the_difference_with_its_error(tmp_path):
     ref, fed = [0.15, 0.16, 0.17], [0.16, 0.16, 0.19]
     for seed, (r, f) in enumerate(zip(ref, fed)):
         run = tmp_path / "refruns" / f"ref-s{seed}-r300"
@@ -72,6 +72,6 @@ def test_the_parity_table_gives_mean_sample_std_and_paired_differences(tmp_path)
     assert f"0.1600 ± {np.std(ref, ddof=1):.4f}" in lines["reference ResNet-8"]
     assert "| 20.0 |" in lines["reference ResNet-8"] and lines["fedcdl base"].endswith("| - |")
     assert "0.1600 / 0.1600 / 0.1900" in lines["fedcdl base"]
-    diffs = np.subtract(fed, ref)
-    assert (f"fedcdl base minus reference, paired by seed: RMSE {diffs.mean():+.4f} ± {diffs.std(ddof=1):.4f}"
-            in table)
+    se = np.sqrt(np.var(fed, ddof=1) / 3 + np.var(ref, ddof=1) / 3)
+    assert (f"fedcdl base minus reference, RMSE: {np.mean(fed) - np.mean(ref):+.4f} "
+            f"(standard error of the difference {se:.4f};") in table

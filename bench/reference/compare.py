@@ -1,5 +1,6 @@
 """The parity table: the reference's runs and each fedcdl setting, mean ± sample std over seeds,
-every seed's value, and the CPU time /usr/bin/time measured. usage: compare.py SCRATCH [ROUNDS]"""
+every seed's value, the CPU time /usr/bin/time measured, and each fedcdl setting's difference
+from the reference with its standard error. usage: compare.py SCRATCH [ROUNDS]"""
 import glob
 import json
 import os
@@ -48,10 +49,15 @@ for name, rows in groups.items():
     cpu_min = f"{np.mean(cpu) / 60:.1f}" if cpu else "-"
     print(f"| {name} | {','.join(str(r[0]) for r in rows)} | {pm([r[1] for r in rows])} | {pm([r[2] for r in rows])} | "
           f"{' / '.join(f'{r[1]:.4f}' for r in rows)} | {' / '.join(f'{r[2]:.4f}' for r in rows)} | {cpu_min} |")
-ref = {r[0]: r for r in groups.get("reference ResNet-8", [])}
+# The two codes draw inits and batches differently, so a seed pairs nothing across them: compare
+# means, against the seed spread of each side.
+ref = groups.get("reference ResNet-8", [])
 for name, rows in groups.items():
-    paired = [(r[1] - ref[r[0]][1], r[2] - ref[r[0]][2]) for r in rows if r[0] in ref and name.startswith("fedcdl")]
-    if len(paired) > 1:
-        d = np.array(paired)
-        print(f"{name} minus reference, paired by seed: RMSE {d[:, 0].mean():+.4f} ± {d[:, 0].std(ddof=1):.4f}, "
-              f"MAE {d[:, 1].mean():+.4f} ± {d[:, 1].std(ddof=1):.4f} ({len(paired)} seeds)")
+    if not name.startswith("fedcdl") or len(rows) < 2 or len(ref) < 2:
+        continue
+    for k, metric in ((1, "RMSE"), (2, "MAE")):
+        ours, theirs = [r[k] for r in rows], [r[k] for r in ref]
+        diff = np.mean(ours) - np.mean(theirs)
+        se = np.sqrt(np.var(ours, ddof=1) / len(ours) + np.var(theirs, ddof=1) / len(theirs))
+        print(f"{name} minus reference, {metric}: {diff:+.4f} (standard error of the difference {se:.4f}; "
+              f"seed std {np.std(ours, ddof=1):.4f} ours, {np.std(theirs, ddof=1):.4f} theirs)")
