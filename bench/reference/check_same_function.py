@@ -11,6 +11,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, os.path.join(sys.argv[1], "aioz-cdl"))
+from silo.data.cache import open_dataset              # noqa: E402
 from silo.learner import init_model                    # noqa: E402
 from silo.models.dronet import REFERENCE_RECIPE       # noqa: E402
 from models.driving.resnet8_switch import ResNet8      # noqa: E402
@@ -28,7 +29,7 @@ for name, value in ref.state_dict().items():
     module, leaf = name.rsplit(".", 1)
     state[f"{rename[module]}.{leaf}"] = value
 ours.load_state_dict(state, strict=True)
-x = np.fromfile(os.path.join(sys.argv[2], "test_images.u8"), dtype=np.uint8, count=64 * 200 * 200).reshape(64, 1, 200, 200)
+x = np.ascontiguousarray(open_dataset(sys.argv[2]).test().images[:64])
 with torch.no_grad():
     a = ref.infer(torch.from_numpy(x.astype(np.float32))).squeeze(-1)
     b = ours(torch.from_numpy(x))

@@ -6,19 +6,22 @@ import glob
 import json
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
 scratch, run, rnd, cache = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
 REF = os.path.join(scratch, "aioz-cdl")
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, REF)
+from silo.data.cache import open_dataset                   # noqa: E402
 from loaders.complex_driving import load_img               # noqa: E402
 from models.driving.resnet8_switch import ResNet8          # noqa: E402
 
-n_test = json.load(open(os.path.join(cache, "manifest.json")))["counts"]["test_total"]
-x = np.fromfile(os.path.join(cache, "test_images.u8"), dtype=np.uint8).reshape(n_test, 1, 200, 200)
-y = np.load(os.path.join(cache, "test_labels.npy")).astype(np.float64)
+test = open_dataset(cache).test()
+x, y = test.images, test.labels.astype(np.float64)
+n_test = len(y)
 names = np.load(os.path.join(REF, "data", "driving_gazebo", "gaia", "test", "test.npz"))["file_names"]
 for k in list(range(16)) + list(range(n_test - 16, n_test)):
     img = load_img(os.path.join(REF, "data", str(names[k])), True, (320, 240), (200, 200))
