@@ -19,7 +19,8 @@ from silo.data.cache import open_dataset                   # noqa: E402
 from loaders.complex_driving import load_img               # noqa: E402
 from models.driving.resnet8_switch import ResNet8          # noqa: E402
 
-test = open_dataset(cache).test()
+dataset = open_dataset(cache)
+test = dataset.test()
 x, y = test.images, test.labels.astype(np.float64)
 n_test = len(y)
 names = np.load(os.path.join(REF, "data", "driving_gazebo", "gaia", "test", "test.npz"))["file_names"]
@@ -29,8 +30,9 @@ for k in list(range(16)) + list(range(n_test - 16, n_test)):
         raise SystemExit(f"test frame {k}: the reference's loader reads other pixels than {cache}")
 
 paths = sorted(glob.glob(os.path.join(run, f"round_{rnd}", "model_silo_*.pth")))
-if len(paths) != 11:
-    raise SystemExit(f"{run}/round_{rnd}: expected 11 silo models, found {len(paths)}")
+if len(paths) != dataset.num_silos:
+    raise SystemExit(f"{run}/round_{rnd}: expected {dataset.num_silos} silo models (the cache's silos), "
+                     f"found {len(paths)}")
 states = [torch.load(p, map_location="cpu", weights_only=True)["model_state"] for p in paths]
 mean = {k: (sum(s[k].double() for s in states) / len(states)).to(states[0][k].dtype)
         if states[0][k].is_floating_point() else states[0][k] for k in states[0]}
