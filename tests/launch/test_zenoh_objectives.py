@@ -17,6 +17,11 @@ pytestmark = pytest.mark.process
 
 CDL_READING = ("--cdl-on", "features", "--cdl-divergence", "gaussian", "--cdl-sub", "snapshot",
                "--cdl-weight", "one", "--cdl-lambda", "2.0", "--cdl-target-mode", "eval")
+# The values the reading above leaves out (with the defaults, run by the CDL rows elsewhere, that
+# is every option of the objective over real Zenoh): the projection, the softmax H with its
+# temperature, the local-expert sub-network, an untrained sub-network start.
+CDL_OTHER_READING = ("--cdl-on", "projection", "--cdl-projection-dim", "16", "--cdl-divergence", "softmax",
+                     "--cdl-temperature", "2.0", "--cdl-sub", "expert", "--cdl-sub-init", "init")
 
 
 def _args(triangle, out, mode, bus, algo, *extra):
@@ -54,6 +59,16 @@ def test_a_non_default_cdl_reading_over_zenoh_matches_the_in_memory_run(triangle
     assert want.items() <= summary["objective_settings"].items()
     config = RunConfig.load(tmp_path / "zenoh" / "config.toml")
     assert (config.train.cdl_on, config.train.cdl_sub, config.train.cdl_lambda) == ("features", "snapshot", 2.0)
+
+
+def test_the_other_cdl_readings_over_zenoh_match_the_in_memory_run(triangle, tmp_path):
+    summary = _both_buses(triangle, tmp_path, "dfl", "cdl", *CDL_OTHER_READING)
+    want = {"cdl_on": "projection", "cdl_projection_dim": 16, "cdl_divergence": "softmax",
+            "cdl_temperature": 2.0, "cdl_sub": "expert", "cdl_sub_init": "init"}
+    assert want.items() <= summary["objective_settings"].items()
+    config = RunConfig.load(tmp_path / "zenoh" / "config.toml")
+    assert (config.train.cdl_on, config.train.cdl_divergence, config.train.cdl_sub,
+            config.train.cdl_sub_init) == ("projection", "softmax", "expert", "init")
 
 
 @pytest.mark.parametrize("mode", ["dfl", "sfl"])
