@@ -52,8 +52,8 @@ def run(
     input_norm: Optional[str] = typer.Option(None, help=setting_help(
         "input_norm", "unit: x/255 | reference: ReLU((x/255-0.5)/0.5)")),
     conv_init: Optional[str] = typer.Option(None, help=setting_help(
-        "conv_init", "kaiming | default: PyTorch's U(+-1/sqrt(fan_in))")),
-    head_init: Optional[str] = typer.Option(None, help=setting_help("head_init", "zero | default: nn.Linear's own")),
+        "conv_init", "default: PyTorch's U(+-1/sqrt(fan_in)) | kaiming: He-normal")),
+    head_init: Optional[str] = typer.Option(None, help=setting_help("head_init", "default: nn.Linear's own | zero")),
     conv_padding: Optional[str] = typer.Option(None, help=setting_help(
         "conv_padding", "symmetric | same (TensorFlow 'same')")),
     label_step: Optional[float] = typer.Option(None, help=setting_help(

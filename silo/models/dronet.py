@@ -29,16 +29,18 @@ class Recipe:
 
     The defaults are fedcdl's; ``REFERENCE_RECIPE`` is what the paper's code (aioz-ai/CDL) does:
     - input_norm: "unit" x/255; "reference" ReLU((x/255 - 0.5) / 0.5), pixels below mid-grey become 0.
-    - conv_init: "kaiming" He-normal weights, zero biases; "default" PyTorch's own Conv2d init,
-      U(+-1/sqrt(fan_in)) for weights and biases, which is the reference's custom init.
-    - head_init: "zero" (the untrained model predicts 0); "default" nn.Linear's own init.
+    - conv_init: "default" PyTorch's own Conv2d init, U(+-1/sqrt(fan_in)) for weights and biases,
+      which is the reference's custom init; "kaiming" He-normal weights, zero biases (fedcdl's
+      first default: 2.45x wider, the first Adam steps then throw the output far off and 300
+      rounds end worse, docs/REFERENCE.md section 6).
+    - head_init: "default" nn.Linear's own init; "zero" (the untrained model predicts 0).
     - conv_padding: "symmetric" (k // 2 on every side); "same" TensorFlow/Keras 'same', the odd
       extra row and column at the bottom/right (at 200x200 only the stem differs).
     """
 
     input_norm: str = "unit"
-    conv_init: str = "kaiming"
-    head_init: str = "zero"
+    conv_init: str = "default"
+    head_init: str = "default"
     conv_padding: str = "symmetric"
 
     def __post_init__(self) -> None:

@@ -42,14 +42,16 @@ def test_reference_normalisation_zeroes_the_dark_half():
 
 
 def test_inits_follow_the_recipe():
-    zero_head = init_model("dronet", 64, 0)
+    zero_head = init_model("dronet", 64, 0, Recipe(conv_init="kaiming", head_init="zero"))
     assert not zero_head.head.weight.any() and not zero_head.stem.bias.any()
-    default = init_model("dronet", 64, 0, Recipe(conv_init="default", head_init="default"))
+    default = init_model("dronet", 64, 0)  # the default is PyTorch's own init, as the reference's
+    assert (Recipe().conv_init, Recipe().head_init) == (TrainConfig().conv_init, TrainConfig().head_init) \
+        == ("default", "default")
     assert default.head.weight.abs().max() > 0
     for conv in (default.stem, default.stage2.conv1, default.stage3.shortcut):
         bound = 1 / np.sqrt(conv.weight[0].numel())
         assert conv.weight.abs().max() <= bound and conv.bias.abs().max() <= bound and conv.bias.any()
-    kaiming = init_model("dronet", 64, 0).stage2.conv1.weight
+    kaiming = zero_head.stage2.conv1.weight
     assert kaiming.std() > 2 * default.stage2.conv1.weight.std()  # He-normal: sqrt(6) x the uniform's spread
 
 
