@@ -50,6 +50,8 @@ CASES = {
 RECORDING_SETTINGS: dict[str, object] = {
     "memory_format": "contiguous",   # channels_last became the default
     "cdl_sub_init": "init",          # after_round0 (the paper's round-0 copy) became the default
+    "conv_init": "kaiming",          # PyTorch's own init (the reference's) became the default
+    "head_init": "zero",
 }
 # The paper's round-0 copy (cdl_sub_init = "after_round0", the default since issue 15) changes
 # CDL's weights from round 1 on: AFTER_ROUND0 is recorded with it, BEFORE without.
@@ -65,7 +67,8 @@ CHAOTIC_TOL = {"sfl-plain-stc": 3e-3, "dfl-plain-mst-fadnet": 3e-3}
 
 
 def case_config(name: str, recording: str) -> RunConfig:
-    settings = RECORDING_SETTINGS if recording == BEFORE else {"memory_format": "contiguous"}
+    settings = RECORDING_SETTINGS if recording == BEFORE else \
+        {k: RECORDING_SETTINGS[k] for k in ("memory_format", "conv_init", "head_init")}
     config = RunConfig().with_overrides(run_id=name, topology="gaia", silos=11, rounds=3, seed=7, batch_size=8,
                                         **settings, **CASES[name])
     if recording == AFTER_ROUND0:
