@@ -67,8 +67,9 @@ CHAOTIC_TOL = {"sfl-plain-stc": 3e-3, "dfl-plain-mst-fadnet": 3e-3}
 
 
 def case_config(name: str, recording: str) -> RunConfig:
+    # AFTER_ROUND0 was recorded with the round-0 copy, under every other recording setting.
     settings = RECORDING_SETTINGS if recording == BEFORE else \
-        {k: RECORDING_SETTINGS[k] for k in ("memory_format", "conv_init", "head_init")}
+        {k: v for k, v in RECORDING_SETTINGS.items() if k != "cdl_sub_init"}
     config = RunConfig().with_overrides(run_id=name, topology="gaia", silos=11, rounds=3, seed=7, batch_size=8,
                                         **settings, **CASES[name])
     if recording == AFTER_ROUND0:
