@@ -15,12 +15,16 @@ runtime.settings: none of them touches Zenoh, proto/ or the coordinator), so bot
 the same ResNet-8 (DroNet) at 200x200, the same :class:`silo.learner.LocalLearner` step (algo
 ``plain``, Adam 1e-3, batch 32, u = 1) on the same silo train splits; only the framework differs.
 
-Four phases, one after the other in this one run, all on the same machine:
+Six phases, one after the other in this one run, all on the same machine:
 
-1. plain A: the same 11 clients' steps with no framework (bench_overhead.plain, algo ``plain``):
-   one process per core, each owning every ``workers``-th client's LocalLearner, one step per
-   client per round. The *ideal* round is the balanced one: the sum of the workers' step time /
-   workers (perfect scheduling of the same steps on these cores).
+1. plain A, twice: the same 11 clients' steps with no framework (bench_overhead.plain, algo
+   ``plain``): one process per core, each owning every ``workers``-th client's LocalLearner, one
+   step per client per round. The *ideal* round is the balanced one: the sum of the workers'
+   step time / workers (perfect scheduling of the same steps on these cores). Once with freed
+   memory kept for the next step (``runtime.allocator.keep_freed_memory``, what every fedcdl
+   process that steps does) and once with the system allocator's defaults (what any other
+   PyTorch process does, Flower's workers included): glibc's defaults fault a step's large
+   activations back in every step.
 2. fedcdl: ``fedcdl run --mode sfl --algo plain --bus zenoh --topology gaia --rounds R
    --batch-size 32 --local-steps 1 --eval-every R`` (11 silo processes + the coordinator, fedcdl's
    defaults otherwise). Round k ends when the last silo has published its round-k update.
@@ -34,14 +38,17 @@ Four phases, one after the other in this one run, all on the same machine:
    so the steps cost the same but are not bit-identical to fedcdl's. Round k ends when the
    server's strategy has aggregated round k (the centralised-evaluation hook it calls next).
    It runs under ``--flower-python`` as a child (``--flower-side``), its stamps back as JSON.
-4. plain B: as 1.
+   ``--flower-allocator kept`` gives Flower's workers fedcdl's allocator setting (default
+   ``system``: Flower as it comes).
+4. plain B, twice: as 1, in the reverse order.
 
 Round time: each round's end minus the previous one's, over rounds 2..R-1 (fedcdl numbering;
 ``--first``): round 0 holds the start, and fedcdl's round 1 also waits for its coordinator's
 evaluation of global model 1 (the coordinator always scores round 0, the first point of the
 learning curve: 256 test frames and every silo's validation frames, about 3 s here), work Flower's
 run does not do; the result also gives both frameworks' means from round 1. Overhead ratio: mean
-round / mean ideal round (plain A and B pooled).
+round / mean ideal round (A and B pooled) with the framework's own allocator setting; the result
+also gives each against both ideals.
 Start-up: launch of the run's command to the end of round 0. Peak memory: the largest sum of
 PSS over the launched process tree (psutil, sampled once a second, as bench_scale does; Ray's
 GCS, raylet and workers are descendants of the Flower driver). CPU a round: every process's
@@ -82,15 +89,18 @@ GB = 1e9
 _LEARNERS: dict = {}
 
 
-def _learner(data: str, partition: int, rounds: int, seed: int):
+def _learner(data: str, partition: int, rounds: int, seed: int, allocator: str = "system"):
     """This worker process's LocalLearner of client ``partition`` (built on first use)."""
     key = (data, partition)
     if key not in _LEARNERS:
+        from runtime.allocator import keep_freed_memory
         from runtime.settings import RunConfig
         from silo.data import open_dataset
         from silo.learner import LocalLearner, configure_torch
 
         configure_torch()
+        if allocator == "kept":  # fedcdl's process setting, for the comparison; Flower's default: "system"
+            keep_freed_memory()
         dataset = open_dataset(data)
         config = RunConfig(mode="sfl", algo="plain", silos=SILOS, rounds=rounds, seed=seed, data=data)
         _LEARNERS[key] = LocalLearner(config, dataset.train(partition), dataset.image_size, partition)
@@ -104,7 +114,7 @@ def flower_train(msg, context):
 
     cfg = msg.content["config"]
     learner = _learner(str(cfg["data"]), int(context.node_config["partition-id"]), int(cfg["rounds"]),
-                       int(cfg["seed"]))
+                       int(cfg["seed"]), str(cfg["allocator"]))
     names = exchanged_names(learner.backbone)
     t0 = time.perf_counter()
     learner.load_backbone(dict(zip(names, msg.content["arrays"].to_numpy_ndarrays())))
@@ -128,7 +138,7 @@ def _client_app():
     return app
 
 
-def flower_side(data: str, rounds: int, seed: int, result_path: Path) -> int:
+def flower_side(data: str, rounds: int, seed: int, result_path: Path, allocator: str = "system") -> int:
     """Run the FedAvg simulation; write the per-round stamps and the final score to ``result_path``."""
     import flwr
     import ray
@@ -170,7 +180,8 @@ def flower_side(data: str, rounds: int, seed: int, result_path: Path) -> int:
         strategy = FedAvg(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=SILOS,
                           min_available_nodes=SILOS)
         outcome = strategy.start(grid=grid, initial_arrays=ArrayRecord([initial[n] for n in names]), num_rounds=rounds,
-                       train_config=ConfigRecord({"data": data, "rounds": rounds, "seed": seed}),
+                       train_config=ConfigRecord({"data": data, "rounds": rounds, "seed": seed,
+                                                           "allocator": allocator}),
                        evaluate_fn=evaluate_fn)
         for key in ("t_load", "t_train", "t_train_cpu", "t_pack"):
             values = [float(m[key]) for k, m in outcome.train_metrics_clientapp.items() if k >= 2 and key in m]
@@ -196,6 +207,8 @@ def role_of(proc, root_pid: int) -> str:
     name = proc.name()
     if name.startswith("ray::") or name in ("raylet", "gcs_server"):
         return name
+    if name.startswith("silo-") or name == "coordinator":  # fedcdl's forked children name themselves
+        return "silo" if name.startswith("silo-") else name
     cmdline = " ".join(proc.cmdline())
     for word in ROLE_WORDS:
         if word in cmdline:
@@ -288,7 +301,8 @@ def run_fedcdl(data: str, rounds: int, out: Path, timeout_s: float, extra: list[
             "coordinator_eval_s": evals}
 
 
-def run_flower(python: str, data: str, rounds: int, seed: int, out_dir: Path, timeout_s: float) -> dict:
+def run_flower(python: str, data: str, rounds: int, seed: int, out_dir: Path, timeout_s: float,
+               allocator: str = "system") -> dict:
     result_path = out_dir / "bench_flower.flower-side.json"
     result_path.unlink(missing_ok=True)
     env = dict(os.environ)
@@ -296,7 +310,7 @@ def run_flower(python: str, data: str, rounds: int, seed: int, out_dir: Path, ti
     env.pop("VIRTUAL_ENV", None)
     env["RAY_DEDUP_LOGS"] = "0"
     cmd = [python, str(Path(__file__).resolve()), "--flower-side", str(result_path), "--data", data,
-           "--rounds", str(rounds), "--seed", str(seed)]
+           "--rounds", str(rounds), "--seed", str(seed), "--flower-allocator", allocator]
     watched = watch(cmd, env, out_dir / "bench_flower.flower.log", timeout_s)
     if watched["exit"] != 0 or not result_path.exists():
         raise RuntimeError(f"Flower run failed (exit {watched['exit']}), see {watched['log']}")
@@ -313,7 +327,9 @@ def per_round(ends_ns: list[int], first: int = 1) -> list[float]:
     return [(ends_ns[k] - ends_ns[k - 1]) / 1e9 for k in range(max(1, first), len(ends_ns))]
 
 
-def framework_summary(run: dict, ideal_s: float, first: int) -> dict:
+def framework_summary(run: dict, ideal_s: float, first: int, ideals_s: dict[str, float] | None = None) -> dict:
+    """Round times, overhead against ``ideal_s`` (the ideal with this framework's allocator) and
+    against each of ``ideals_s``, start-up, memory and CPU of one framework's run."""
     rounds = per_round(run["round_ends_ns"], first)
     every = per_round(run["round_ends_ns"], 1)
     span_s, cpu = cpu_between(run["cpu_samples"], run["round_ends_ns"][first - 1], run["round_ends_ns"][-1])
@@ -323,6 +339,7 @@ def framework_summary(run: dict, ideal_s: float, first: int) -> dict:
             "round_ms_p50": round(statistics.median(rounds) * 1e3, 1),
             "round_ms_stdev": round(statistics.stdev(rounds) * 1e3, 1) if len(rounds) > 1 else 0.0,
             "overhead_vs_ideal": round(statistics.mean(rounds) / ideal_s, 3),
+            **{f"overhead_vs_ideal_{name}": round(statistics.mean(rounds) / s, 3) for name, s in (ideals_s or {}).items()},
             "round_ms_mean_from_round_1": round(statistics.mean(every) * 1e3, 1),
             "overhead_vs_ideal_from_round_1": round(statistics.mean(every) / ideal_s, 3),
             "startup_s": round((run["round_ends_ns"][0] - run["launch_ns"]) / 1e9, 2),
@@ -356,13 +373,16 @@ def main() -> int:
     parser.add_argument("--fedcdl-extra", default="",
                         help="extra arguments for fedcdl run, space separated (e.g. '--set max_concurrent_compute=2'); "
                              "the default measures fedcdl's defaults")
+    parser.add_argument("--flower-allocator", choices=("system", "kept"), default="system",
+                        help="Flower's workers with the system allocator's defaults (Flower's own) or with "
+                             "fedcdl's kept freed memory (runtime/allocator.py), to see what that setting is worth there")
     parser.add_argument("--flower-side", type=Path, default=None, metavar="RESULT_JSON",
                         help="internal: run only the Flower simulation (under --flower-python), stamps to RESULT_JSON")
     args = parser.parse_args()
     if args.flower_side is not None:
         import bench_flower  # by its module name: Ray workers unpickle the ClientApp's functions from it
 
-        return bench_flower.flower_side(args.data, args.rounds, args.seed, args.flower_side)
+        return bench_flower.flower_side(args.data, args.rounds, args.seed, args.flower_side, args.flower_allocator)
     if not 1 <= args.first <= args.rounds - 2:
         parser.error(f"--first: 1..rounds-2 (two measured rounds at least), got {args.first} with "
                      f"--rounds {args.rounds}")
@@ -377,22 +397,46 @@ def main() -> int:
         subprocess.run([sys.executable, "-m", "cli", "data", "synth", "--preset", "small", "--silos", str(SILOS),
                         "--out", args.data], check=True, env=fedcdl_env())
     loads = {"start": load_average()}
-    print(f"plain A ... (load {loads['start']})", flush=True)
-    a = plain(args.data, args.rounds, args.workers, SILOS, algo="plain")
+    # the ideal twice: with freed memory kept (as in a fedcdl silo) and with the system allocator
+    # (as in any other PyTorch process, Flower's workers by default), A before and B after
+    ideals = {"kept": [], "system": []}
+    phases = []
+
+    def ideal_phase(name: str, keep: bool) -> None:
+        print(f"plain {name} ... (load {load_average()})", flush=True)
+        run = plain(args.data, args.rounds, args.workers, SILOS, algo="plain", keep_memory=keep)
+        ideals["kept" if keep else "system"].append(run)
+        phases.append(name)
+
+    ideal_phase("A, kept", True)
+    ideal_phase("A, system", False)
     print("fedcdl ...", flush=True)
     f = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run", args.timeout,
                    args.fedcdl_extra.split())
     loads["after_fedcdl"] = load_average()
     print("Flower ...", flush=True)
-    w = run_flower(args.flower_python, args.data, args.rounds, args.seed, args.out_dir, args.timeout)
+    w = run_flower(args.flower_python, args.data, args.rounds, args.seed, args.out_dir, args.timeout,
+                   args.flower_allocator)
     loads["after_flower"] = load_average()
-    print("plain B ...", flush=True)
-    b = plain(args.data, args.rounds, args.workers, SILOS, algo="plain")
+    ideal_phase("B, system", False)
+    ideal_phase("B, kept", True)
     loads["end"] = load_average()
 
-    ideal = a["balanced"] + b["balanced"]
-    ideal_s = statistics.mean(ideal)
-    fed, flo = framework_summary(f, ideal_s, args.first), framework_summary(w, ideal_s, args.first)
+    def ideal_of(runs: list[dict]) -> dict:
+        pooled = [x for run in runs for x in run["balanced"]]
+        mean = statistics.mean(pooled)
+        return {"round_ms_mean": round(mean * 1e3, 1), "round_ms_p50": round(statistics.median(pooled) * 1e3, 1),
+                "step_ms_mean": round(mean * args.workers / SILOS * 1e3, 1), "workers": args.workers,
+                "cpu_s_per_round": round(mean * args.workers, 3),
+                "A_ms": round(statistics.mean(runs[0]["balanced"]) * 1e3, 1),
+                "B_ms": round(statistics.mean(runs[1]["balanced"]) * 1e3, 1),
+                "slowest_worker_ms": round(statistics.mean(x for run in runs for x in run["slowest"]) * 1e3, 1),
+                "mean_s": mean}
+
+    ideal = {name: ideal_of(runs) for name, runs in ideals.items()}
+    ideals_s = {name: i.pop("mean_s") for name, i in ideal.items()}
+    fed = framework_summary(f, ideals_s["kept"], args.first, ideals_s)
+    flo = framework_summary(w, ideals_s[args.flower_allocator], args.first, ideals_s)
     ratio = fed["round_ms_mean"] / flo["round_ms_mean"]
     stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
@@ -402,12 +446,7 @@ def main() -> int:
         "command": "python bench/bench_flower.py " + " ".join(sys.argv[1:]),
         "setup": f"FedAvg, {SILOS} clients, DroNet (ResNet-8) 200x200, plain step, Adam 1e-3, batch 32, u=1, "
                  f"{args.rounds} rounds (rounds {args.first}..{args.rounds - 1} measured), data {args.data}",
-        "ideal": {"round_ms_mean": round(ideal_s * 1e3, 1), "round_ms_p50": round(statistics.median(ideal) * 1e3, 1),
-                  "step_ms_mean": round(ideal_s * args.workers / SILOS * 1e3, 1), "workers": args.workers,
-                  "cpu_s_per_round": round(ideal_s * args.workers, 3),
-                  "A_ms": round(statistics.mean(a["balanced"]) * 1e3, 1),
-                  "B_ms": round(statistics.mean(b["balanced"]) * 1e3, 1),
-                  "slowest_worker_ms": round(statistics.mean(a["slowest"] + b["slowest"]) * 1e3, 1)},
+        "ideal": ideal, "phases": phases, "flower_allocator": args.flower_allocator,
         "fedcdl": {**fed, "command": f["command"], "coordinator_eval_s": [round(x, 2) for x in f["coordinator_eval_s"]], "silo_parts_ms": {k: round(v * 1e3, 1)
                                                                     for k, v in f["silo_parts_s"].items()}},
         "flower": {**flo, "flwr": w["flwr"], "ray": w["ray"], "imported_s": round(w["imported_s"], 2),
@@ -422,9 +461,11 @@ def main() -> int:
     path.write_text(json.dumps(result, indent=2))
     print(f"Flower back to back, {stamp}, {result['machine']}; {result['setup']}")
     print(f"  load average (1/5/15 min): {loads}")
-    print(f"  ideal (plain PyTorch, {args.workers} workers, balanced)  {result['ideal']['round_ms_mean']:8.1f} ms a round "
-          f"(A {result['ideal']['A_ms']}, B {result['ideal']['B_ms']}; one step {result['ideal']['step_ms_mean']} ms, "
-          f"{result['ideal']['cpu_s_per_round']:.2f} CPU s a round)")
+    for name, i in ideal.items():
+        print(f"  ideal, memory {name:6} (plain PyTorch, {args.workers} workers, balanced)  {i['round_ms_mean']:8.1f} ms a "
+              f"round (A {i['A_ms']}, B {i['B_ms']}; one step {i['step_ms_mean']} ms, {i['cpu_s_per_round']:.2f} CPU s a round)")
+    print(f"  (fedcdl's silos keep freed memory; Flower's workers: {args.flower_allocator}; each overhead is against "
+          "the ideal with its own allocator)")
     for name, s in (("fedcdl over Zenoh", fed), (f"Flower {w['flwr']} sim", flo)):
         print(f"  {name:26} round {s['round_ms_mean']:8.1f} ms (p50 {s['round_ms_p50']:.1f}, sd {s['round_ms_stdev']:.1f})"
               f"  overhead {s['overhead_vs_ideal']:.3f}x  start-up {s['startup_s']:6.1f} s  peak PSS "

@@ -130,13 +130,17 @@ def main() -> int:
         total = sum(pss.values())
         for proc in procs:
             if proc.pid not in roles:
-                try:
-                    cmdline = " ".join(proc.cmdline())
-                    roles[proc.pid] = ("launcher" if proc.pid == launcher.pid else "coordinator"
-                                       if " coordinator " in cmdline else "forkserver"
-                                       if proc.ppid() == launcher.pid else "silo")
+                try:  # forked children name themselves (silo-3, coordinator) just after the fork
+                    name, cmdline = proc.name(), " ".join(proc.cmdline()) + " "
+                    role = ("launcher" if proc.pid == launcher.pid else "silo" if name.startswith("silo-")
+                            else "coordinator" if name == "coordinator"
+                            else "forkserver" if "launch.forkserver" in cmdline and proc.ppid() == launcher.pid
+                            else "silo" if " silo " in cmdline else "coordinator" if " coordinator " in cmdline
+                            else None)  # exec'd (FEDCDL_LAUNCH=exec): `fedcdl silo|coordinator ...`
                 except psutil.Error:
                     continue
+                if role is not None:  # else not named yet: look again at the next sample
+                    roles[proc.pid] = role
         for pid, value in pss.items():
             role = roles.get(pid, "?")
             peak["roles"][role] = max(peak["roles"].get(role, 0), value)

@@ -14,6 +14,13 @@ default), from wall time and from the thread's CPU time (steadier on a shared ma
 first step, which compiles, is reported on its own. The last line is
 ``step speedup channels_last X.XXx bf16 Y.YYx`` for DroNet (bf16 = bf16 + channels_last),
 or for the first model measured when DroNet is not among them.
+
+``--allocators R`` adds the C allocator's share: R pairs of fresh processes, alternating, each
+timing the default step (DroNet, fp32, channels_last) with glibc's default thresholds
+(``system``) and with freed memory kept for the next step (``kept``,
+``runtime.allocator.keep_freed_memory``, what every fedcdl process that steps does), with
+their user and system CPU and minor page faults per step; it prints
+``allocator speedup kept X.XXx`` (median wall, system / kept) before the last line.
 """
 
 from __future__ import annotations
@@ -95,6 +102,58 @@ def measure(model: str, args: argparse.Namespace, specs) -> list[Variant]:
     return variants
 
 
+def allocator_child(mode: str, args: argparse.Namespace) -> None:
+    """One process: the default step with ``mode``'s allocator; prints one JSON line per-step means."""
+    import json
+    import resource
+
+    from runtime.allocator import keep_freed_memory
+
+    done = keep_freed_memory() if mode == "kept" else "system"
+    specs = (("fp32 channels_last", "fp32", "channels_last", False),)
+    learner = build_variants("dronet", args, specs)[0].learner
+    for _ in range(1 + args.warmup):
+        learner.train_round(1, steps=1)
+    before, start = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    for _ in range(args.steps):
+        learner.train_round(1, steps=1)
+    wall, after = time.perf_counter() - start, resource.getrusage(resource.RUSAGE_SELF)
+    print(json.dumps({"mode": mode, "allocator": done, "wall_s": wall / args.steps,
+                      "user_s": (after.ru_utime - before.ru_utime) / args.steps,
+                      "sys_s": (after.ru_stime - before.ru_stime) / args.steps,
+                      "minflt": (after.ru_minflt - before.ru_minflt) / args.steps, "max_rss_mb": after.ru_maxrss / 1024}))
+
+
+def allocators(args: argparse.Namespace) -> float:
+    """``args.allocators`` alternating pairs of child processes; prints the table, returns system / kept wall."""
+    import json
+    import subprocess
+
+    rows: dict[str, list[dict]] = {"system": [], "kept": []}
+    for rep in range(args.allocators):
+        for mode in ("system", "kept"):
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--allocator-child", mode, "--steps", str(args.steps),
+                   "--warmup", str(args.warmup), "--batch-size", str(args.batch_size), "--image-size", str(args.image_size)]
+            env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
+            rows[mode].append(json.loads(out.strip().splitlines()[-1]))
+            print(f"  allocator {mode}: run {rep + 1}/{args.allocators}", file=sys.stderr, flush=True)
+    print(f"# allocator: DroNet fp32 channels_last, {args.allocators} alternating pairs of processes, per-step means "
+          f"of {args.steps} steps each; medians over the processes")
+    print(f"{'allocator':<10} {'wall s/step':>12} {'user s':>8} {'sys s':>8} {'minor faults':>13} {'max RSS MB':>11} "
+          f"{'speedup':>8}")
+    med = {mode: {key: statistics.median(r[key] for r in rs) for key in ("wall_s", "user_s", "sys_s", "minflt",
+                                                                        "max_rss_mb")} for mode, rs in rows.items()}
+    for mode in ("system", "kept"):
+        m = med[mode]
+        print(f"{mode:<10} {m['wall_s']:>12.4f} {m['user_s']:>8.4f} {m['sys_s']:>8.4f} {m['minflt']:>13.0f} "
+              f"{m['max_rss_mb']:>11.0f} {med['system']['wall_s'] / m['wall_s']:>7.2f}x")
+    if rows["kept"][0]["allocator"] != "kept":
+        print(f"# note: keep_freed_memory() said {rows['kept'][0]['allocator']!r} here: not glibc, or the "
+              "environment tunes malloc")
+    return med["system"]["wall_s"] / med["kept"]["wall_s"]
+
+
 def machine() -> str:
     from silo.precision import bf16_support, cpu_flags
 
@@ -114,6 +173,9 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--image-size", type=int, default=200)
     parser.add_argument("--compile", action="store_true", help="add torch.compile variants (slow to compile)")
+    parser.add_argument("--allocators", type=int, default=0, metavar="R",
+                        help="also time the default step with glibc's defaults vs freed memory kept, R process pairs")
+    parser.add_argument("--allocator-child", choices=("system", "kept"), default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -122,6 +184,9 @@ def main() -> None:
     from silo.models import MODELS
 
     configure_torch()
+    if args.allocator_child is not None:
+        allocator_child(args.allocator_child, args)
+        return
     models = list(MODELS) if args.models == "all" else [m.strip() for m in args.models.split(",") if m.strip()]
     unknown = [m for m in models if m not in MODELS]
     if unknown:
@@ -150,6 +215,8 @@ def main() -> None:
             by_label = {v.label: statistics.median(v.wall_s) for v in variants}
             headline = (model, base / by_label["fp32 channels_last"], base / by_label["bf16 channels_last"])
         del variants
+    if args.allocators > 0:
+        print(f"allocator speedup kept {allocators(args):.2f}x")
     model, channels_last, bf16 = headline
     note = "" if model == "dronet" else f" ({model})"
     print(f"step speedup channels_last {channels_last:.2f}x bf16 {bf16:.2f}x{note}")

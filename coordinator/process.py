@@ -56,11 +56,13 @@ def backbone_hashes(layout: RunDir, silos: int) -> dict[str, str]:
 def run_coordinator(run_dir: Path, resume: bool = False) -> int:
     from coordinator.roles import coordinator_role
     from proto.zenoh_bus import ZenohBus
+    from runtime.allocator import keep_freed_memory
     from silo.data import open_dataset
     from silo.learner import configure_torch, exchanged_float_count, init_model
 
     exit_on_sigterm()
     configure_torch()
+    keep_freed_memory()
     started = time.perf_counter()
     layout = RunDir(Path(run_dir))
     config = RunConfig.load(layout.config)

@@ -17,6 +17,7 @@ from coordinator.base import CoordinatorRecord, val_splits_of, write_run_facts
 from coordinator.central import CentralLearner
 from coordinator.roles import coordinator_role
 from proto.memory_bus import MemoryHub
+from runtime.allocator import keep_freed_memory
 from runtime.driver import drive
 from runtime.records import JsonlWriter
 from runtime.report import finalize
@@ -74,6 +75,7 @@ def run_memory(config: RunConfig, run_dir: RunDir, progress: Progress | None = N
     overrides ``config.data``; tests pass small in-memory sets this way.
     """
     configure_torch()
+    keep_freed_memory()
     started = time.perf_counter()
     dataset = dataset if dataset is not None else open_run_data(config)
     writers = {i: JsonlWriter(run_dir.silo_records(i), truncate=True) for i in range(config.silos)}
@@ -101,6 +103,7 @@ def run_cll(config: RunConfig, run_dir: RunDir, progress: Progress | None = None
     from silo.aggregate import state_hash
 
     configure_torch()
+    keep_freed_memory()
     started = time.perf_counter()
     dataset = dataset if dataset is not None else open_run_data(config)
     val_splits = val_splits_of(dataset, getattr(dataset, "num_silos", config.silos))

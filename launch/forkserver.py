@@ -70,14 +70,19 @@ def warm_up(run_dir: Path) -> None:
         process.PREBUILT_OVERLAYS[str(layout.root)] = overlay
 
 
-def forked_child(setup: Callable[[], None], run: Callable[[], int]) -> NoReturn:
-    """The body of a forked child: die with the server (PR_SET_PDEATHSIG), default signal
-    handlers, ``setup`` (its files, its world), then ``run``; never returns into the server's
-    loop: exits with ``run``'s status, or 1 with the traceback in its own log."""
+def forked_child(setup: Callable[[], None], run: Callable[[], int], name: str | None = None) -> NoReturn:
+    """The body of a forked child: die with the server (PR_SET_PDEATHSIG), ``name`` as its
+    process name (what ``ps -o comm`` and ``top`` show: ``silo-3``, ``coordinator``; every child
+    shares the server's command line), default signal handlers, ``setup`` (its files, its
+    world), then ``run``; never returns into the server's loop: exits with ``run``'s status, or
+    1 with the traceback in its own log."""
     code = 1
     try:
         with contextlib.suppress(Exception):
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+            if name:
+                libc.prctl(15, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0)  # PR_SET_NAME
         for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGCHLD):
             signal.signal(signum, signal.SIG_DFL)
         setup()
@@ -160,7 +165,7 @@ def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger
         out.flush()
         pid = os.fork()
         if pid == 0:
-            forked_child(_own_log(logs / f"{name}{suffix}.log"), run)
+            forked_child(_own_log(logs / f"{name}{suffix}.log"), run, name)
         children[pid] = name
         print(f"pid {name} {pid}", file=out, flush=True)
         print(f"forked {name} pid {pid}", file=sys.stderr, flush=True)

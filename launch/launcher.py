@@ -85,6 +85,19 @@ def plan_resume(run_dir: RunDir, config: RunConfig) -> int:
     return last
 
 
+def child_environment(config: RunConfig, base: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a run's processes: one BLAS/OpenMP thread each, unbuffered output, and
+    for a big run glibc settings that hand freed memory back at once (which also tells
+    ``runtime.allocator.keep_freed_memory`` to leave the allocator alone)."""
+    env = dict(os.environ if base is None else base, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    if big_run(config):
+        # glibc: blocks >= 1 MB (activations, messages) are mmapped, so freeing them returns the
+        # memory at once instead of leaving every one of 80 processes at its peak; few arenas.
+        env.setdefault("MALLOC_MMAP_THRESHOLD_", str(2**20))
+        env.setdefault("MALLOC_ARENA_MAX", "2")
+    return env
+
+
 def big_run(config: RunConfig, cores: int | None = None) -> bool:
     """Many more silos than cores (Exodus on a laptop): cap concurrent compute, no shared-memory
     pool per silo."""
@@ -282,12 +295,7 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
         say(f"resuming {run_dir.root} after round {last}")
     else:
         config = prepare(run_dir, config)
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    if big_run(config):
-        # glibc: blocks >= 1 MB (activations, messages) are mmapped, so freeing them returns the
-        # memory at once instead of leaving every one of 80 processes at its peak; few arenas.
-        env.setdefault("MALLOC_MMAP_THRESHOLD_", str(2**20))
-        env.setdefault("MALLOC_ARENA_MAX", "2")
+    env = child_environment(config)
     children = Children()
     interrupted: list[int] = []
 

@@ -17,7 +17,6 @@ to one machine (a multi-host run leaves the cap at 0).
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import fcntl
 import gc
 import os
@@ -25,11 +24,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-
-def _malloc_trim() -> None:
-    """Give freed heap pages back to the OS (glibc); a no-op elsewhere."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
+from runtime.allocator import release_freed_memory
 
 
 def try_lock(path: str | os.PathLike, note: str = "") -> int | None:
@@ -173,6 +168,6 @@ class ComputeSlots:
         finally:
             if self.release_memory:  # free the step's activations before the next silo runs
                 gc.collect(0)
-                _malloc_trim()
+                release_freed_memory()
             if index is not None:
                 self.release(index)

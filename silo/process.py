@@ -59,6 +59,7 @@ def run_silo(run_dir: Path, silo_id: int, resume: bool = False) -> int:
 def _start(run_dir: Path, silo_id: int, resume: bool):
     """Everything up to a joined role: load, restore, open the session, wait for the peers."""
     from proto.zenoh_bus import ZenohBus
+    from runtime.allocator import keep_freed_memory
     from silo.data import open_dataset
     from silo.learner import configure_torch, exchanged_float_count, init_model
     from silo.roles import silo_role
@@ -73,6 +74,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
 
     exit_on_sigterm()
     configure_torch()
+    allocator = keep_freed_memory()
     phase("torch")
     layout = RunDir(Path(run_dir))
     config = RunConfig.load(layout.config)
@@ -112,8 +114,8 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
         bus.close()
         raise
     role.allow_slow_start(startup_s)
-    log.info("silo %d joined run %s (start-up s: %s)", silo_id, config.run_id,
-             ", ".join(f"{name} {seconds:.2f}" for name, seconds in phases.items()))
+    log.info("silo %d joined run %s (start-up s: %s; freed memory: %s)", silo_id, config.run_id,
+             ", ".join(f"{name} {seconds:.2f}" for name, seconds in phases.items()), allocator)
     return role, bus, layout, start_round
 
 

@@ -23,6 +23,36 @@ def test_big_runs_are_exodus_on_a_laptop_not_gaia():
     assert not big_run(RunConfig(silos=11), cores=2) and not big_run(RunConfig(silos=79), cores=32)
 
 
+def test_big_runs_hand_freed_memory_back_and_the_others_keep_it():
+    """A big run's environment tunes glibc, so its silos leave the allocator alone
+    (runtime.allocator); an 11-silo run's does not, so its silos keep freed memory."""
+    from launch.launcher import child_environment
+    from runtime.allocator import tuned_by_environment
+
+    clean = {"PATH": "/usr/bin"}
+    big, small = child_environment(RunConfig(silos=200), clean), child_environment(RunConfig(silos=11), clean)
+    assert big["MALLOC_MMAP_THRESHOLD_"] == str(2**20) and tuned_by_environment(big)
+    assert not tuned_by_environment(small) and small["OMP_NUM_THREADS"] == "1"
+    assert child_environment(RunConfig(silos=200), {"MALLOC_MMAP_THRESHOLD_": "4194304"})["MALLOC_MMAP_THRESHOLD_"] \
+        == "4194304"  # an operator's own setting wins
+
+
+def test_a_forked_child_is_named_after_its_role(tmp_path):
+    """ps -o comm / top tell a run's forked processes apart (they share the server's command line)."""
+    import os
+    from pathlib import Path
+
+    from launch.forkserver import exit_status, forked_child
+
+    out = tmp_path / "comm"
+    pid = os.fork()
+    if pid == 0:
+        forked_child(lambda: None, lambda: out.write_text(Path("/proc/self/comm").read_text()) and 0, "silo-7")
+    _, status = os.waitpid(pid, 0)
+    assert exit_status(status) == 0
+    assert out.read_text().strip() == "silo-7"
+
+
 def test_a_launch_caps_concurrent_steps_at_the_cores_for_many_silos_per_core(tmp_path, monkeypatch):
     """What the launcher writes into the run's config.toml (the silos read it from there)."""
     import launch.launcher
@@ -74,6 +104,8 @@ def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
     assert f"forked coordinator pid {pids['coordinator']}\n" in forked_log, forked_log
     assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
                    for name, pid in pids.items() if name != "launcher")
+    for i in range(11):  # not a big run: every silo keeps freed memory for its next step
+        assert "freed memory: kept" in (tmp_path / "fork" / "logs" / f"silo-{i}.log").read_text()
     assert (tmp_path / "fork" / "slots" / "compute-0.lock").exists()
     assert not (tmp_path / "fork" / "slots" / "compute-1.lock").exists()  # the cap is 1
     rows = []
