@@ -2,6 +2,7 @@
 
     python bench/bench_exchange.py [--iterations 200] [--macs hmac-sha256,blake3]
                                    [--models resnet8,25mb] [--encoder frame|bytes] [--no-shm]
+                                   [--allocator kept|system]
 
 Ping-pong round trips over loopback between this process and a spawned echo process:
 
@@ -16,7 +17,8 @@ Raw and every MAC's project round trip are interleaved iteration by iteration, s
 the same machine state. Prints median and p95 of each, the ratio to raw, the primitive
 costs that bound the ratio (one MAC pass, one memcpy, one finiteness pass, a buffer of
 fresh pages) timed in the same iterations, and the targets at 1.26 MB (issue 18): keyed
-BLAKE3 <= 1.5 x raw, HMAC-SHA256 <= 2.5 x raw.
+BLAKE3 <= 1.5 x raw, HMAC-SHA256 <= 2.5 x raw. Both processes set their C allocator as a fedcdl
+silo does (``--allocator kept``, runtime.allocator) unless ``--allocator system`` is given.
 """
 
 from __future__ import annotations
@@ -101,8 +103,18 @@ def _config(listen: int | None, connect: int | None, shm: bool) -> ZenohConfig:
                        shm_pool_bytes=128 * 2**20, rx_queue=4)
 
 
-def echo(port: int, shm: bool, encoder: str, ready) -> None:
+def use_allocator(name: str) -> None:
+    """``kept``: glibc keeps freed memory, as in every fedcdl silo process (runtime.allocator);
+    ``system``: glibc's defaults. Both ends, raw and project alike."""
+    if name == "kept":
+        from runtime.allocator import keep_freed_memory
+
+        keep_freed_memory()
+
+
+def echo(port: int, shm: bool, encoder: str, ready, allocator: str = "kept") -> None:
     """Child: bounce raw bytes as they are, and project frames through decode + encode."""
+    use_allocator(allocator)
     bus = ZenohBus(_config(port, None, shm))
     try:
         session = bus.session
@@ -264,7 +276,10 @@ def main() -> int:
     parser.add_argument("--macs", default="hmac-sha256,blake3", help="message MACs to measure (proto.wire.MACS)")
     parser.add_argument("--encoder", choices=("frame", "bytes"), default="frame",
                         help="frame: wire.FrameEncoder (reused buffer); bytes: wire.encode (new frame)")
+    parser.add_argument("--allocator", choices=("kept", "system"), default="kept",
+                        help="kept: freed memory kept for reuse, as in a fedcdl silo; system: glibc's defaults")
     args = parser.parse_args()
+    use_allocator(args.allocator)
     shm = not args.no_shm
     macs = args.macs.split(",")
     for mac in macs:
@@ -273,7 +288,7 @@ def main() -> int:
     port = free_tcp_port()
     ctx = mp.get_context("spawn")
     ready = ctx.Event()
-    child = ctx.Process(target=echo, args=(port, shm, args.encoder, ready))
+    child = ctx.Process(target=echo, args=(port, shm, args.encoder, ready, args.allocator))
     child.start()
     bus = None
     rows = []
@@ -307,7 +322,7 @@ def main() -> int:
     import platform
 
     print(f"ping-pong round trips between two processes over loopback, shared memory {'on' if shm else 'off'}, "
-          f"encoder {args.encoder}, {os.cpu_count()} CPUs, {platform.node()}, "
+          f"encoder {args.encoder}, allocator {args.allocator}, {os.cpu_count()} CPUs, {platform.node()}, "
           f"{datetime.datetime.now().astimezone().isoformat(timespec='seconds')}, "
           f"load average {os.getloadavg()[0]:.1f}")
     print(f"{'mac':12} {'model':8} {'frame MB':>9} {'iters':>5} {'raw med':>8} {'raw p95':>8} {'proj med':>9} "

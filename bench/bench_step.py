@@ -194,12 +194,19 @@ def main() -> None:
     if args.steps < 1 or args.warmup < 0:
         parser.error("--steps must be >= 1 and --warmup >= 0")
     specs = VARIANTS + (COMPILED if args.compile else ())
+    from silo.precision import bf16_support
+
+    support = bf16_support("cpu")
+    if support.kind == "none":  # [train] precision = "bf16" is refused here: nothing to time
+        specs = tuple(s for s in specs if s[1] != "bf16")
 
     print(f"# bench_step {time.strftime('%Y-%m-%d %H:%M:%S %Z')}  torch {torch.__version__}, "
           f"{torch.get_num_threads()} thread")
     print(f"# {machine()}")
     print(f"# Adam step, plain objective, batch {args.batch_size}, 1x{args.image_size}x{args.image_size}, "
           f"median of {args.steps} steps (+{args.warmup} warm-up), variants interleaved")
+    if support.kind == "none":
+        print(f"# bf16 variants left out: {support.reason}")
     print(f"{'model':<13} {'variant':<27} {'first s':>8} {'wall s/step':>12} {'cpu s/step':>11} {'speedup':>8} "
           f"{'cpu speedup':>12}")
     headline = None
@@ -213,13 +220,14 @@ def main() -> None:
                   f"{base / wall:>7.2f}x {base_cpu / cpu:>11.2f}x", flush=True)
         if headline is None or model == "dronet":
             by_label = {v.label: statistics.median(v.wall_s) for v in variants}
-            headline = (model, base / by_label["fp32 channels_last"], base / by_label["bf16 channels_last"])
+            bf16 = by_label.get("bf16 channels_last")
+            headline = (model, base / by_label["fp32 channels_last"], None if bf16 is None else base / bf16)
         del variants
     if args.allocators > 0:
         print(f"allocator speedup kept {allocators(args):.2f}x")
     model, channels_last, bf16 = headline
     note = "" if model == "dronet" else f" ({model})"
-    print(f"step speedup channels_last {channels_last:.2f}x bf16 {bf16:.2f}x{note}")
+    print(f"step speedup channels_last {channels_last:.2f}x bf16 {'n/a' if bf16 is None else f'{bf16:.2f}x'}{note}")
 
 
 if __name__ == "__main__":
