@@ -455,7 +455,10 @@ def main() -> int:
                                        for k, v in w["client_means_s"].items()}},
         "round_ratio_fedcdl_over_flower": round(ratio, 3),
         "targets": {"round_ratio_max": 0.90, "round_ratio_met": ratio <= 0.90,
-                    "overhead_below_flower": fed["overhead_vs_ideal"] < flo["overhead_vs_ideal"]},
+                    # the measure: both against the same ideal (so: the shorter round)
+                    "overhead_below_flower": fed["overhead_vs_ideal_kept"] < flo["overhead_vs_ideal_kept"],
+                    # each against the ideal with its own allocator: the framework work around the step
+                    "overhead_below_flower_own_allocator": fed["overhead_vs_ideal"] < flo["overhead_vs_ideal"]},
     }
     path = args.out_dir / "bench_flower.result.json"
     path.write_text(json.dumps(result, indent=2))
@@ -483,7 +486,9 @@ def main() -> int:
                                                             result["flower"]["client_means_ms"].items()))
     print(f"  results: {path}")
     print(f"round fedcdl {fed['round_ms_mean']:.0f} ms flower {flo['round_ms_mean']:.0f} ms ratio {ratio:.2f}x "
-          f"(target <= 0.90x); overhead fedcdl {fed['overhead_vs_ideal']:.2f}x flower {flo['overhead_vs_ideal']:.2f}x")
+          f"(target <= 0.90x); overhead vs the kept ideal fedcdl {fed['overhead_vs_ideal_kept']:.2f}x flower "
+          f"{flo['overhead_vs_ideal_kept']:.2f}x, vs its own allocator's fedcdl {fed['overhead_vs_ideal']:.2f}x "
+          f"flower {flo['overhead_vs_ideal']:.2f}x")
     return 0
 
 
