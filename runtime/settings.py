@@ -58,7 +58,7 @@ class TrainConfig:
     # How DroNet/FADNet are built (silo.models.dronet.Recipe; docs/REFERENCE.md has the evidence)
     input_norm: str = "unit"          # unit: x/255 | reference: ReLU((x/255 - 0.5)/0.5), as aioz-ai/CDL
     conv_init: str = "default"        # default: PyTorch's U(+-1/sqrt(fan_in)), the reference's | kaiming: He-normal, zero bias
-    head_init: str = "default"        # default: nn.Linear's own | zero (fedcdl's first init; docs/REFERENCE.md section 6)
+    head_init: str = "zero"           # zero: the untrained model predicts 0 | default: nn.Linear's own, the reference's (docs/REFERENCE.md section 6)
     conv_padding: str = "symmetric"   # symmetric | same: TensorFlow 'same' (odd pixel at the bottom/right)
     label_step: float = 0.0           # round training labels to multiples of this (aioz-ai/CDL: 0.01); 0: off
     # CDL's readings (silo/cdl.py, docs/METHODS.md): the defaults are today's reading, except

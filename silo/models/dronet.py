@@ -33,14 +33,16 @@ class Recipe:
       which is the reference's custom init; "kaiming" He-normal weights, zero biases (fedcdl's
       first default: 2.45x wider, the first Adam steps then throw the output far off and 300
       rounds end worse, docs/REFERENCE.md section 6).
-    - head_init: "default" nn.Linear's own init; "zero" (the untrained model predicts 0).
+    - head_init: "zero" (the untrained model predicts 0; with PyTorch's convolutions it ends
+      best: 0.1035 +- 0.0031 RMSE against 0.1307 +- 0.0064 with nn.Linear's own head, 300
+      rounds, 3 seeds, docs/REFERENCE.md section 5); "default" nn.Linear's own init, the reference's.
     - conv_padding: "symmetric" (k // 2 on every side); "same" TensorFlow/Keras 'same', the odd
       extra row and column at the bottom/right (at 200x200 only the stem differs).
     """
 
     input_norm: str = "unit"
     conv_init: str = "default"
-    head_init: str = "default"
+    head_init: str = "zero"
     conv_padding: str = "symmetric"
 
     def __post_init__(self) -> None:

@@ -44,10 +44,13 @@ def test_reference_normalisation_zeroes_the_dark_half():
 def test_inits_follow_the_recipe():
     zero_head = init_model("dronet", 64, 0, Recipe(conv_init="kaiming", head_init="zero"))
     assert not zero_head.head.weight.any() and not zero_head.stem.bias.any()
-    default = init_model("dronet", 64, 0)  # the default is PyTorch's own init, as the reference's
+    default = init_model("dronet", 64, 0)  # the default: PyTorch's own convolutions (the reference's), a zero head
     assert (Recipe().conv_init, Recipe().head_init) == (TrainConfig().conv_init, TrainConfig().head_init) \
-        == ("default", "default")
-    assert default.head.weight.abs().max() > 0
+        == ("default", "zero")
+    assert not default.head.weight.any() and not default.head.bias.any()
+    linear = init_model("dronet", 64, 0, Recipe(head_init="default"))  # nn.Linear's own, the reference's
+    bound = 1 / np.sqrt(linear.head.weight.shape[1])
+    assert 0 < linear.head.weight.abs().max() <= bound
     for conv in (default.stem, default.stage2.conv1, default.stage3.shortcut):
         bound = 1 / np.sqrt(conv.weight[0].numel())
         assert conv.weight.abs().max() <= bound and conv.bias.abs().max() <= bound and conv.bias.any()
