@@ -20,6 +20,7 @@ import contextlib
 import fcntl
 import gc
 import os
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -67,12 +68,16 @@ def many_per_core(silos: int, cores: int | None = None) -> bool:
 class ComputeSlots:
     """``with slots.hold(): ...`` runs the body while holding one of ``slots`` lock files.
 
-    A waiter takes whichever slot frees first: the waiters queue on one gate lock, and the one
-    holding the gate polls the slots every ``poll_s``, the others the gate every 10 ``poll_s``
-    (a slot's ``flock`` cannot be waited on together with the others). ``max_wait_s`` bounds the wait: past it the body runs without a
-    slot (the cap is advisory; a hung holder must not stall every other silo), and
-    ``overrun`` says so. ``release_memory`` frees the step's activations after each hold, so
-    that 79 silos hold N steps' memory, not 79."""
+    A waiter takes whichever slot frees first: the waiters queue on one gate lock (a blocking
+    ``flock``, no CPU while they wait), and the one holding the gate polls the slots every
+    ``poll_s`` (a slot's ``flock`` cannot be waited on together with the others).
+    ``max_wait_s`` bounds a wait that makes no progress: when no process has taken a slot for
+    that long (every holder hung), the body runs without a slot (the cap is advisory: a hung
+    holder must not stall every other silo) and ``overrun`` says so. A long queue that moves is
+    waited out: 200 silos on 2 slots queue for longer than a round deadline, and giving up on
+    them put every silo back on the cores at once (2026-12-21: 156 of 200 overran). Each
+    acquisition stamps ``progress`` (its mtime). ``release_memory`` frees the step's
+    activations after each hold, so that 79 silos hold N steps' memory, not 79."""
 
     def __init__(self, folder: str | os.PathLike, slots: int, preferred: int = 0,
                  release_memory: bool = True, poll_s: float = 0.001, max_wait_s: float | None = None) -> None:
@@ -87,7 +92,7 @@ class ComputeSlots:
         self.waited_s = 0.0  # time spent waiting for a slot by the last hold()
         self.overrun = False  # the last hold() gave up waiting and ran without a slot
         self._fds: list[int] = []
-        self._gate = -1
+        self._progress = -1
         if slots:
             self.folder.mkdir(parents=True, exist_ok=True)
 
@@ -95,16 +100,34 @@ class ComputeSlots:
         return self.folder / f"compute-{index}.lock"
 
     def _open(self) -> None:
-        """The slot files and the gate, opened once and kept: a poll is then one flock a slot."""
+        """The slot files and the progress stamp, opened once and kept: a poll is then one
+        flock a slot."""
         if not self._fds:
             self._fds = [os.open(self.path(i), os.O_RDWR | os.O_CREAT, 0o600) for i in range(self.slots)]
-            self._gate = os.open(self.folder / "gate.lock", os.O_RDWR | os.O_CREAT, 0o600)
+            self._progress = os.open(self.folder / "progress", os.O_RDWR | os.O_CREAT, 0o600)
 
     def close(self) -> None:
-        for fd in self._fds + ([self._gate] if self._gate >= 0 else []):
+        for fd in self._fds + ([self._progress] if self._progress >= 0 else []):
             with contextlib.suppress(OSError):
                 os.close(fd)
-        self._fds, self._gate = [], -1
+        self._fds, self._progress = [], -1
+
+    def _took(self, index: int) -> int:
+        """Stamp the progress file (a slot changed hands) and return ``index``."""
+        with contextlib.suppress(OSError):
+            os.utime(self._progress)
+        return index
+
+    def _stalled(self, since: float) -> bool:
+        """True when this wait began ``max_wait_s`` ago and no slot was taken in that long."""
+        if self.max_wait_s is None:
+            return False
+        now = time.time()
+        try:
+            last = os.fstat(self._progress).st_mtime
+        except OSError:
+            last = since
+        return now - since >= self.max_wait_s and now - last >= self.max_wait_s
 
     def _try_any(self) -> int | None:
         for k in range(self.slots):
@@ -117,37 +140,63 @@ class ComputeSlots:
         return None
 
     def acquire(self) -> int | None:
-        """Take the first slot free (its index), or None once ``max_wait_s`` has passed."""
+        """Take the first slot free (its index), or None once no slot has been taken by anyone
+        for ``max_wait_s`` (and this wait is that old)."""
         self._open()
         index = self._try_any()
         if index is not None:
-            return index
-        give_up = None if self.max_wait_s is None else time.monotonic() + self.max_wait_s
-        if not self._take_gate(give_up):
+            return self._took(index)
+        since = time.time()
+        gate = self._take_gate(since)
+        if gate is None:
             return None
         try:
             while True:
                 index = self._try_any()
                 if index is not None:
-                    return index
-                if give_up is not None and time.monotonic() >= give_up:
+                    return self._took(index)
+                if self._stalled(since):
                     return None
                 time.sleep(self.poll_s)
         finally:
-            fcntl.flock(self._gate, fcntl.LOCK_UN)
+            with contextlib.suppress(OSError):
+                fcntl.flock(gate, fcntl.LOCK_UN)
+            os.close(gate)
 
-    def _take_gate(self, give_up: float | None) -> bool:
-        if give_up is None:
-            fcntl.flock(self._gate, fcntl.LOCK_EX)  # releases the GIL while it waits
-            return True
-        while True:  # bounded: poll the gate too, but 10x less often than the gate's holder polls
-            try:     # the slots (77 Exodus waiters at 1 ms would be 77k wake-ups a second)
-                fcntl.flock(self._gate, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                return True
-            except BlockingIOError:
-                if time.monotonic() >= give_up:
-                    return False
-                time.sleep(10 * self.poll_s)
+    def _take_gate(self, since: float) -> int | None:
+        """The gate, on a descriptor of its own (closed by the caller), or None when the wait
+        stalled. The blocking ``flock`` runs in a helper thread (it releases the GIL and takes no
+        CPU; 198 waiters polling the gate every 10 ms took a core from the 2 that stepped); this
+        thread looks at the progress stamp once a second. A gate the helper gets after we gave
+        up is released at once."""
+        gate = os.open(self.folder / "gate.lock", os.O_RDWR | os.O_CREAT, 0o600)
+        if self.max_wait_s is None:
+            fcntl.flock(gate, fcntl.LOCK_EX)
+            return gate
+        got, guard, state = threading.Event(), threading.Lock(), {"abandoned": False}
+
+        def take() -> None:
+            try:
+                fcntl.flock(gate, fcntl.LOCK_EX)
+            except OSError:
+                return
+            with guard:
+                if not state["abandoned"]:
+                    got.set()
+                    return
+            with contextlib.suppress(OSError):
+                fcntl.flock(gate, fcntl.LOCK_UN)
+                os.close(gate)
+
+        threading.Thread(target=take, name="compute-gate", daemon=True).start()
+        while not got.wait(min(1.0, self.max_wait_s)):
+            if self._stalled(since):
+                with guard:
+                    if got.is_set():
+                        return gate
+                    state["abandoned"] = True  # the helper closes the descriptor
+                return None
+        return gate
 
     def release(self, index: int) -> None:
         fcntl.flock(self._fds[index], fcntl.LOCK_UN)

@@ -154,6 +154,41 @@ def test_the_wait_for_a_slot_is_bounded(tmp_path: Path) -> None:
         assert not cap.overrun
 
 
+RELAY = textwrap.dedent("""
+    import sys, time
+    sys.path.insert(0, {root!r})
+    from runtime.slots import ComputeSlots
+    cap = ComputeSlots({folder!r}, 2, preferred=1, release_memory=False)
+    for k in range({holds}):
+        with cap.hold():  # released and taken again at once: the waiter, polling, rarely wins it
+            if k == 0:
+                open({log!r}, "a").write("in relay\\n")
+            time.sleep({hold_s})
+""")
+
+
+@pytest.mark.timeout(60)
+def test_a_queue_that_moves_is_waited_out_past_max_wait(tmp_path: Path) -> None:
+    """Slot 0 hung, slot 1 changing hands every 0.25 s for ~1.5 s: a waiter with max_wait_s
+    0.5 keeps waiting while slots are taken, and gets one (200 silos on 2 slots queue for longer
+    than a round deadline; giving up on a moving queue put them all on the cores at once)."""
+    folder, log = tmp_path / "slots", tmp_path / "held.log"
+    hung = _hold_in_child(folder, 2, 0, log, 60)
+    _wait_for_lines(log, 1)
+    relay = subprocess.Popen([sys.executable, "-c", RELAY.format(root=str(ROOT), folder=str(folder), log=str(log),
+                                                                 holds=6, hold_s=0.25)])
+    _wait_for_lines(log, 2)
+    try:
+        cap = ComputeSlots(folder, 2, preferred=0, release_memory=False, max_wait_s=0.5)
+        with cap.hold():
+            assert not cap.overrun, f"gave up after {cap.waited_s:.2f} s on a queue that moved"
+        assert relay.wait(timeout=30) == 0
+    finally:
+        for proc in (hung, relay):
+            proc.kill()
+            proc.wait(timeout=10)
+
+
 def test_no_cap_is_a_no_op(tmp_path: Path) -> None:
     cap = ComputeSlots(tmp_path / "none", 0)
     with cap.hold():
