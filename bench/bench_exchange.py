@@ -45,6 +45,7 @@ import zenoh  # noqa: E402
 from proto import wire  # noqa: E402
 from proto.wire import MACS, Message, decode, encode  # noqa: E402
 from proto.zenoh_bus import ZenohBus, ZenohConfig, free_tcp_port, loopback  # noqa: E402
+from runtime.allocator import ALLOCATORS, use_allocator  # noqa: E402
 
 SECRET = b"bench-secret-0123456789"
 RUN = "bench"
@@ -101,15 +102,6 @@ def _config(listen: int | None, connect: int | None, shm: bool) -> ZenohConfig:
     return ZenohConfig(listen=(loopback(listen),) if listen else (),
                        connect=(loopback(connect),) if connect else (), shared_memory=shm,
                        shm_pool_bytes=128 * 2**20, rx_queue=4)
-
-
-def use_allocator(name: str) -> None:
-    """``kept``: glibc keeps freed memory, as in every fedcdl silo process (runtime.allocator);
-    ``system``: glibc's defaults. Both ends, raw and project alike."""
-    if name == "kept":
-        from runtime.allocator import keep_freed_memory
-
-        keep_freed_memory()
 
 
 def echo(port: int, shm: bool, encoder: str, ready, allocator: str = "kept") -> None:
@@ -276,7 +268,7 @@ def main() -> int:
     parser.add_argument("--macs", default="hmac-sha256,blake3", help="message MACs to measure (proto.wire.MACS)")
     parser.add_argument("--encoder", choices=("frame", "bytes"), default="frame",
                         help="frame: wire.FrameEncoder (reused buffer); bytes: wire.encode (new frame)")
-    parser.add_argument("--allocator", choices=("kept", "system"), default="kept",
+    parser.add_argument("--allocator", choices=ALLOCATORS, default="kept",
                         help="kept: freed memory kept for reuse, as in a fedcdl silo; system: glibc's defaults")
     args = parser.parse_args()
     use_allocator(args.allocator)

@@ -93,14 +93,13 @@ def _learner(data: str, partition: int, rounds: int, seed: int, allocator: str =
     """This worker process's LocalLearner of client ``partition`` (built on first use)."""
     key = (data, partition)
     if key not in _LEARNERS:
-        from runtime.allocator import keep_freed_memory
+        from runtime.allocator import use_allocator
         from runtime.settings import RunConfig
         from silo.data import open_dataset
         from silo.learner import LocalLearner, configure_torch
 
         configure_torch()
-        if allocator == "kept":  # fedcdl's process setting, for the comparison; Flower's default: "system"
-            keep_freed_memory()
+        use_allocator(allocator)  # "system" by default: Flower as it comes
         dataset = open_dataset(data)
         config = RunConfig(mode="sfl", algo="plain", silos=SILOS, rounds=rounds, seed=seed, data=data)
         _LEARNERS[key] = LocalLearner(config, dataset.train(partition), dataset.image_size, partition)
@@ -207,8 +206,11 @@ def role_of(proc, root_pid: int) -> str:
     name = proc.name()
     if name.startswith("ray::") or name in ("raylet", "gcs_server"):
         return name
-    if name.startswith("silo-") or name == "coordinator":  # fedcdl's forked children name themselves
-        return "silo" if name.startswith("silo-") else name
+    from launch.forkserver import role_named
+
+    forked = role_named(name)  # fedcdl's forked children name themselves
+    if forked is not None:
+        return forked
     cmdline = " ".join(proc.cmdline())
     for word in ROLE_WORDS:
         if word in cmdline:
@@ -358,6 +360,8 @@ def load_average() -> str:
 
 
 def main() -> int:
+    from runtime.allocator import ALLOCATORS
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
@@ -373,7 +377,7 @@ def main() -> int:
     parser.add_argument("--fedcdl-extra", default="",
                         help="extra arguments for fedcdl run, space separated (e.g. '--set max_concurrent_compute=2'); "
                              "the default measures fedcdl's defaults")
-    parser.add_argument("--flower-allocator", choices=("system", "kept"), default="system",
+    parser.add_argument("--flower-allocator", choices=ALLOCATORS, default="system",
                         help="Flower's workers with the system allocator's defaults (Flower's own) or with "
                              "fedcdl's kept freed memory (runtime/allocator.py), to see what that setting is worth there")
     parser.add_argument("--flower-side", type=Path, default=None, metavar="RESULT_JSON",
@@ -402,14 +406,13 @@ def main() -> int:
     ideals = {"kept": [], "system": []}
     phases = []
 
-    def ideal_phase(name: str, keep: bool) -> None:
-        print(f"plain {name} ... (load {load_average()})", flush=True)
-        run = plain(args.data, args.rounds, args.workers, SILOS, algo="plain", keep_memory=keep)
-        ideals["kept" if keep else "system"].append(run)
-        phases.append(name)
+    def ideal_phase(name: str, allocator: str) -> None:
+        print(f"plain {name}, {allocator} ... (load {load_average()})", flush=True)
+        ideals[allocator].append(plain(args.data, args.rounds, args.workers, SILOS, algo="plain", allocator=allocator))
+        phases.append(f"{name}, {allocator}")
 
-    ideal_phase("A, kept", True)
-    ideal_phase("A, system", False)
+    ideal_phase("A", "kept")
+    ideal_phase("A", "system")
     print("fedcdl ...", flush=True)
     f = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run", args.timeout,
                    args.fedcdl_extra.split())
@@ -418,8 +421,8 @@ def main() -> int:
     w = run_flower(args.flower_python, args.data, args.rounds, args.seed, args.out_dir, args.timeout,
                    args.flower_allocator)
     loads["after_flower"] = load_average()
-    ideal_phase("B, system", False)
-    ideal_phase("B, kept", True)
+    ideal_phase("B", "system")
+    ideal_phase("B", "kept")
     loads["end"] = load_average()
 
     def ideal_of(runs: list[dict]) -> dict:

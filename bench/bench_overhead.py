@@ -43,16 +43,15 @@ sys.path.insert(0, str(ROOT))
 
 
 def plain_worker(data: str, silos: list[int], rounds: int, seed: int, conn, algo: str = "cdl",
-                 keep_memory: bool = True) -> None:
+                 allocator: str = "kept") -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
-    from runtime.allocator import keep_freed_memory
+    from runtime.allocator import use_allocator
     from runtime.settings import RunConfig
     from silo.data import open_dataset
     from silo.learner import LocalLearner, configure_torch
 
     configure_torch()
-    if keep_memory:  # as every fedcdl process that steps does (runtime/allocator.py)
-        keep_freed_memory()
+    use_allocator(allocator)
     dataset = open_dataset(data)
     config = RunConfig(silos=11, rounds=rounds, seed=seed, data=data, algo=algo)
     learners = [LocalLearner(config, dataset.train(i), dataset.image_size, i) for i in silos]
@@ -71,18 +70,18 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def plain(data: str, rounds: int, workers: int, silos: int = 11, algo: str = "cdl", keep_memory: bool = True) -> dict:
+def plain(data: str, rounds: int, workers: int, silos: int = 11, algo: str = "cdl", allocator: str = "kept") -> dict:
     """The same local steps with no framework (module docstring, phase 1); ``algo`` picks the
     objective (``cdl``: the Siamese pair; ``plain``: one backbone, FedAvg's local step);
-    ``keep_memory``: glibc keeps freed memory for the next step, as in a fedcdl silo (False: the
-    system allocator's defaults, as in any other PyTorch process)."""
+    ``allocator``: ``kept``, glibc keeps freed memory for the next step, as in a fedcdl silo;
+    ``system``, glibc's defaults, as in any other PyTorch process (runtime.allocator)."""
     cpu0 = _children_cpu()
     ctx = mp.get_context("spawn")
     pipes, procs = [], []
     for w in range(workers):
         parent, child = ctx.Pipe(duplex=False)
         proc = ctx.Process(target=plain_worker, args=(data, list(range(w, silos, workers)), rounds, 0, child, algo,
-                                                         keep_memory))
+                                                         allocator))
         proc.start()
         pipes.append(parent)
         procs.append(proc)

@@ -34,6 +34,8 @@ from pathlib import Path
 import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 GB = 1e9
 
 
@@ -43,6 +45,24 @@ def used_memory() -> int:
         key, value = line.split(":", 1)
         info[key] = int(value.split()[0]) * 1024
     return info["MemTotal"] - info["MemAvailable"]
+
+
+def role_of(proc: psutil.Process, launcher_pid: int) -> str | None:
+    """launcher, forkserver, coordinator or silo; None for a forked child not named yet."""
+    from launch.forkserver import role_named
+
+    if proc.pid == launcher_pid:
+        return "launcher"
+    named = role_named(proc.name())  # forked children name themselves just after the fork
+    if named is not None:
+        return named
+    cmdline = " ".join(proc.cmdline()) + " "
+    if "launch.forkserver" in cmdline and proc.ppid() == launcher_pid:
+        return "forkserver"
+    for role in ("silo", "coordinator"):  # exec'd (FEDCDL_LAUNCH=exec): `fedcdl silo|coordinator ...`
+        if f" {role} " in cmdline:
+            return role
+    return None
 
 
 def tree(root: psutil.Process) -> list[psutil.Process]:
@@ -130,13 +150,8 @@ def main() -> int:
         total = sum(pss.values())
         for proc in procs:
             if proc.pid not in roles:
-                try:  # forked children name themselves (silo-3, coordinator) just after the fork
-                    name, cmdline = proc.name(), " ".join(proc.cmdline()) + " "
-                    role = ("launcher" if proc.pid == launcher.pid else "silo" if name.startswith("silo-")
-                            else "coordinator" if name == "coordinator"
-                            else "forkserver" if "launch.forkserver" in cmdline and proc.ppid() == launcher.pid
-                            else "silo" if " silo " in cmdline else "coordinator" if " coordinator " in cmdline
-                            else None)  # exec'd (FEDCDL_LAUNCH=exec): `fedcdl silo|coordinator ...`
+                try:
+                    role = role_of(proc, launcher.pid)
                 except psutil.Error:
                     continue
                 if role is not None:  # else not named yet: look again at the next sample

@@ -107,9 +107,9 @@ def allocator_child(mode: str, args: argparse.Namespace) -> None:
     import json
     import resource
 
-    from runtime.allocator import keep_freed_memory
+    from runtime.allocator import use_allocator
 
-    done = keep_freed_memory() if mode == "kept" else "system"
+    done = use_allocator(mode)
     specs = (("fp32 channels_last", "fp32", "channels_last", False),)
     learner = build_variants("dronet", args, specs)[0].learner
     for _ in range(1 + args.warmup):
@@ -166,6 +166,8 @@ def machine() -> str:
 
 
 def main() -> None:
+    from runtime.allocator import ALLOCATORS
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", default="dronet", help="comma-separated model names, or 'all'")
     parser.add_argument("--steps", type=int, default=11, help="measured steps per variant (median)")
@@ -175,7 +177,7 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true", help="add torch.compile variants (slow to compile)")
     parser.add_argument("--allocators", type=int, default=0, metavar="R",
                         help="also time the default step with glibc's defaults vs freed memory kept, R process pairs")
-    parser.add_argument("--allocator-child", choices=("system", "kept"), default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--allocator-child", choices=ALLOCATORS, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch

@@ -70,6 +70,14 @@ def warm_up(run_dir: Path) -> None:
         process.PREBUILT_OVERLAYS[str(layout.root)] = overlay
 
 
+def role_named(process_name: str) -> str | None:
+    """``"silo"`` or ``"coordinator"`` for the process name a forked child gives itself
+    (:func:`forked_child`), None for any other name (say, a child not yet named)."""
+    if process_name.startswith("silo-"):
+        return "silo"
+    return "coordinator" if process_name == "coordinator" else None
+
+
 def forked_child(setup: Callable[[], None], run: Callable[[], int], name: str | None = None) -> NoReturn:
     """The body of a forked child: die with the server (PR_SET_PDEATHSIG), ``name`` as its
     process name (what ``ps -o comm`` and ``top`` show: ``silo-3``, ``coordinator``; every child

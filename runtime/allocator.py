@@ -54,6 +54,17 @@ def keep_freed_memory() -> str:
     return "kept"
 
 
+ALLOCATORS = ("kept", "system")  # the benchmarks' choice: fedcdl's setting, or glibc's defaults
+
+
+def use_allocator(name: str) -> str:
+    """``"kept"``: :func:`keep_freed_memory` (what it returns); ``"system"``: leave glibc's
+    defaults (returns ``"system"``). For benchmarks that compare the two."""
+    if name not in ALLOCATORS:
+        raise ValueError(f"allocator: expected one of {ALLOCATORS}, got {name!r}")
+    return keep_freed_memory() if name == "kept" else "system"
+
+
 def release_freed_memory() -> None:
     """Give freed heap pages back to the OS now (glibc ``malloc_trim``); a no-op elsewhere."""
     libc = _libc()
