@@ -26,6 +26,7 @@ COPY silo ./silo
 COPY coordinator ./coordinator
 COPY launch ./launch
 COPY cli ./cli
+COPY fedcdl ./fedcdl
 RUN pip install . && rm -rf /src
 
 # A non-root user. /runs and /data exist in the image and belong to it, so the named

@@ -42,10 +42,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh  # noqa: E402
 
-from proto import wire  # noqa: E402
-from proto.wire import MACS, Message, decode, encode  # noqa: E402
-from proto.zenoh_bus import ZenohBus, ZenohConfig, free_tcp_port, loopback  # noqa: E402
-from runtime.allocator import ALLOCATORS, use_allocator  # noqa: E402
+from fedcdl.proto import wire  # noqa: E402
+from fedcdl.proto.wire import MACS, Message, decode, encode  # noqa: E402
+from fedcdl.proto.zenoh_bus import ZenohBus, ZenohConfig, free_tcp_port, loopback  # noqa: E402
+from fedcdl.runtime.allocator import ALLOCATORS, use_allocator  # noqa: E402
 
 SECRET = b"bench-secret-0123456789"
 RUN = "bench"

@@ -93,10 +93,10 @@ def _learner(data: str, partition: int, rounds: int, seed: int, allocator: str =
     """This worker process's LocalLearner of client ``partition`` (built on first use)."""
     key = (data, partition)
     if key not in _LEARNERS:
-        from runtime.allocator import use_allocator
-        from runtime.settings import RunConfig
-        from silo.data import open_dataset
-        from silo.learner import LocalLearner, configure_torch
+        from fedcdl.runtime.allocator import use_allocator
+        from fedcdl.runtime.settings import RunConfig
+        from fedcdl.silo.data import open_dataset
+        from fedcdl.silo.learner import LocalLearner, configure_torch
 
         configure_torch()
         use_allocator(allocator)  # "system" by default: Flower as it comes
@@ -109,7 +109,7 @@ def _learner(data: str, partition: int, rounds: int, seed: int, allocator: str =
 def flower_train(msg, context):
     """The ClientApp's train: load the global model, u local steps, reply with the weights."""
     from flwr.app import ArrayRecord, Message, MetricRecord, RecordDict
-    from silo.learner import exchanged_names
+    from fedcdl.silo.learner import exchanged_names
 
     cfg = msg.content["config"]
     learner = _learner(str(cfg["data"]), int(context.node_config["partition-id"]), int(cfg["rounds"]),
@@ -146,10 +146,10 @@ def flower_side(data: str, rounds: int, seed: int, result_path: Path, allocator:
     from flwr.serverapp.strategy import FedAvg
     from flwr.simulation import run_simulation
 
-    from runtime.settings import RunConfig
-    from silo.data import open_dataset
-    from silo.evaluate import evaluate_state
-    from silo.learner import configure_torch, exchanged_names, init_model, model_recipe, state_arrays
+    from fedcdl.runtime.settings import RunConfig
+    from fedcdl.silo.data import open_dataset
+    from fedcdl.silo.evaluate import evaluate_state
+    from fedcdl.silo.learner import configure_torch, exchanged_names, init_model, model_recipe, state_arrays
 
     configure_torch()
     imported_ns = time.time_ns()
@@ -206,7 +206,7 @@ def role_of(proc, root_pid: int) -> str:
     name = proc.name()
     if name.startswith("ray::") or name in ("raylet", "gcs_server"):
         return name
-    from launch.forkserver import role_named
+    from fedcdl.launch.forkserver import role_named
 
     forked = role_named(name)  # fedcdl's forked children name themselves
     if forked is not None:
@@ -360,7 +360,7 @@ def load_average() -> str:
 
 
 def main() -> int:
-    from runtime.allocator import ALLOCATORS
+    from fedcdl.runtime.allocator import ALLOCATORS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=20)

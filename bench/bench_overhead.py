@@ -45,10 +45,10 @@ sys.path.insert(0, str(ROOT))
 def plain_worker(data: str, silos: list[int], rounds: int, seed: int, conn, algo: str = "cdl",
                  allocator: str = "kept") -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
-    from runtime.allocator import use_allocator
-    from runtime.settings import RunConfig
-    from silo.data import open_dataset
-    from silo.learner import LocalLearner, configure_torch
+    from fedcdl.runtime.allocator import use_allocator
+    from fedcdl.runtime.settings import RunConfig
+    from fedcdl.silo.data import open_dataset
+    from fedcdl.silo.learner import LocalLearner, configure_torch
 
     configure_torch()
     use_allocator(allocator)

@@ -10,7 +10,7 @@ Runs ``fedcdl run --bus zenoh --topology exodus`` (Siamese ResNet-8 at 200x200, 
 as a child and samples once a second: system used memory (/proc/meminfo MemTotal -
 MemAvailable, minus what was used before the launch) and the PSS of every process of the
 run (psutil ``memory_full_info().pss``). Reports: completed or not, peak total PSS, the
-largest single-process PSS, the peak system used-memory delta, time from launch to round
+largest single-process PSS, the peak system used-memory delta, time from fedcdl.launch to round
 0 done by every silo (target <= 60 s for Exodus, <= 90 s for 200 silos), and total wall time.
 Peak target: <= 16 GB.
 
@@ -49,7 +49,7 @@ def used_memory() -> int:
 
 def role_of(proc: psutil.Process, launcher_pid: int) -> str | None:
     """launcher, forkserver, coordinator or silo; None for a forked child not named yet."""
-    from launch.forkserver import role_named
+    from fedcdl.launch.forkserver import role_named
 
     if proc.pid == launcher_pid:
         return "launcher"

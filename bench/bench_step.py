@@ -62,8 +62,8 @@ def build_variants(model: str, args: argparse.Namespace, specs) -> list[Variant]
     import numpy as np
     import torch
 
-    from runtime.settings import RunConfig, TrainConfig
-    from silo.learner import ArraySplit, LocalLearner
+    from fedcdl.runtime.settings import RunConfig, TrainConfig
+    from fedcdl.silo.learner import ArraySplit, LocalLearner
 
     rng = np.random.default_rng(0)
     size = args.image_size
@@ -107,7 +107,7 @@ def allocator_child(mode: str, args: argparse.Namespace) -> None:
     import json
     import resource
 
-    from runtime.allocator import use_allocator
+    from fedcdl.runtime.allocator import use_allocator
 
     done = use_allocator(mode)
     specs = (("fp32 channels_last", "fp32", "channels_last", False),)
@@ -155,7 +155,7 @@ def allocators(args: argparse.Namespace) -> float:
 
 
 def machine() -> str:
-    from silo.precision import bf16_support, cpu_flags
+    from fedcdl.silo.precision import bf16_support, cpu_flags
 
     name = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                  if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else ""
@@ -166,7 +166,7 @@ def machine() -> str:
 
 
 def main() -> None:
-    from runtime.allocator import ALLOCATORS
+    from fedcdl.runtime.allocator import ALLOCATORS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", default="dronet", help="comma-separated model names, or 'all'")
@@ -182,8 +182,8 @@ def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
-    from silo.learner import configure_torch
-    from silo.models import MODELS
+    from fedcdl.silo.learner import configure_torch
+    from fedcdl.silo.models import MODELS
 
     configure_torch()
     if args.allocator_child is not None:
@@ -196,7 +196,7 @@ def main() -> None:
     if args.steps < 1 or args.warmup < 0:
         parser.error("--steps must be >= 1 and --warmup >= 0")
     specs = VARIANTS + (COMPILED if args.compile else ())
-    from silo.precision import bf16_support
+    from fedcdl.silo.precision import bf16_support
 
     support = bf16_support("cpu")
     if support.kind == "none":  # [train] precision = "bf16" is refused here: nothing to time

@@ -1,5 +1,5 @@
-"""`python -m cli ...` is `fedcdl ...` (the launcher starts its children this way)."""
+"""`python -m fedcdl.cli ...` is `fedcdl ...` (the launcher starts its children this way)."""
 
-from cli.app import main
+from fedcdl.cli.app import main
 
 main()

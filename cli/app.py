@@ -6,7 +6,7 @@ from typing import Optional
 
 import typer
 
-from cli import chaos, compose, data, demo, export, report, roles, router, run, table, topology
+from fedcdl.cli import chaos, compose, data, demo, export, report, roles, router, run, table, topology
 
 app = typer.Typer(help="fedcdl: federated autonomous driving with Contrastive Divergence Loss over Zenoh.",
                   no_args_is_help=True, pretty_exceptions_show_locals=False, add_completion=False)

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, fail, one_line_errors
+from fedcdl.cli.common import console, fail, one_line_errors
 
 
 def chaos(
@@ -24,9 +24,9 @@ def chaos(
     lost records (must be 0) and exit status per scenario, and writes OUT/chaos.json."""
     from rich.table import Table
 
-    from launch.chaos import SCENARIOS, run_scenario
-    from launch.data import synthetic_dataset, topology_silos
-    from runtime.storage import atomic_write_json
+    from fedcdl.launch.chaos import SCENARIOS, run_scenario
+    from fedcdl.launch.data import synthetic_dataset, topology_silos
+    from fedcdl.runtime.storage import atomic_write_json
 
     names = scenario or list(SCENARIOS)
     unknown = sorted(set(names) - set(SCENARIOS))

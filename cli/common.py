@@ -14,7 +14,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from runtime.storage import os_error_line
+from fedcdl.runtime.storage import os_error_line
 
 console = Console(soft_wrap=True)  # a path or a result line is never broken across lines
 errors = Console(stderr=True, soft_wrap=True)  # an error is one line, however long
@@ -29,7 +29,7 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 @contextlib.contextmanager
 def one_line_errors(code: int = 2) -> Iterator[None]:
     """Bad input and disk trouble end the command with one line, never a traceback."""
-    from runtime.settings import ConfigError
+    from fedcdl.runtime.settings import ConfigError
 
     try:
         yield
@@ -62,7 +62,7 @@ SETTING_OF_FLAG.update({name: name for name in (
 
 
 def default_of(key: str) -> Any:
-    from runtime.settings import RunConfig
+    from fedcdl.runtime.settings import RunConfig
 
     return RunConfig().get(SETTING_OF_FLAG.get(key, key))
 
@@ -102,8 +102,8 @@ def run_settings(config_file: Path | None, given: dict[str, Any], *, image_size:
                  run_id: str | None = None):
     """The file's settings (or the defaults) with only ``given`` applied, then completed with
     what the run derives (silos, run id, default dataset) and checked."""
-    from launch.runner import resolve
-    from runtime.settings import RunConfig
+    from fedcdl.launch.runner import resolve
+    from fedcdl.runtime.settings import RunConfig
 
     base = RunConfig.load(config_file) if config_file is not None else RunConfig()
     where = f"{config_file} + flags" if config_file is not None else "flags"

@@ -18,12 +18,12 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, errors, fail, given_settings, one_line_errors, print_summary, run_settings, setting_help
+from fedcdl.cli.common import console, errors, fail, given_settings, one_line_errors, print_summary, run_settings, setting_help
 
 
 def clear_run_outputs(root: Path) -> None:
     """Remove what a previous run left in ``root`` (only the run directory's own entries)."""
-    from runtime.rundir import RunDir
+    from fedcdl.runtime.rundir import RunDir
 
     layout = RunDir(root)
     for folder in (layout.records, layout.root / "backbones", layout.root / "checkpoints", layout.plots, layout.logs):
@@ -56,8 +56,8 @@ def prepare(
     overwrite: bool = typer.Option(False, help="replace a run directory prepared before (its outputs go)"),
 ) -> None:
     """Write config.toml and the secret of a client-mode Zenoh run; its processes start later."""
-    from launch.launcher import prepare as write_run_files
-    from runtime.rundir import RunDir
+    from fedcdl.launch.launcher import prepare as write_run_files
+    from fedcdl.runtime.rundir import RunDir
 
     flags = {k: v for k, v in locals().items() if k not in ("set_", "config", "out", "router", "image_size",
                                                             "run_id", "overwrite")}
@@ -107,7 +107,7 @@ def compose(
     timeout: float = typer.Option(3600.0, help="--run-local: stop everything after this, s"),
 ) -> None:
     """Write a docker-compose file for a topology, or (--run-local) run one without Docker."""
-    from launch import compose as compose_spec
+    from fedcdl.launch import compose as compose_spec
 
     if run_local is not None:
         if topology is not None or out is not None:
@@ -126,7 +126,7 @@ def compose(
         if out is None:
             typer.echo(text, nl=False)
             return
-        from runtime.storage import atomic_write_text
+        from fedcdl.runtime.storage import atomic_write_text
 
         atomic_write_text(out, text)
     services = len(compose_spec.parse_yaml(text)["services"])
@@ -136,7 +136,7 @@ def compose(
 def _run_local(path: Path, rounds, batch_size, image_size, data, deadline, workdir, timeout) -> int:
     import json
 
-    from launch.compose_local import RunOverrides, run_compose_locally
+    from fedcdl.launch.compose_local import RunOverrides, run_compose_locally
 
     overrides = RunOverrides(rounds=rounds, batch_size=batch_size, image_size=image_size,
                              data=str(data.resolve()) if data is not None else None, deadline_s=deadline)

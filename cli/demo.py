@@ -12,8 +12,8 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, one_line_errors, run_settings
-from cli.run import execute_and_report
+from fedcdl.cli.common import console, one_line_errors, run_settings
+from fedcdl.cli.run import execute_and_report
 
 # 64 px frames make a local step ~10x cheaper than 200 px on this CPU, so 11 silo processes on
 # two cores take 100 rounds of u = 2 in about four minutes: enough to reach ~60 % of the

@@ -6,12 +6,12 @@ from pathlib import Path
 
 import typer
 
-from cli.common import one_line_errors, print_summary
+from fedcdl.cli.common import one_line_errors, print_summary
 
 
 def report(run_dir: Path = typer.Argument(..., help="a run directory")) -> None:
     """Rebuild summary.json and the plots of a run from its records."""
-    from runtime.report import finalize
+    from fedcdl.runtime.report import finalize
 
     with one_line_errors():
         summary = finalize(run_dir)

@@ -12,7 +12,7 @@ def silo(run_dir: Path = typer.Option(..., help="run directory written by the la
          id: int = typer.Option(..., "--id", min=0, help="silo index"),
          resume: bool = typer.Option(False, help="load the newest checkpoint and rejoin the run")) -> None:
     """Run one silo process of a Zenoh run."""
-    from silo.process import main
+    from fedcdl.silo.process import main
 
     raise typer.Exit(main(run_dir, id, resume))
 
@@ -20,6 +20,6 @@ def silo(run_dir: Path = typer.Option(..., help="run directory written by the la
 def coordinator(run_dir: Path = typer.Option(..., help="run directory written by the launcher or `fedcdl prepare`"),
                 resume: bool = typer.Option(False, help="continue from the newest checkpoint")) -> None:
     """Run the coordinator process of a Zenoh run: SFL server or DFL observer."""
-    from coordinator.process import main
+    from fedcdl.coordinator.process import main
 
     raise typer.Exit(main(run_dir, resume))

@@ -35,7 +35,7 @@ def router(listen: list[str] = typer.Option(DEFAULT_ROUTER_LISTEN, "--listen",
            tls_key: Optional[Path] = typer.Option(None, help="this router's private key (PEM) for tls/ links"),
            ) -> None:
     """Run a Zenoh router until SIGINT/SIGTERM; the session is closed on the way out."""
-    from proto.zenoh_bus import run_router
+    from fedcdl.proto.zenoh_bus import run_router
 
     extra: list[tuple[str, str]] = []
     tls = (tls_root_ca, tls_cert, tls_key)

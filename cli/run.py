@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from cli.common import (RoundProgress, console, given_settings, one_line_errors, print_summary, run_settings,
+from fedcdl.cli.common import (RoundProgress, console, given_settings, one_line_errors, print_summary, run_settings,
                         setting_help)
 
 
@@ -100,7 +100,7 @@ def run(
 
 def execute_and_report(settings, out: Path | None, force: bool = False) -> int:
     """Run ``settings`` with a progress bar and print the results table; the exit status."""
-    from launch.runner import claim_run_dir, execute
+    from fedcdl.launch.runner import claim_run_dir, execute
 
     layout = claim_run_dir(out or Path("runs") / settings.run_id, force, say=console.print)
     where = "" if settings.mode == "cll" or settings.bus.kind == "memory" else \
@@ -114,8 +114,8 @@ def execute_and_report(settings, out: Path | None, force: bool = False) -> int:
 
 
 def _resume(path: Path) -> int:
-    from launch.runner import resume
-    from runtime.rundir import RunDir
+    from fedcdl.launch.runner import resume
+    from fedcdl.runtime.rundir import RunDir
 
     layout = RunDir(path)
     code, summary = resume(layout, say=console.print)

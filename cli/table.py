@@ -7,7 +7,7 @@ from typing import Any, Optional
 
 import typer
 
-from cli.common import console, fail
+from fedcdl.cli.common import console, fail
 
 
 def table(
@@ -25,8 +25,8 @@ def table(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from launch.data import default_cache_dir
-    from launch.tables import SCALES, TableError, load_table, parse_seeds, run_table, write_table
+    from fedcdl.launch.data import default_cache_dir
+    from fedcdl.launch.tables import SCALES, TableError, load_table, parse_seeds, run_table, write_table
 
     try:
         if scale not in SCALES:

@@ -26,7 +26,7 @@ def _fail(message: str) -> typer.Exit:
 
 def _delay_model(model_bits: Optional[float], compute_ms: Optional[float], access_bps: Optional[float],
                  core_bps: Optional[float]):
-    from topologies import DelayModel
+    from fedcdl.topologies import DelayModel
 
     defaults = DelayModel()
     return DelayModel(model_bits=defaults.model_bits if model_bits is None else model_bits,
@@ -56,7 +56,7 @@ def show(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the overlay over the underlay to this PNG."),
 ) -> None:
     """One overlay on one network: edges, consensus matrix, spectral gap and cycle time."""
-    from topologies import build_overlay
+    from fedcdl.topologies import build_overlay
 
     try:
         delay = _delay_model(model_bits, compute_ms, access_bps, core_bps)
@@ -82,7 +82,7 @@ def table(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
     """Simulated cycle time (ms) of every overlay on every built-in network."""
-    from topologies import NETWORKS, OVERLAYS, build_overlay, load_underlay
+    from fedcdl.topologies import NETWORKS, OVERLAYS, build_overlay, load_underlay
 
     try:
         delay = _delay_model(model_bits, compute_ms, access_bps, core_bps)
@@ -175,7 +175,7 @@ def _write_plot(built, path: Path) -> None:
                    f"spectral gap {built.spectral_gap:.3f}", fontsize=10)
     axes.set_aspect("equal", adjustable="datalim")
     figure.tight_layout()
-    from runtime.plots import save_png
+    from fedcdl.runtime.plots import save_png
 
     try:
         save_png(figure, path, dpi=100)

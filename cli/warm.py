@@ -1,7 +1,7 @@
 """A warm `fedcdl`: one interpreter that has imported what every command needs, forking one
 child per command line it is sent.
 
-    python -m cli.warm        # then one JSON request per line on stdin
+    python -m fedcdl.cli.warm        # then one JSON request per line on stdin
 
 Each child runs ``fedcdl ARGV`` exactly as the console script would (the same typer app, the
 same argv, its own environment, working directory and output files) in its own OS process;
@@ -29,7 +29,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from launch.forkserver import exit_status, forked_child
+from fedcdl.launch.forkserver import exit_status, forked_child
 
 
 def warm_up() -> None:
@@ -38,13 +38,13 @@ def warm_up() -> None:
     import torch  # noqa: F401
     import zenoh  # noqa: F401
 
-    import cli.app  # noqa: F401
-    from coordinator import process as coordinator_process, roles as coordinator_roles  # noqa: F401
-    from launch import launcher, runner  # noqa: F401
-    from proto import zenoh_bus  # noqa: F401
-    from runtime import report  # noqa: F401
-    from silo import process, roles  # noqa: F401
-    import topologies  # noqa: F401
+    import fedcdl.cli.app  # noqa: F401
+    from fedcdl.coordinator import process as coordinator_process, roles as coordinator_roles  # noqa: F401
+    from fedcdl.launch import launcher, runner  # noqa: F401
+    from fedcdl.proto import zenoh_bus  # noqa: F401
+    from fedcdl.runtime import report  # noqa: F401
+    from fedcdl.silo import process, roles  # noqa: F401
+    import fedcdl.topologies  # noqa: F401
 
 
 def _redirect(fd: int, path: str, flags: int) -> None:
@@ -79,7 +79,7 @@ def _setup(request: dict[str, Any]) -> Callable[[], None]:
 
 def _command(argv: list[str]) -> Callable[[], int]:
     def run() -> int:
-        from cli.app import app
+        from fedcdl.cli.app import app
 
         try:
             app(args=list(argv), prog_name="fedcdl")

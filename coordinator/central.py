@@ -11,9 +11,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from coordinator.base import CoordinatorRecord, Evaluator
-from runtime.settings import RunConfig
-from silo.learner import LocalLearner
+from fedcdl.coordinator.base import CoordinatorRecord, Evaluator
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.silo.learner import LocalLearner
 
 
 class CentralLearner:

@@ -7,12 +7,12 @@ round-k messages (only evaluation rounds are buffered, so the observer may lag).
 
 from __future__ import annotations
 
-from coordinator.base import Coordinator, CoordinatorRecord
-from proto import keys
-from proto.inbox import Inbox
-from silo import exchange
-from silo.aggregate import average, state_hash
-from silo.learner import tensor_specs
+from fedcdl.coordinator.base import Coordinator, CoordinatorRecord
+from fedcdl.proto import keys
+from fedcdl.proto.inbox import Inbox
+from fedcdl.silo import exchange
+from fedcdl.silo.aggregate import average, state_hash
+from fedcdl.silo.learner import tensor_specs
 
 
 class DflObserver(Coordinator):

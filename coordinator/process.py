@@ -15,21 +15,21 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from coordinator.base import val_splits_of, write_run_facts
-from proto import keys
-from proto.bus import Bus
-from proto.control import closed_key, send_closed
-from proto.liveness import alive_silos
-from runtime.driver import drive
-from runtime.records import JsonlWriter, truncate_records
-from runtime.report import finalize
-from runtime.rundir import RunDir
-from runtime.session import (EXIT_BAD_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm, use_configured_mac,
+from fedcdl.coordinator.base import val_splits_of, write_run_facts
+from fedcdl.proto import keys
+from fedcdl.proto.bus import Bus
+from fedcdl.proto.control import closed_key, send_closed
+from fedcdl.proto.liveness import alive_silos
+from fedcdl.runtime.driver import drive
+from fedcdl.runtime.records import JsonlWriter, truncate_records
+from fedcdl.runtime.report import finalize
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.session import (EXIT_BAD_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm, use_configured_mac,
                              zenoh_config_for)
-from runtime.storage import atomic_write_json, os_error_line
-from runtime.settings import RunConfig
-from silo.aggregate import state_hash
-from silo.process import refuse_to_forget
+from fedcdl.runtime.storage import atomic_write_json, os_error_line
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.silo.aggregate import state_hash
+from fedcdl.silo.process import refuse_to_forget
 
 log = logging.getLogger("fedcdl.coordinator")
 
@@ -54,11 +54,11 @@ def backbone_hashes(layout: RunDir, silos: int) -> dict[str, str]:
 
 
 def run_coordinator(run_dir: Path, resume: bool = False) -> int:
-    from coordinator.roles import coordinator_role
-    from proto.zenoh_bus import ZenohBus
-    from runtime.allocator import keep_freed_memory
-    from silo.data import open_dataset
-    from silo.learner import configure_torch, exchanged_float_count, init_model
+    from fedcdl.coordinator.roles import coordinator_role
+    from fedcdl.proto.zenoh_bus import ZenohBus
+    from fedcdl.runtime.allocator import keep_freed_memory
+    from fedcdl.silo.data import open_dataset
+    from fedcdl.silo.learner import configure_torch, exchanged_float_count, init_model
 
     exit_on_sigterm()
     configure_torch()
@@ -153,7 +153,7 @@ def observer_resume_round(observer, wait_s: float) -> int:
 def main(run_dir: Path, resume: bool = False) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s coordinator %(levelname)s %(message)s")
-    from proto.zenoh_bus import log_zenoh_warnings
+    from fedcdl.proto.zenoh_bus import log_zenoh_warnings
 
     log_zenoh_warnings()
     try:

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from coordinator.base import Coordinator
-from coordinator.observer import DflObserver
-from coordinator.server import SflServer
+from fedcdl.coordinator.base import Coordinator
+from fedcdl.coordinator.observer import DflObserver
+from fedcdl.coordinator.server import SflServer
 
 COORDINATOR_ROLES: dict[str, type[Coordinator]] = {"dfl": DflObserver, "sfl": SflServer}
 

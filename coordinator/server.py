@@ -13,14 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from coordinator.base import Coordinator, CoordinatorRecord
-from proto import keys
-from proto.inbox import Inbox
-from proto.wire import Message
-from silo.aggregate import state_hash
-from silo.base import robustness_of
-from silo import exchange
-from silo.compression import parameter_names, update_codec
+from fedcdl.coordinator.base import Coordinator, CoordinatorRecord
+from fedcdl.proto import keys
+from fedcdl.proto.inbox import Inbox
+from fedcdl.proto.wire import Message
+from fedcdl.silo.aggregate import state_hash
+from fedcdl.silo.base import robustness_of
+from fedcdl.silo import exchange
+from fedcdl.silo.compression import parameter_names, update_codec
 
 log = logging.getLogger("fedcdl.coordinator")
 REPUBLISH_S = 2.0   # re-send the global model this often to silos still missing
@@ -142,7 +142,7 @@ class SflServer(Coordinator):
         """The server's state after aggregating round ``round_k`` (global model k+1)."""
         import torch
 
-        from runtime.checkpoint import save_checkpoint
+        from fedcdl.runtime.checkpoint import save_checkpoint
 
         state = dict(self.global_state)
         if self.extra_rule is not None:
@@ -153,7 +153,7 @@ class SflServer(Coordinator):
 
     def restore(self, folder: Path, at_most_round: int | None = None) -> int:
         """Load the newest usable server checkpoint; returns the round to run next (0 if none)."""
-        from runtime.checkpoint import load_latest
+        from fedcdl.runtime.checkpoint import load_latest
 
         if self.codec_spec.name != "raw":
             raise ValueError(f"resuming a {self.codec_spec.name!r}-codec server is not supported: "

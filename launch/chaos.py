@@ -33,8 +33,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from launch.launcher import FEDCDL
-from runtime.rundir import RunDir
+from fedcdl.launch.launcher import FEDCDL
+from fedcdl.runtime.rundir import RunDir
 
 
 @dataclass
@@ -193,7 +193,7 @@ def _flags(settings: dict[str, Any]) -> list[str]:
 
 def run_scenario(scenario: Scenario, out: Path, data: Path, topology: str = "gaia", rounds: int = 8,
                  seed: int = 0, timeout_s: float = 900.0) -> Outcome:
-    from launch.data import topology_silos
+    from fedcdl.launch.data import topology_silos
 
     silos = topology_silos(topology)
     rounds = max(rounds, scenario.min_rounds)
@@ -236,9 +236,9 @@ def _coordinator_restart(run: Run, settings: dict[str, Any], rng: random.Random,
                          timeout_s: float, outcome: Outcome) -> int:
     """Processes started by hand (as on several hosts): kill -9 of the coordinator at a random
     round, restarted with --resume; the silos never stop."""
-    from launch.launcher import prepare
-    from launch.runner import resolve
-    from runtime.settings import RunConfig
+    from fedcdl.launch.launcher import prepare
+    from fedcdl.launch.runner import resolve
+    from fedcdl.runtime.settings import RunConfig
 
     prepare(run.layout, resolve(RunConfig().with_overrides(where=f"chaos {outcome.scenario}", **settings)))
     logs = run.layout.logs
@@ -273,7 +273,7 @@ def _coordinator_restart(run: Run, settings: dict[str, Any], rng: random.Random,
 
 def _reap_orphans(run: Run) -> int:
     """Processes of the run still alive once it is over (killed here, counted)."""
-    from runtime.session import STOP_GRACE_S
+    from fedcdl.runtime.session import STOP_GRACE_S
 
     time.sleep(STOP_GRACE_S + 1.0)  # PR_SET_PDEATHSIG's SIGTERM, then at most the stop grace
     alive = 0

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.settings import RunConfig
-from launch.data import topology_slug
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.launch.data import topology_slug
 
 ROUTER_IMAGE = "eclipse/zenoh:1.6.2"   # zenohd; any 1.x router speaks to the 1.x Python clients
 FEDCDL_IMAGE = "fedcdl:latest"         # built from the top-level Dockerfile by the `init` service
@@ -108,14 +108,14 @@ def _number(value: Any) -> str:
 
 
 def silo_count(topology: str) -> int:
-    from launch.data import topology_silos
+    from fedcdl.launch.data import topology_silos
 
     return topology_silos(topology)
 
 
 def prepare_command(spec: ComposeSpec) -> list[str]:
     """The `init` service's arguments: `fedcdl prepare` for a client-mode run via the router."""
-    from launch.runner import DEFAULT_IMAGE_SIZE
+    from fedcdl.launch.runner import DEFAULT_IMAGE_SIZE
 
     config = spec.config
     command = ["prepare"]

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from launch import compose as compose_spec
-from launch.launcher import FEDCDL
+from fedcdl.launch import compose as compose_spec
+from fedcdl.launch.launcher import FEDCDL
 
 DEFAULT_RUN_LOCAL_TIMEOUT_S = 3600.0
 HEALTH_POLL_S = 0.2
@@ -152,7 +152,7 @@ def _mounts(service: dict[str, Any], compose_dir: Path, workdir: Path) -> dict[s
 
 
 def free_port() -> int:
-    from proto.zenoh_bus import free_tcp_port
+    from fedcdl.proto.zenoh_bus import free_tcp_port
 
     return free_tcp_port()
 
@@ -232,9 +232,9 @@ def run_compose_locally(path: Path, overrides: RunOverrides = RunOverrides(), wo
     Where forking is wanted (Linux; FEDCDL_LAUNCH) each `fedcdl` service (router, prepare,
     coordinator, silos) is forked from one warm interpreter (:mod:`launch.warm`) instead of
     exec'd; other services are always exec'd."""
-    from launch.launcher import Children, forking_wanted, fresh_log
-    from launch.warm import WarmFedcdl
-    from runtime.storage import atomic_write_json
+    from fedcdl.launch.launcher import Children, forking_wanted, fresh_log
+    from fedcdl.launch.warm import WarmFedcdl
+    from fedcdl.runtime.storage import atomic_write_json
 
     document = compose_spec.load_compose(path)
     workdir = Path(workdir).resolve() if workdir is not None else Path(tempfile.mkdtemp(prefix="fedcdl-compose-"))

@@ -13,26 +13,26 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from coordinator.base import CoordinatorRecord, val_splits_of, write_run_facts
-from coordinator.central import CentralLearner
-from coordinator.roles import coordinator_role
-from proto.memory_bus import MemoryHub
-from runtime.allocator import keep_freed_memory
-from runtime.driver import drive
-from runtime.records import JsonlWriter
-from runtime.report import finalize
-from runtime.rundir import RunDir
-from runtime.session import build_run_overlay
-from runtime.settings import RunConfig
-from silo.learner import configure_torch, exchanged_float_count, init_model
-from silo.roles import silo_role
+from fedcdl.coordinator.base import CoordinatorRecord, val_splits_of, write_run_facts
+from fedcdl.coordinator.central import CentralLearner
+from fedcdl.coordinator.roles import coordinator_role
+from fedcdl.proto.memory_bus import MemoryHub
+from fedcdl.runtime.allocator import keep_freed_memory
+from fedcdl.runtime.driver import drive
+from fedcdl.runtime.records import JsonlWriter
+from fedcdl.runtime.report import finalize
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.session import build_run_overlay
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.silo.learner import configure_torch, exchanged_float_count, init_model
+from fedcdl.silo.roles import silo_role
 
 Progress = Callable[[int, CoordinatorRecord | None], None]
 
 
 def open_run_data(config: RunConfig) -> Any:
     """The run's dataset, checked against the topology's silo count."""
-    from silo.data import open_dataset
+    from fedcdl.silo.data import open_dataset
 
     if not config.data:
         raise ValueError("[run] data: no dataset given (use --data DIR or let `fedcdl run` build the default)")
@@ -100,7 +100,7 @@ def run_memory(config: RunConfig, run_dir: RunDir, progress: Progress | None = N
 def run_cll(config: RunConfig, run_dir: RunDir, progress: Progress | None = None,
             dataset: Any = None) -> dict[str, Any]:
     """Centralized local learning (coordinator.central), driven like every other run."""
-    from silo.aggregate import state_hash
+    from fedcdl.silo.aggregate import state_hash
 
     configure_torch()
     keep_freed_memory()

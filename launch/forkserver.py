@@ -1,6 +1,6 @@
 """Start many silo processes of one run cheaply: import once, then fork one child per silo.
 
-    python -m launch.forkserver --run-dir D --ids 0-78 [--coordinator] [--resume]
+    python -m fedcdl.launch.forkserver --run-dir D --ids 0-78 [--coordinator] [--resume]
 
 Each silo is still its own OS process running :func:`silo.process.main` (the code path of
 ``fedcdl silo --run-dir D --id I``) with its own Zenoh session, opened after the fork; with
@@ -52,14 +52,14 @@ def warm_up(run_dir: Path) -> None:
     import torch  # noqa: F401
     import zenoh  # noqa: F401
 
-    from proto.zenoh_bus import ZenohBus  # noqa: F401
-    from runtime.rundir import RunDir
-    from runtime.session import build_run_overlay
-    from runtime.settings import RunConfig
-    from coordinator import process as coordinator_process, roles as coordinator_roles  # noqa: F401
-    from silo import process, roles  # noqa: F401
-    from silo.data import open_dataset
-    from silo.learner import exchanged_float_count, init_model
+    from fedcdl.proto.zenoh_bus import ZenohBus  # noqa: F401
+    from fedcdl.runtime.rundir import RunDir
+    from fedcdl.runtime.session import build_run_overlay
+    from fedcdl.runtime.settings import RunConfig
+    from fedcdl.coordinator import process as coordinator_process, roles as coordinator_roles  # noqa: F401
+    from fedcdl.silo import process, roles  # noqa: F401
+    from fedcdl.silo.data import open_dataset
+    from fedcdl.silo.learner import exchanged_float_count, init_model
 
     layout = RunDir(run_dir)
     config = RunConfig.load(layout.config)
@@ -128,7 +128,7 @@ def _own_log(log_path: Path) -> Callable[[], None]:
 
 def _coordinator(run_dir: Path, resume: bool) -> Callable[[], int]:
     def run() -> int:
-        from coordinator.process import main
+        from fedcdl.coordinator.process import main
 
         return main(run_dir, resume)
     return run
@@ -136,7 +136,7 @@ def _coordinator(run_dir: Path, resume: bool) -> Callable[[], int]:
 
 def _silo(run_dir: Path, silo_id: int, resume: bool) -> Callable[[], int]:
     def run() -> int:
-        from silo.process import main
+        from fedcdl.silo.process import main
 
         return main(run_dir, silo_id, resume)
     return run

@@ -23,12 +23,12 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-from runtime.records import read_jsonl
-from runtime.rundir import RunDir
-from runtime.session import exit_reason
-from runtime.settings import RunConfig
-from runtime.storage import atomic_write_json
-from runtime.slots import many_per_core, usable_cores
+from fedcdl.runtime.records import read_jsonl
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.session import exit_reason
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.runtime.storage import atomic_write_json
+from fedcdl.runtime.slots import many_per_core, usable_cores
 
 GRACE_S = 5.0
 
@@ -64,7 +64,7 @@ def plan_resume(run_dir: RunDir, config: RunConfig) -> int:
     when some process has no checkpoint of this run or no round is common to all: a resume
     never starts over from round 0 and never throws away records it cannot replay.
     """
-    from runtime.checkpoint import available_rounds
+    from fedcdl.runtime.checkpoint import available_rounds
 
     if config.checkpoint_every == 0:
         raise ResumeError(f"{run_dir.root}: the run kept no checkpoints ([run] checkpoint_every = 0); "
@@ -194,7 +194,7 @@ class Children:
         import threading
 
         log = self._log(log_path)
-        cmd = [sys.executable, "-m", "launch.forkserver", "--run-dir", str(run_dir),
+        cmd = [sys.executable, "-m", "fedcdl.launch.forkserver", "--run-dir", str(run_dir),
                "--ids", ",".join(map(str, ids)), "--log-suffix", suffix] + (["--resume"] if resume else []) + \
             (["--coordinator"] if coordinator else [])
         expected = len(ids) + (1 if coordinator else 0)
@@ -256,7 +256,7 @@ def prepare(run_dir: RunDir, config: RunConfig) -> RunConfig:
     """Pick the ports, write config.toml and the secret: everything a child needs to start."""
     bus = config.bus
     if bus.zenoh_mode == "peer" and bus.base_port == 0:
-        from proto.zenoh_bus import free_port_range
+        from fedcdl.proto.zenoh_bus import free_port_range
 
         bus = dataclasses.replace(bus, base_port=free_port_range(config.silos + 1, bus.host))
     config = dataclasses.replace(config, bus=dataclasses.replace(bus, kind="zenoh")).validate()
@@ -362,7 +362,7 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
         run_dir.resume_plan.unlink(missing_ok=True)
     failed = dict(children.failed())
     atomic_write_json(run_dir.failures, _failure_facts(failed, hung))
-    from runtime.report import finalize
+    from fedcdl.runtime.report import finalize
 
     summary = finalize(run_dir)  # what completed, with who failed and why: always written
     if failed:

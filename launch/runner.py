@@ -13,8 +13,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from runtime.rundir import RunDir
-from runtime.settings import ConfigError, RunConfig
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import ConfigError, RunConfig
 
 Progress = Callable[[int, Any], None]
 Say = Callable[[str], None]
@@ -24,7 +24,7 @@ DEFAULT_PRESET = "small"
 
 
 def new_run_id(config: RunConfig) -> str:
-    from launch.data import topology_slug
+    from fedcdl.launch.data import topology_slug
 
     return (f"{config.mode}-{config.algo}-{config.model}-{topology_slug(config.topology)}-s{config.seed}-"
             f"{time.strftime('%Y%m%d-%H%M%S')}")
@@ -37,8 +37,8 @@ def resolve(config: RunConfig, *, run_id: str | None = None, image_size: int | N
     Silos come from the topology (CLL from a file keeps its own: ``keep_silos``); the run id
     is new unless given; without ``[run] data`` the built-in synthetic set for the topology
     (``image_size`` px) is generated into the cache once and used."""
-    from launch.data import synthetic_dataset, topology_silos
-    from silo.catalog import check_methods
+    from fedcdl.launch.data import synthetic_dataset, topology_silos
+    from fedcdl.silo.catalog import check_methods
 
     silos = config.silos if keep_silos and config.mode == "cll" else topology_silos(config.topology)
     data = config.data
@@ -58,21 +58,21 @@ def execute(config: RunConfig, run_dir: RunDir, progress: Progress | None = None
     run_dir.create()
     config.save(run_dir.config)
     if config.mode == "cll":
-        from launch.engine import run_cll
+        from fedcdl.launch.engine import run_cll
 
         return 0, run_cll(config, run_dir, progress)
     if config.bus.kind == "memory":
-        from launch.engine import run_memory
+        from fedcdl.launch.engine import run_memory
 
         return 0, run_memory(config, run_dir, progress)
-    from launch.launcher import launch
+    from fedcdl.launch.launcher import launch
 
     return launch(run_dir, config, progress=progress, say=say)
 
 
 def resume(run_dir: RunDir, progress: Progress | None = None, say: Say = print) -> tuple[int, dict[str, Any]]:
     """Continue a stopped Zenoh run in ``run_dir`` from the newest round all its processes saved."""
-    from launch.launcher import launch
+    from fedcdl.launch.launcher import launch
 
     config = RunConfig.load(run_dir.config)
     if config.bus.kind != "zenoh":

@@ -42,10 +42,10 @@ from typing import Any
 
 import numpy as np
 
-from launch.data import DATA_SEED, synthetic_dataset
-from runtime.plots import save_png
-from runtime.rundir import RunDir
-from runtime.settings import ConfigError, RunConfig, read_toml
+from fedcdl.launch.data import DATA_SEED, synthetic_dataset
+from fedcdl.runtime.plots import save_png
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import ConfigError, RunConfig, read_toml
 
 log = logging.getLogger(__name__)
 
@@ -192,8 +192,8 @@ def run_id_for(table: Table, row: Row, scale: str, seed: int) -> str:
 
 def row_config(table: Table, row: Row, scale: str, seed: int, data: str | Path) -> RunConfig:
     """The RunConfig of one row at one scale and seed, validated (the error names the row)."""
-    from launch.data import topology_silos
-    from silo.catalog import check_methods
+    from fedcdl.launch.data import topology_silos
+    from fedcdl.silo.catalog import check_methods
 
     if row.is_baseline:
         raise TableError(f"row {row.name}: a {row.baseline} baseline has no run")
@@ -216,7 +216,7 @@ def ensure_dataset(table: Table, row: Row, scale: str, cache_dir: Path, data: Pa
                    data_iid: Path | None = None, build: bool = True) -> Path:
     """The row's dataset: the one given (--data / --data-iid), else the synthetic set, built
     once (``build=False``: only its path)."""
-    from launch.data import topology_silos
+    from fedcdl.launch.data import topology_silos
 
     given = data_iid if row.data == "iid" else data
     if given is not None:
@@ -263,7 +263,7 @@ def execute_run(config: RunConfig, run_dir: Path, progress: Callable[[int, Any],
     """One run, over the bus its config names; a run that fails raises RuntimeError."""
     import shutil
 
-    from launch.runner import execute
+    from fedcdl.launch.runner import execute
 
     if run_dir.exists():  # an unfinished earlier attempt: start it over
         shutil.rmtree(run_dir)
@@ -285,7 +285,7 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
     Each (row, seed) is run under a lock file beside its run directory: a (row, seed) that
     another process is running is left to it (``on_busy``), never started over under it, so
     several ``fedcdl table`` processes on one file share out its rows."""
-    from runtime.slots import release_lock, try_lock
+    from fedcdl.runtime.slots import release_lock, try_lock
 
     runs = plan(table, scale, seeds, out)
     for index, run in enumerate(runs):
@@ -369,9 +369,9 @@ def paper_params_of(table: Table, row: Row) -> int | None:
         return row.paper_params
     if row.is_baseline:
         return None
-    from silo.models import PAPER_PARAMS
+    from fedcdl.silo.models import PAPER_PARAMS
 
-    from silo.objectives import objective_class
+    from fedcdl.silo.objectives import objective_class
 
     config = table.base(row)
     base = PAPER_PARAMS.get(config.model)
@@ -439,7 +439,7 @@ CSV_COLUMNS = ["method", "scheme", "params_ours", "params_paper", "seeds", "rmse
 
 def write_table(table: Table, scale: str, seeds: list[int], out: Path) -> dict[str, Path]:
     """Write ``<out>/<table>-<scale>.md``, ``.csv`` and the convergence / per-silo PNGs."""
-    from runtime.storage import atomic_write_text
+    from fedcdl.runtime.storage import atomic_write_text
 
     rows = table_rows(table, scale, seeds, out)
     stem = out / f"{table.name}-{scale}"

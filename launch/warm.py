@@ -1,4 +1,4 @@
-"""The harness side of a warm `fedcdl` (:mod:`cli.warm`): start ``python -m cli.warm`` once,
+"""The harness side of a warm `fedcdl` (:mod:`cli.warm`): start ``python -m fedcdl.cli.warm`` once,
 then each `fedcdl ARGV` is a process forked from it, not exec'd (no interpreter start-up).
 
 `fedcdl compose --run-local` starts its services this way; the test harness its runs.
@@ -15,7 +15,7 @@ from typing import Any
 
 
 class WarmFedcdl:
-    """The harness side: start ``python -m cli.warm`` once, then start commands through it.
+    """The harness side: start ``python -m fedcdl.cli.warm`` once, then start commands through it.
 
     ``start`` returns the child as a :class:`launch.launcher.ForkedChild` (poll, wait, signals,
     by pid), ``run`` waits for it and returns what ``subprocess.run(capture_output=True)``
@@ -25,10 +25,10 @@ class WarmFedcdl:
         import subprocess
         import threading
 
-        from launch.launcher import die_with_parent
+        from fedcdl.launch.launcher import die_with_parent
 
         # it dies with its harness (and its children with it), as an exec'd child would
-        self._server = subprocess.Popen([sys.executable, "-m", "cli.warm"], stdin=subprocess.PIPE,
+        self._server = subprocess.Popen([sys.executable, "-m", "fedcdl.cli.warm"], stdin=subprocess.PIPE,
                                         stdout=subprocess.PIPE, env=env, preexec_fn=die_with_parent)
         self._children: dict[str, Any] = {}
         self._forked: dict[str, threading.Event] = {}
@@ -69,7 +69,7 @@ class WarmFedcdl:
         """Fork ``fedcdl ARGV`` (output appended to ``stdout`` / ``stderr``); returns once it runs."""
         import threading
 
-        from launch.launcher import ForkedChild
+        from fedcdl.launch.launcher import ForkedChild
 
         assert self._server.stdin is not None
         with self._lock:

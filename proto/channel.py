@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from proto.bus import Bus
-from proto.inbox import Inbox
-from proto.liveness import Liveness
-from proto.secret import check_secret
-from proto.wire import Message, WireError, encode, peek_header
+from fedcdl.proto.bus import Bus
+from fedcdl.proto.inbox import Inbox
+from fedcdl.proto.liveness import Liveness
+from fedcdl.proto.secret import check_secret
+from fedcdl.proto.wire import Message, WireError, encode, peek_header
 
 KEEP_FRAMES = 2  # frames kept per key for republish()
 WAN_HOLD_TOLERANCE_S = 0.5

@@ -16,10 +16,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from proto import keys
-from proto.channel import Channel
-from proto.inbox import Inbox
-from proto.wire import Message
+from fedcdl.proto import keys
+from fedcdl.proto.channel import Channel
+from fedcdl.proto.inbox import Inbox
+from fedcdl.proto.wire import Message
 
 ROSTER = "roster"
 STATUS = "status"

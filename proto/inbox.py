@@ -23,9 +23,9 @@ import threading
 import time
 from collections.abc import Callable
 
-from proto.keys import last_part
-from proto.secret import check_secret
-from proto.wire import Limits, Message, WireError, decode, peek_header
+from fedcdl.proto.keys import last_part
+from fedcdl.proto.secret import check_secret
+from fedcdl.proto.wire import Limits, Message, WireError, decode, peek_header
 
 ALIVE_POLL_S = 0.05
 DEAD_GRACE_S = 0.5  # how long a vanished sender's in-flight message is still waited for

@@ -6,9 +6,9 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 
-from proto import keys
-from proto.bus import Bus
-from proto.inbox import DEAD_GRACE_S
+from fedcdl.proto import keys
+from fedcdl.proto.bus import Bus
+from fedcdl.proto.inbox import DEAD_GRACE_S
 
 
 def silo_tokens(bus: Bus, run_id: str) -> dict[str, str]:

@@ -13,8 +13,8 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from proto.bus import Bus, Callback, check_timeout
-from proto.keys import key_matches
+from fedcdl.proto.bus import Bus, Callback, check_timeout
+from fedcdl.proto.keys import key_matches
 
 
 @dataclass

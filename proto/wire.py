@@ -55,7 +55,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from proto import codecs
+from fedcdl.proto import codecs
 
 SCHEMA_VERSION = 1
 MAGIC = b"FCDL"

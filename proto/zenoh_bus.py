@@ -44,8 +44,8 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from proto.bus import Bus, Callback, check_timeout
-from proto.keys import key_matches
+from fedcdl.proto.bus import Bus, Callback, check_timeout
+from fedcdl.proto.keys import key_matches
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from runtime.storage import atomic_write_bytes
+from fedcdl.runtime.storage import atomic_write_bytes
 
 log = logging.getLogger("fedcdl.checkpoint")
 

@@ -6,7 +6,7 @@ import io
 from pathlib import Path
 from typing import Any
 
-from runtime.storage import atomic_write_bytes
+from fedcdl.runtime.storage import atomic_write_bytes
 
 
 def png_bytes(figure: Any, dpi: int = 110) -> bytes:

@@ -73,7 +73,7 @@ def read_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
 
 def truncate_records(path: str | os.PathLike, after_round: int) -> None:
     """Keep only the rows of rounds < ``after_round`` (a resumed role rewrites the rest)."""
-    from runtime.storage import atomic_write_text
+    from fedcdl.runtime.storage import atomic_write_text
 
     path = Path(path)
     if not path.exists():

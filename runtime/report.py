@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from runtime.rundir import RunDir, cycle_breakdown, percentiles, write_summary
-from runtime.settings import RunConfig
-from runtime.plots import save_png
-from runtime.storage import atomic_write_json
+from fedcdl.runtime.rundir import RunDir, cycle_breakdown, percentiles, write_summary
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.runtime.plots import save_png
+from fedcdl.runtime.storage import atomic_write_json
 
 
 def run_meta_path(run_dir: RunDir) -> Path:
@@ -42,7 +42,7 @@ def simulated_cycle_time_ms(config: RunConfig, model_bits: float, compute_ms: fl
     """Cycle time of the run's overlay under the delay model, with the run's model size and compute time."""
     if config.mode == "cll":
         return None
-    from topologies import DelayModel, build_overlay
+    from fedcdl.topologies import DelayModel, build_overlay
 
     overlay_name = "star" if config.mode == "sfl" else config.overlay
     delay = DelayModel(model_bits=model_bits, compute_ms=compute_ms)
@@ -53,7 +53,7 @@ def simulated_cycle_time_ms(config: RunConfig, model_bits: float, compute_ms: fl
 
 def _failures(run_dir: RunDir) -> dict[str, dict[str, Any]]:
     """Processes the launcher saw exit non-zero (records/failures.json): name -> exit, why."""
-    from runtime.session import exit_reason
+    from fedcdl.runtime.session import exit_reason
 
     facts = run_dir.failed_processes()
     return {name: fact if isinstance(fact, dict) else {"exit": fact, "why": exit_reason(int(fact))}

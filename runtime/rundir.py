@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from runtime.records import read_jsonl
-from runtime.storage import atomic_write_bytes, atomic_write_json
+from fedcdl.runtime.records import read_jsonl
+from fedcdl.runtime.storage import atomic_write_bytes, atomic_write_json
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,7 @@ class RunDir:
             key = bytes.fromhex(text)
         except ValueError:
             raise ValueError(f"{self.secret}: not a hex key") from None
-        from proto.secret import check_secret
+        from fedcdl.proto.secret import check_secret
 
         return check_secret(key, str(self.secret))
 

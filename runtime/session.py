@@ -10,7 +10,7 @@ from __future__ import annotations
 import signal
 from typing import Any
 
-from runtime.settings import RunConfig
+from fedcdl.runtime.settings import RunConfig
 
 ROSTER_MARGIN_S = 30.0     # a silo waits this much past the join deadline for the coordinator's roster
 CONNECT_WAIT_MS = 2_000    # a session waits this long for its first links at open; the rest come in the background
@@ -41,7 +41,7 @@ def zenoh_config_for(config: RunConfig, role: str, silo_id: int | None = None, s
     silo i connects to the coordinator and to each in-neighbour (peers do not relay, so the
     in-neighbour's messages must reach us on a direct link). Client mode: connect to the routers.
     """
-    from proto.zenoh_bus import ZenohConfig
+    from fedcdl.proto.zenoh_bus import ZenohConfig
 
     bus = config.bus
     # connecting never blocks start-up: a peer that is not up yet (or never comes) is retried in
@@ -62,7 +62,7 @@ def build_run_overlay(config: RunConfig, exchanged_floats: int | None = None) ->
     model with the run's real message size; None for CLL."""
     if config.mode == "cll":
         return None
-    from topologies import DelayModel, build_overlay
+    from fedcdl.topologies import DelayModel, build_overlay
 
     name = "star" if config.mode == "sfl" else config.overlay
     kwargs: dict[str, Any] = {"seed": config.seed, "matcha_budget": config.matcha_budget}
@@ -92,6 +92,6 @@ def exit_on_sigterm() -> None:
 def use_configured_mac(config: RunConfig) -> None:
     """Sign with the run's MAC (receivers verify either; see proto/wire.py)."""
     if config.bus.mac != "hmac-sha256":
-        from proto.wire import set_default_mac
+        from fedcdl.proto.wire import set_default_mac
 
         set_default_mac(config.bus.mac)

@@ -19,7 +19,7 @@ from typing import Any
 
 import tomli_w
 
-from runtime.storage import atomic_write_text
+from fedcdl.runtime.storage import atomic_write_text
 
 MODES = ("cll", "sfl", "dfl")
 MAX_WAIT_S = 86_400.0      # no wait of a run is unbounded: a day at the most

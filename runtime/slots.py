@@ -25,7 +25,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from runtime.allocator import release_freed_memory
+from fedcdl.runtime.allocator import release_freed_memory
 
 
 def try_lock(path: str | os.PathLike, note: str = "") -> int | None:

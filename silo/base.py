@@ -20,15 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from proto import keys
-from proto.bus import Bus
-from proto.channel import Channel, EmulatedWan
-from proto.control import Roster, listen, send_status
-from proto.liveness import Liveness
-from runtime.settings import RunConfig
-from silo import exchange
-from silo.aggregate import Robustness, state_hash
-from silo.learner import LocalLearner, SplitLike
+from fedcdl.proto import keys
+from fedcdl.proto.bus import Bus
+from fedcdl.proto.channel import Channel, EmulatedWan
+from fedcdl.proto.control import Roster, listen, send_status
+from fedcdl.proto.liveness import Liveness
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.silo import exchange
+from fedcdl.silo.aggregate import Robustness, state_hash
+from fedcdl.silo.learner import LocalLearner, SplitLike
 
 Clock = Callable[[], float]
 log = logging.getLogger("fedcdl.silo")
@@ -228,7 +228,7 @@ class SiloRole:
     # -- checkpoints ---------------------------------------------------------------------------
     def save_checkpoint(self, folder: Path, round_k: int) -> Path:
         """Checkpoint after completing round ``round_k`` (weights, optimiser, RNG, sampler)."""
-        from runtime.checkpoint import save_checkpoint
+        from fedcdl.runtime.checkpoint import save_checkpoint
 
         tensors, meta = self.learner.checkpoint_state()
         meta.update({"silo": self.silo_id, "run_id": self.config.run_id, "mode": self.config.mode})
@@ -236,7 +236,7 @@ class SiloRole:
 
     def restore(self, folder: Path, at_most_round: int | None = None) -> int:
         """Load the newest usable checkpoint; returns the round to run next (0 if none)."""
-        from runtime.checkpoint import load_latest
+        from fedcdl.runtime.checkpoint import load_latest
 
         checkpoint = load_latest(folder, at_most_round, run_id=self.config.run_id)
         if checkpoint is None:
@@ -309,6 +309,6 @@ class SiloRole:
         return state_hash(self.learner.backbone_arrays())
 
     def save_backbone(self, path: str | Path) -> Path:
-        from runtime.storage import save_arrays
+        from fedcdl.runtime.storage import save_arrays
 
         return save_arrays(path, self.learner.backbone_arrays(), {"silo": str(self.silo_id), "model": self.config.model})

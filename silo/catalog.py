@@ -14,9 +14,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from runtime.settings import ConfigError
-from silo.aggregate import AGGREGATORS
-from silo.drift import CONTROL, TRACKER
+from fedcdl.runtime.settings import ConfigError
+from fedcdl.silo.aggregate import AGGREGATORS
+from fedcdl.silo.drift import CONTROL, TRACKER
 
 
 def _no_features(config: Any) -> str:
@@ -69,7 +69,7 @@ def check_methods(config: Any) -> None:
     if config.train.codec not in UPDATE_CODECS:
         raise ConfigError(f"[train] codec: {config.train.codec!r} is not one of {sorted(UPDATE_CODECS)}")
     if config.train.precision != "fp32":  # whether this machine runs bf16 is torch's to say
-        from silo.precision import check_precision
+        from fedcdl.silo.precision import check_precision
 
         check_precision(config.train.precision)  # fail in the launcher, not in every silo process
     if config.train.aggregator not in AGGREGATORS:

@@ -35,8 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 from torch import nn
 
-from proto.codecs import StcEncoder
-from silo.aggregate import Robustness, fedavg, robust_fedavg, state_hash
+from fedcdl.proto.codecs import StcEncoder
+from fedcdl.silo.aggregate import Robustness, fedavg, robust_fedavg, state_hash
 
 State = Mapping[str, np.ndarray]
 BITS_DTYPE = "uint32"  # float32 buffers travel as their bit patterns in an stc frame
@@ -49,7 +49,7 @@ def parameter_names(module: nn.Module) -> set[str]:
 
 def stc_wire_specs(module: nn.Module) -> dict[str, tuple[str, tuple[int, ...]]]:
     """Expected (dtype, shape) of each tensor of an STAR message, for strict decoding."""
-    from silo.learner import tensor_specs
+    from fedcdl.silo.learner import tensor_specs
 
     params = parameter_names(module)
     return {name: (dtype if name in params else BITS_DTYPE, shape)
@@ -186,7 +186,7 @@ class UpdateCodec:
 
 
 def _raw_specs(module: nn.Module) -> dict[str, tuple[str, tuple[int, ...]]]:
-    from silo.learner import tensor_specs
+    from fedcdl.silo.learner import tensor_specs
 
     return tensor_specs(module)
 

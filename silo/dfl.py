@@ -12,12 +12,12 @@ import logging
 
 import numpy as np
 
-from proto import keys
-from proto.inbox import Inbox
-from silo import exchange
-from silo.aggregate import robust_mix
-from silo.learner import tensor_specs
-from silo.base import RoundRecord, SiloRole
+from fedcdl.proto import keys
+from fedcdl.proto.inbox import Inbox
+from fedcdl.silo import exchange
+from fedcdl.silo.aggregate import robust_mix
+from fedcdl.silo.learner import tensor_specs
+from fedcdl.silo.base import RoundRecord, SiloRole
 
 log = logging.getLogger("fedcdl.silo")
 

@@ -24,7 +24,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from silo.aggregate import Robustness, clipped, coordinatewise, weighted_sum
+from fedcdl.silo.aggregate import Robustness, clipped, coordinatewise, weighted_sum
 
 State = Mapping[str, np.ndarray]
 CONTROL = "control"   # SCAFFOLD: delta c_i upstream, c downstream

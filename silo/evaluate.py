@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from silo.precision import memory_format_of, prepare_batch
+from fedcdl.silo.precision import memory_format_of, prepare_batch
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,7 @@ def constant_baseline(train_labels: np.ndarray, test_labels: np.ndarray) -> Scor
 
 def evaluate_state(model: nn.Module, state: Mapping[str, np.ndarray], split) -> Scores:
     """Load exchanged arrays into a scratch model and score it."""
-    from silo.learner import load_state_arrays
+    from fedcdl.silo.learner import load_state_arrays
 
     load_state_arrays(model, state)
     return evaluate(model, split)

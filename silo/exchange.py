@@ -15,8 +15,8 @@ from collections.abc import Mapping
 import numpy as np
 from torch import nn
 
-from silo.aggregate import Robustness
-from silo.objectives import objective_class
+from fedcdl.silo.aggregate import Robustness
+from fedcdl.silo.objectives import objective_class
 
 State = Mapping[str, np.ndarray]
 Specs = dict[str, tuple[str, tuple[int, ...]]]

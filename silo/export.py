@@ -47,9 +47,9 @@ def load_global_backbone(run_dir: Path) -> tuple[torch.nn.Module, dict[str, Any]
     """The run's global backbone in eval mode, and facts about it (model, image size, run)."""
     from safetensors.numpy import load_file
 
-    from runtime.settings import RunConfig
-    from silo.learner import init_model, load_state_arrays, model_recipe
-    from runtime.rundir import RunDir
+    from fedcdl.runtime.settings import RunConfig
+    from fedcdl.silo.learner import init_model, load_state_arrays, model_recipe
+    from fedcdl.runtime.rundir import RunDir
 
     layout = RunDir(Path(run_dir))
     if not layout.global_backbone.exists():
@@ -74,8 +74,8 @@ def load_global_backbone(run_dir: Path) -> tuple[torch.nn.Module, dict[str, Any]
 def export_run(run_dir: str | Path, out: str | Path) -> dict[str, Path]:
     from safetensors.numpy import save
 
-    from silo.learner import state_arrays
-    from runtime.storage import atomic_write_bytes, atomic_write_text
+    from fedcdl.silo.learner import state_arrays
+    from fedcdl.runtime.storage import atomic_write_bytes, atomic_write_text
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -113,7 +113,7 @@ def prepare_frame(gray: np.ndarray, size: int) -> np.ndarray:
 
     if gray.shape == (size, size):
         return gray
-    from silo.data.loaders import crop_frame
+    from fedcdl.silo.data.loaders import crop_frame
 
     frame = crop_frame(gray)
     if frame.shape != (size, size):

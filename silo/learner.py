@@ -22,10 +22,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from runtime.settings import RunConfig, TrainConfig
-from silo import optim, precision
-from silo.models import Recipe, build_model
-from silo.objectives import Objective, objective_class
+from fedcdl.runtime.settings import RunConfig, TrainConfig
+from fedcdl.silo import optim, precision
+from fedcdl.silo.models import Recipe, build_model
+from fedcdl.silo.objectives import Objective, objective_class
 
 
 class SplitLike(Protocol):

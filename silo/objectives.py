@@ -32,8 +32,8 @@ import torch
 from torch import nn
 
 
-from silo import drift, optim
-from silo.cdl import (BetaSchedule, PairViews, cdl_losses, cdl_terms, random_projection, regression_loss,
+from fedcdl.silo import drift, optim
+from fedcdl.silo.cdl import (BetaSchedule, PairViews, cdl_losses, cdl_terms, random_projection, regression_loss,
                       residual_variance)
 
 

@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from runtime.settings import MEMORY_FORMATS, PRECISIONS, ConfigError
+from fedcdl.runtime.settings import MEMORY_FORMATS, PRECISIONS, ConfigError
 
 log = logging.getLogger("fedcdl.precision")
 

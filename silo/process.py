@@ -14,13 +14,13 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.driver import drive
-from runtime.records import JsonlWriter, truncate_records
-from runtime.rundir import RunDir
-from runtime.session import (EXIT_ABSENT, EXIT_DIVERGED, EXIT_STARTUP_FAILED, ROSTER_MARGIN_S, build_run_overlay,
+from fedcdl.runtime.driver import drive
+from fedcdl.runtime.records import JsonlWriter, truncate_records
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.session import (EXIT_ABSENT, EXIT_DIVERGED, EXIT_STARTUP_FAILED, ROSTER_MARGIN_S, build_run_overlay,
                              exit_on_sigterm, use_configured_mac, zenoh_config_for)
-from runtime.settings import RunConfig
-from runtime.storage import os_error_line
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.runtime.storage import os_error_line
 
 log = logging.getLogger("fedcdl.silo")
 
@@ -37,7 +37,7 @@ class StartupFailed(RuntimeError):
 
 def refuse_to_forget(records: Path, start_round: int, who: str) -> None:
     """A resume that found no checkpoint would start over and truncate rounds it cannot replay."""
-    from runtime.records import read_jsonl
+    from fedcdl.runtime.records import read_jsonl
 
     if start_round == 0 and records.exists() and read_jsonl(records):
         raise ValueError(f"{who}: --resume found no checkpoint of this run in its checkpoints folder, and "
@@ -45,7 +45,7 @@ def refuse_to_forget(records: Path, start_round: int, who: str) -> None:
 
 
 def run_silo(run_dir: Path, silo_id: int, resume: bool = False) -> int:
-    from silo.base import LeftOut
+    from fedcdl.silo.base import LeftOut
 
     try:
         role, bus, layout, start_round = _start(run_dir, silo_id, resume)
@@ -58,11 +58,11 @@ def run_silo(run_dir: Path, silo_id: int, resume: bool = False) -> int:
 
 def _start(run_dir: Path, silo_id: int, resume: bool):
     """Everything up to a joined role: load, restore, open the session, wait for the peers."""
-    from proto.zenoh_bus import ZenohBus
-    from runtime.allocator import keep_freed_memory
-    from silo.data import open_dataset
-    from silo.learner import configure_torch, exchanged_float_count, init_model
-    from silo.roles import silo_role
+    from fedcdl.proto.zenoh_bus import ZenohBus
+    from fedcdl.runtime.allocator import keep_freed_memory
+    from fedcdl.silo.data import open_dataset
+    from fedcdl.silo.learner import configure_torch, exchanged_float_count, init_model
+    from fedcdl.silo.roles import silo_role
 
     phases, mark = {}, time.monotonic()
 
@@ -90,7 +90,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
     role = silo_role(config.mode)(config, silo_id, dataset.train(silo_id), dataset.image_size, secret, overlay,
                                   checkpoints=layout.checkpoints(f"silo-{silo_id}"))
     if config.max_concurrent_compute:
-        from runtime.slots import ComputeSlots
+        from fedcdl.runtime.slots import ComputeSlots
 
         role.compute_slots = ComputeSlots(layout.root / "slots", config.max_concurrent_compute, preferred=silo_id,
                                           max_wait_s=config.bus.deadline_s)
@@ -144,11 +144,11 @@ def _run(role, bus, layout: RunDir, start_round: int, resume: bool) -> int:
 
 
 def main(run_dir: Path, silo_id: int, resume: bool = False) -> int:
-    from silo.base import Diverged, LeftOut
+    from fedcdl.silo.base import Diverged, LeftOut
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s silo-{silo_id} %(levelname)s %(message)s")
-    from proto.zenoh_bus import log_zenoh_warnings
+    from fedcdl.proto.zenoh_bus import log_zenoh_warnings
 
     log_zenoh_warnings()
     start = time.perf_counter()

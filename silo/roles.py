@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from silo.base import SiloRole
-from silo.dfl import DflSilo
-from silo.sfl import SflSilo
+from fedcdl.silo.base import SiloRole
+from fedcdl.silo.dfl import DflSilo
+from fedcdl.silo.sfl import SflSilo
 
 SILO_ROLES: dict[str, type[SiloRole]] = {"dfl": DflSilo, "sfl": SflSilo}
 

@@ -10,12 +10,12 @@ from __future__ import annotations
 import logging
 import time
 
-from proto import keys
-from proto.inbox import Inbox
-from proto.wire import Message
-from silo import exchange
-from silo.compression import parameter_names, update_codec
-from silo.base import RoundRecord, SiloRole
+from fedcdl.proto import keys
+from fedcdl.proto.inbox import Inbox
+from fedcdl.proto.wire import Message
+from fedcdl.silo import exchange
+from fedcdl.silo.compression import parameter_names, update_codec
+from fedcdl.silo.base import RoundRecord, SiloRole
 
 log = logging.getLogger("fedcdl.silo")
 STALL_S = 300.0  # how long a silo waits for a server that has gone away (it may be restarted)

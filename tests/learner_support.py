@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from runtime.settings import RunConfig
-from silo.learner import LocalLearner
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.silo.learner import LocalLearner
 
 
 def small_learner(toy, algo: str, **train) -> LocalLearner:

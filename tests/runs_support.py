@@ -21,7 +21,7 @@ def warm():
     forked child of one interpreter that imported torch once, not a fresh interpreter paying
     ~2 s of CPU; the command, its argv, environment, files and process are the same."""
     if not _WARM:
-        from launch.warm import WarmFedcdl
+        from fedcdl.launch.warm import WarmFedcdl
 
         _WARM.append(WarmFedcdl())
         atexit.register(_WARM[0].close)
@@ -106,9 +106,9 @@ def memory_twin(run: Path, twin: Path) -> dict:
     """The run recorded in ``run`` (its config.toml, same run id and seed) again on the in-memory
     bus, in this process; returns the twin's summary. In-process because pytest already holds
     torch: a subprocess would pay its import again for nothing the comparison needs."""
-    from launch.runner import execute
-    from runtime.rundir import RunDir
-    from runtime.settings import RunConfig
+    from fedcdl.launch.runner import execute
+    from fedcdl.runtime.rundir import RunDir
+    from fedcdl.runtime.settings import RunConfig
 
     config = RunConfig.load(run / "config.toml").with_overrides(**{"bus.kind": "memory", "bus.emulate_wan": False})
     code, summary = execute(config, RunDir(twin), say=lambda *_: None)
@@ -129,8 +129,8 @@ def wait_for(predicate, timeout: float, what: str) -> None:
 
 def tiny_config(topology: str, data: Path, mode: str = "dfl", rounds: int = 6, **changes):
     """A small Zenoh run's config, built the way `fedcdl run` builds it (``changes``: any settings)."""
-    from launch.runner import resolve
-    from runtime.settings import RunConfig
+    from fedcdl.launch.runner import resolve
+    from fedcdl.runtime.settings import RunConfig
 
     given = dict(mode=mode, algo="cdl", topology=str(topology), overlay="ring", rounds=rounds, seed=5,
                  data=str(data), batch_size=8, deadline_s=20.0, checkpoint_every=1, **{"bus.kind": "zenoh"})

@@ -1,8 +1,10 @@
 """The tree's architecture, checked from the code's own imports (every import, lazy ones too).
 
-Roles import in one direction (DESIGN.md): proto, topologies <- runtime <- silo <-
+Roles import in one direction (docs/DESIGN.md): proto, topologies <- runtime <- silo <-
 coordinator <- launch <- cli; proto and topologies import nothing of ours, cli is imported
-by nothing, and no files import each other in a circle. The checker is tested on a small
+by nothing, and no files import each other in a circle. Every import of ours goes through
+the one installed name, ``fedcdl.<role>``: a bare ``import proto`` would load a second copy
+of a module (or someone else's ``proto``). The checker is tested on a small
 tree with one arrow reversed, so a broken rule cannot pass unnoticed.
 """
 
@@ -22,8 +24,20 @@ def module_name(root: Path, path: Path) -> str:
     return ".".join(parts)
 
 
+def bare_imports(root: Path) -> list[str]:
+    """``file: module`` for every import of one of our roles that bypasses ``fedcdl.``."""
+    found = []
+    for path in sorted(p for pkg in [*LAYERS, "fedcdl", "tests", "bench", "experiments"] for p in (root / pkg).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            found += [f"{path.relative_to(root)}: {n}" for n in names if n.split(".")[0] in LAYERS]
+    return found
+
+
 def imports_of(root: Path) -> dict[str, set[str]]:
-    """module -> the modules of our packages it imports (resolved to files that exist)."""
+    """module -> the modules of our packages it imports (resolved to files that exist), named
+    by their folder in the tree (``fedcdl.silo.dfl`` is ``silo.dfl``)."""
     modules = {module_name(root, p): p for pkg in LAYERS for p in (root / pkg).rglob("*.py")}
     graph: dict[str, set[str]] = {}
     for name, path in modules.items():
@@ -40,6 +54,7 @@ def imports_of(root: Path) -> dict[str, set[str]]:
             else:
                 continue
             for target in wanted:
+                target = target.removeprefix("fedcdl.")
                 while target and target not in modules:
                     target = target.rpartition(".")[0]
                 if target and target != name and target.split(".")[0] in LAYERS:
@@ -98,16 +113,23 @@ def test_imports_go_one_way_and_never_in_a_circle():
     assert layer_violations(graph) == []
     assert cycles(graph) == []
     assert not any(t.startswith("cli") for s, ts in graph.items() if not s.startswith("cli") for t in ts)
+    assert bare_imports(REPO) == []
 
 
 def test_the_checker_fails_on_a_reversed_arrow_and_on_a_circle(tmp_path):
     for pkg in ("proto", "silo", "runtime"):
         (tmp_path / pkg).mkdir()
         (tmp_path / pkg / "__init__.py").write_text("")
-    (tmp_path / "proto" / "wire.py").write_text("from silo.node import Node  # reversed: proto -> silo\n")
-    (tmp_path / "silo" / "node.py").write_text("import proto.wire\n")
-    (tmp_path / "runtime" / "a.py").write_text("from runtime.b import f\n")
-    (tmp_path / "runtime" / "b.py").write_text("def f():\n    from runtime.a import g  # lazy, still a circle\n")
+    (tmp_path / "proto" / "wire.py").write_text("from fedcdl.silo.node import Node  # reversed: proto -> silo\n")
+    (tmp_path / "silo" / "node.py").write_text("import fedcdl.proto.wire\n")
+    (tmp_path / "runtime" / "a.py").write_text("from fedcdl.runtime.b import f\n")
+    (tmp_path / "runtime" / "b.py").write_text("def f():\n    from fedcdl.runtime.a import g  # lazy, still a circle\n")
     graph = imports_of(tmp_path)
     assert layer_violations(graph) == ["proto.wire -> silo.node"]
     assert ["proto.wire", "silo.node"] in cycles(graph) and ["runtime.a", "runtime.b"] in cycles(graph)
+
+
+def test_the_checker_finds_an_import_that_bypasses_the_namespace(tmp_path):
+    (tmp_path / "silo").mkdir()
+    (tmp_path / "silo" / "node.py").write_text("from fedcdl.proto import wire\nfrom proto.keys import x\n")
+    assert bare_imports(tmp_path) == ["silo/node.py: proto.keys"]

@@ -7,8 +7,8 @@ import struct
 
 import numpy as np
 
-from proto import wire
-from proto.wire import Message
+from fedcdl.proto import wire
+from fedcdl.proto.wire import Message
 
 SECRET = b"run-secret-0123456789abcdef-32byte"  # the 32 bytes a run secret needs at least
 

@@ -28,11 +28,11 @@ from pathlib import Path
 import networkx as nx
 import numpy as np
 
-from topologies.delay import DelayModel, cycle_time_of_edges, edge_delays_ms
-from topologies.matcha import activation_probabilities, laplacian, matchings_of, mixing_weight
-from topologies.spanning import (christofides_tour, cube_hamiltonian_path, kruskal_tree, prim_tree, tour_length,
+from fedcdl.topologies.delay import DelayModel, cycle_time_of_edges, edge_delays_ms
+from fedcdl.topologies.matcha import activation_probabilities, laplacian, matchings_of, mixing_weight
+from fedcdl.topologies.spanning import (christofides_tour, cube_hamiltonian_path, kruskal_tree, prim_tree, tour_length,
                                  two_opt)
-from topologies.underlay import Underlay, load_underlay
+from fedcdl.topologies.underlay import Underlay, load_underlay
 
 OVERLAYS: tuple[str, ...] = ("star", "ring", "mst", "mbst", "matcha", "matcha_plus", "complete")
 """Overlay names accepted by `build_overlay`."""

@@ -3,8 +3,8 @@
 Run from the repository root when the reference data changes, or to check that the committed
 files still match it:
 
-    python -m topologies.tools_build_data REFERENCE_DIR            # write topologies/data/*.json
-    python -m topologies.tools_build_data REFERENCE_DIR --check    # compare, write nothing
+    python -m fedcdl.topologies.tools_build_data REFERENCE_DIR            # write topologies/data/*.json
+    python -m fedcdl.topologies.tools_build_data REFERENCE_DIR --check    # compare, write nothing
 
 The GML files are Marfoq et al.'s (github.com/omarfoq/communication-in-cross-silo-fl,
 `graph_utils/data/`, Apache-2.0; from the Rocketfuel ISP maps and the Internet Topology Zoo).
@@ -23,7 +23,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from topologies.underlay import NETWORKS, underlay_from_gml
+from fedcdl.topologies.underlay import NETWORKS, underlay_from_gml
 
 SOURCE_NOTE = ("Marfoq et al., Throughput-Optimal Topology Design for Cross-Silo Federated Learning "
                "(NeurIPS 2020), github.com/omarfoq/communication-in-cross-silo-fl graph_utils/data/{file}, "
@@ -83,7 +83,7 @@ def check_data(reference_dir: str | Path, data_dir: str | Path = DATA_DIR) -> li
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m topologies.tools_build_data", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m fedcdl.topologies.tools_build_data", description=__doc__.split("\n")[0])
     parser.add_argument("reference_dir", type=Path, help="folder holding <network>.gml for every built-in network")
     parser.add_argument("--check", action="store_true", help="compare with the committed files, write nothing")
     parser.add_argument("--out", type=Path, default=DATA_DIR, help="where the JSON files are (default: the package's)")

@@ -4,9 +4,9 @@ from pathlib import Path
 import networkx as nx
 import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from runtime.settings import RunConfig
-from runtime.session import build_run_overlay
-from silo.learner import exchanged_float_count, init_model
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.runtime.session import build_run_overlay
+from fedcdl.silo.learner import exchanged_float_count, init_model
 
 out = sys.argv[1]
 config = RunConfig(topology="gaia", overlay="ring", mode="dfl", algo="plain", model="dronet", silos=11)

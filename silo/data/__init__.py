@@ -1,6 +1,6 @@
 """Driving data for the silos: a synthetic non-IID scene generator, importers, a shared cache.
 
-    from silo.data import open_dataset, DataError, synthesize, SYNTH_PRESETS
+    from fedcdl.silo.data import open_dataset, DataError, synthesize, SYNTH_PRESETS
     ds = open_dataset(path)              # validates the manifest and files; raises DataError
     ds.train(i), ds.val(i), ds.test(), ds.union_train()   # -> Split(images uint8 memmap, labels float32)
 
@@ -8,9 +8,9 @@ Importers (`import_dataset`) read the AIOZ release layout, raw Udacity CSVs and 
 folders. See cache.py for the on-disk layout and scenes.py for the generator's model.
 """
 
-from silo.data.cache import (NETWORK_SILOS, CacheBuilder, DataError, Dataset, Split, open_dataset,
+from fedcdl.silo.data.cache import (NETWORK_SILOS, CacheBuilder, DataError, Dataset, Split, open_dataset,
                              silos_for_network)
-from silo.data.synth import SYNTH_PRESETS, synthesize, synthesize_preset
+from fedcdl.silo.data.synth import SYNTH_PRESETS, synthesize, synthesize_preset
 
 __all__ = [
     "NETWORK_SILOS", "CacheBuilder", "DataError", "Dataset", "Split", "open_dataset", "silos_for_network",
@@ -19,7 +19,7 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    if name == "import_dataset":  # lazily: keeps `import silo.data` light
-        from silo.data.loaders import import_dataset
+    if name == "import_dataset":  # lazily: keeps `import fedcdl.silo.data` light
+        from fedcdl.silo.data.loaders import import_dataset
         return import_dataset
     raise AttributeError(f"module 'silo.data' has no attribute {name!r}")

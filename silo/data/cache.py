@@ -30,7 +30,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from runtime.storage import atomic_write_bytes, atomic_write_json
+from fedcdl.runtime.storage import atomic_write_bytes, atomic_write_json
 
 CACHE_FORMAT = "fedcdl-data/1"
 SPLITS = ("train", "val", "test")

@@ -23,9 +23,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from silo.data.cache import NETWORK_SILOS, DataError, Dataset, open_dataset
-from silo.data.loaders import CROP_COLS, CROP_ROWS, FRAME_SIZE, RESIZE_WH
-from runtime.storage import atomic_directory
+from fedcdl.silo.data.cache import NETWORK_SILOS, DataError, Dataset, open_dataset
+from fedcdl.silo.data.loaders import CROP_COLS, CROP_ROWS, FRAME_SIZE, RESIZE_WH
+from fedcdl.runtime.storage import atomic_directory
 
 EXPORT_FORMATS = ("aioz",)
 

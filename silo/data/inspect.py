@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from silo.data.cache import Dataset
-from silo.data.scenes import brightness
-from runtime.storage import atomic_write_bytes
+from fedcdl.silo.data.cache import Dataset
+from fedcdl.silo.data.scenes import brightness
+from fedcdl.runtime.storage import atomic_write_bytes
 
 QUANTILES = np.linspace(0.005, 0.995, 100)
 MAX_FRAMES_FOR_BRIGHTNESS = 2000
@@ -162,7 +162,7 @@ def heterogeneity_scores(dataset: Dataset, distributions=None) -> dict[str, dict
     def put(axis: str, score: float, floor: float) -> None:
         out[axis] = dict(score=score, iid_floor=floor, ratio=score / floor if floor > 0 else float("inf"))
 
-    from silo.data.scenes import AXES, LIGHTS
+    from fedcdl.silo.data.scenes import AXES, LIGHTS
 
     for axis in AXES:
         if axis in continuous:
@@ -183,7 +183,7 @@ def heterogeneity_scores(dataset: Dataset, distributions=None) -> dict[str, dict
 
 
 def _png(figure) -> bytes:
-    from runtime.plots import png_bytes
+    from fedcdl.runtime.plots import png_bytes
 
     return png_bytes(figure)
 

@@ -33,8 +33,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from silo.data.cache import CacheBuilder, DataError, silos_for_network
-from runtime.storage import atomic_directory
+from fedcdl.silo.data.cache import CacheBuilder, DataError, silos_for_network
+from fedcdl.runtime.storage import atomic_directory
 
 FORMATS = ("aioz", "udacity", "dronet")
 PARTITIONS = ("source", "quantile", "iid")

@@ -38,9 +38,9 @@ from typing import Callable
 
 import numpy as np
 
-from silo.data.cache import CacheBuilder, DataError
-from silo.data.scenes import AXES, FACTORS, SceneRenderer, make_profiles, render_frames
-from runtime.storage import atomic_directory
+from fedcdl.silo.data.cache import CacheBuilder, DataError
+from fedcdl.silo.data.scenes import AXES, FACTORS, SceneRenderer, make_profiles, render_frames
+from fedcdl.runtime.storage import atomic_directory
 
 GENERATOR_VERSION = 2
 BATCH_FRAMES = 16  # frames rendered per vectorised batch (fits the working set in L2)

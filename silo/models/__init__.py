@@ -9,10 +9,10 @@ from collections.abc import Callable
 
 from torch import nn
 
-from silo.models.dronet import DRONET_PARAMS_200, FADNET_PARAMS_PAPER, DroNet, FADNet, Recipe
-from silo.models.inception import INCEPTION_V3_PARAMS_PAPER, InceptionV3
-from silo.models.mobilenet import MOBILENET_V2_PARAMS_PAPER, MobileNetV2
-from silo.models.vgg import VGG16, VGG16_PARAMS_PAPER
+from fedcdl.silo.models.dronet import DRONET_PARAMS_200, FADNET_PARAMS_PAPER, DroNet, FADNet, Recipe
+from fedcdl.silo.models.inception import INCEPTION_V3_PARAMS_PAPER, InceptionV3
+from fedcdl.silo.models.mobilenet import MOBILENET_V2_PARAMS_PAPER, MobileNetV2
+from fedcdl.silo.models.vgg import VGG16, VGG16_PARAMS_PAPER
 
 MODELS: dict[str, Callable[[int], nn.Module]] = {
     "dronet": DroNet,

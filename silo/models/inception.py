@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from silo.models.dronet import check_image_size, normalise
+from fedcdl.silo.models.dronet import check_image_size, normalise
 
 INCEPTION_V3_PARAMS_PAPER = 21_787_617
 MIN_INPUT = 75

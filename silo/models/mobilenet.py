@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from silo.models.dronet import check_image_size, normalise
+from fedcdl.silo.models.dronet import check_image_size, normalise
 
 MOBILENET_V2_PARAMS_PAPER = 2_225_153
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from silo.models.dronet import check_image_size, normalise
+from fedcdl.silo.models.dronet import check_image_size, normalise
 
 VGG16_PARAMS_PAPER = 7_501_587
 

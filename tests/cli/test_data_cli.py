@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from typer.testing import CliRunner
 
-from cli.app import app
-from silo.data import open_dataset
+from fedcdl.cli.app import app
+from fedcdl.silo.data import open_dataset
 
 runner = CliRunner()
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from cli.app import app
-from silo.data import open_dataset, synthesize
+from fedcdl.cli.app import app
+from fedcdl.silo.data import open_dataset, synthesize
 
 runner = CliRunner()
 

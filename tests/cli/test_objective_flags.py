@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import inspect
 
-from cli.common import given_settings
-from cli.run import run
-from runtime.report import objective_settings
-from runtime.settings import RunConfig
+from fedcdl.cli.common import given_settings
+from fedcdl.cli.run import run
+from fedcdl.runtime.report import objective_settings
+from fedcdl.runtime.settings import RunConfig
 
 FLAGS = {"cdl_on": "projection", "cdl_divergence": "softmax", "cdl_temperature": 2.0, "cdl_projection_dim": 16,
          "cdl_weight": "one", "cdl_lambda": 3.0, "cdl_sub": "expert", "cdl_sub_init": "init",

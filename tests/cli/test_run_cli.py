@@ -9,9 +9,9 @@ from importlib.metadata import version
 import pytest
 from typer.testing import CliRunner
 
-from cli.app import app
-from cli.common import os_error_line
-from runtime.settings import RunConfig
+from fedcdl.cli.app import app
+from fedcdl.cli.common import os_error_line
+from fedcdl.runtime.settings import RunConfig
 
 runner = CliRunner()
 

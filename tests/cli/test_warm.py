@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from launch.warm import WarmFedcdl
-from proto.zenoh_bus import free_tcp_port
+from fedcdl.launch.warm import WarmFedcdl
+from fedcdl.proto.zenoh_bus import free_tcp_port
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_the_warm_interpreter_and_its_children_die_with_their_harness(tmp_path):
     started: list[int] = []
     harness = subprocess.Popen([sys.executable, "-c", f"""
 import sys, time
-from launch.warm import WarmFedcdl
+from fedcdl.launch.warm import WarmFedcdl
 warm = WarmFedcdl()
 child = warm.start(["router", "--listen", "tcp/127.0.0.1:{free_tcp_port()}"], {str(tmp_path / 'router.log')!r})
 print(warm.pid, child.pid, flush=True)

@@ -11,17 +11,17 @@ import sys
 import numpy as np
 import pytest
 
-from launch.engine import run_memory
-from runtime.rundir import RunDir
-from coordinator.server import SflServer
-from runtime.driver import drive
-from proto.memory_bus import MemoryHub
-from silo.aggregate import state_hash
-from silo.compression import StarServer, StarSilo
-from runtime.settings import RunConfig, TrainConfig
-from silo.learner import init_model, state_arrays
-from proto.codecs import stc_k
-from silo.sfl import SflSilo
+from fedcdl.launch.engine import run_memory
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.coordinator.server import SflServer
+from fedcdl.runtime.driver import drive
+from fedcdl.proto.memory_bus import MemoryHub
+from fedcdl.silo.aggregate import state_hash
+from fedcdl.silo.compression import StarServer, StarSilo
+from fedcdl.runtime.settings import RunConfig, TrainConfig
+from fedcdl.silo.learner import init_model, state_arrays
+from fedcdl.proto.codecs import stc_k
+from fedcdl.silo.sfl import SflSilo
 
 ROUNDS = 3
 
@@ -109,7 +109,7 @@ def test_the_per_silo_view_is_recorded(tmp_path, toy_dataset, monkeypatch):
 
 @pytest.mark.slow
 def test_star_over_zenoh_matches_the_in_memory_run(tmp_path):
-    from silo.data import synthesize
+    from fedcdl.silo.data import synthesize
 
     data = tmp_path / "tiny11"
     synthesize(data, silos=11, per_silo=24, seed=0, image_size=64, test_size=64, val_fraction=0.25)

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from launch.chaos import SCENARIOS, Scenario, kill_share, run_scenario
+from fedcdl.launch.chaos import SCENARIOS, Scenario, kill_share, run_scenario
 
 pytestmark = pytest.mark.process
 
@@ -37,7 +37,7 @@ def test_a_killed_launcher_leaves_no_process_behind(triangle, tmp_path):
 def test_lost_records_are_counted(triangle, tmp_path):
     """The measure must see a torn record line and a round the coordinator heard of that a
     silo's file lacks, or every chaos row would pass whatever happened."""
-    from launch.chaos import Outcome, Run, _measure
+    from fedcdl.launch.chaos import Outcome, Run, _measure
 
     run_dir = tmp_path / "run"
     records = run_dir / "records"

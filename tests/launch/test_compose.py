@@ -22,10 +22,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from launch import compose
-from cli.app import app
-from launch.compose_local import RunOverrides, option_value, plan_local, set_option
-from runtime.settings import RunConfig
+from fedcdl.launch import compose
+from fedcdl.cli.app import app
+from fedcdl.launch.compose_local import RunOverrides, option_value, plan_local, set_option
+from fedcdl.runtime.settings import RunConfig
 
 REPO = Path(__file__).resolve().parents[2]
 GAIA = compose.ComposeSpec(topology="gaia", settings=(("overlay", "ring"),))
@@ -35,7 +35,7 @@ RUN_DIR = "/runs/dfl-cdl-dronet-gaia-ring-s0"
 @pytest.fixture(scope="module")
 def gaia_tiny(tmp_path_factory) -> Path:
     """The tiny synthetic preset for Gaia's 11 silos: 64x64 frames."""
-    from silo.data import synthesize_preset
+    from fedcdl.silo.data import synthesize_preset
 
     return synthesize_preset(tmp_path_factory.mktemp("data") / "tiny11", "tiny", silos=11)
 
@@ -97,11 +97,11 @@ def test_exodus_file_has_79_silo_services():
 
 
 def test_a_random_or_file_topology_gets_a_project_name_and_run_id_compose_accepts():
-    from launch.data import topology_slug
+    from fedcdl.launch.data import topology_slug
 
     assert topology_slug("random:200:7") == "random-200-7" and topology_slug("/srv/nets/Campus.gml") == "campus"
-    from launch.runner import new_run_id  # `fedcdl run`'s ids name the topology the same way
-    from runtime.settings import RunConfig
+    from fedcdl.launch.runner import new_run_id  # `fedcdl run`'s ids name the topology the same way
+    from fedcdl.runtime.settings import RunConfig
 
     assert new_run_id(RunConfig(topology="/srv/nets/Campus.gml", seed=3)).startswith("dfl-cdl-dronet-campus-s3-")
     spec = compose.ComposeSpec(topology="random:3", settings=(("overlay", "ring"),))
@@ -242,8 +242,8 @@ def _stop(proc: subprocess.Popen) -> None:
 
 @pytest.mark.process
 def test_run_local_of_a_generated_file_matches_the_in_memory_run(triangle, tmp_path):
-    from launch.runner import execute, resolve
-    from runtime.rundir import RunDir
+    from fedcdl.launch.runner import execute, resolve
+    from fedcdl.runtime.rundir import RunDir
 
     _, data = triangle
     spec = compose.ComposeSpec(topology="random:3", settings=(("overlay", "ring"),))

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from launch.engine import run_cll, run_memory
-from runtime.rundir import RunDir
-from runtime.settings import RunConfig, TrainConfig
+from fedcdl.launch.engine import run_cll, run_memory
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import RunConfig, TrainConfig
 
 
 def _config(mode, algo="cdl", overlay="ring", rounds=3, silos=11, seed=0):
@@ -64,18 +64,18 @@ def test_dfl_round_mixes_each_silo_with_its_ring_neighbours_by_a(tmp_path, toy_d
     """After one DFL round on Gaia's (directed) ring, silo i's backbone is sum_j A_ij W_j,
     computed here by hand from every silo's pre-mix weights W_j (what each one published),
     over exactly its ring in-neighbour and itself; an SFL round leaves every silo with the one global model."""
-    import silo.dfl
+    from fedcdl.silo import dfl as silo_dfl
     from safetensors.numpy import load_file
 
     calls = {}
-    real_mix = silo.dfl.robust_mix
+    real_mix = silo_dfl.robust_mix
 
     def spy(self_id, row, own, received, robustness):
         calls[self_id] = (np.array(row), {k: np.array(v) for k, v in own.items()},
                           {j: {k: np.array(v) for k, v in w.items()} for j, w in received.items()})
         return real_mix(self_id, row, own, received, robustness)
 
-    monkeypatch.setattr(silo.dfl, "robust_mix", spy)
+    monkeypatch.setattr(silo_dfl, "robust_mix", spy)
     ds = toy_dataset(silos=11, per_silo=16, size=32)
     run_dir, ring = _run(tmp_path, "ring", _config("dfl", "plain", rounds=1), ds)
     assert sorted(calls) == list(range(11))
@@ -97,7 +97,7 @@ def test_dfl_round_mixes_each_silo_with_its_ring_neighbours_by_a(tmp_path, toy_d
         assert any(not np.allclose(final[n], own[n]) for n in own)  # it did move
     successor = {j: i for i, (row, _, _) in calls.items() for j in range(11) if j != i and row[j] > 0}
     at, seen = 0, []
-    for _ in range(11):  # following the ring from silo 0 visits every silo once: one cycle
+    for _ in range(11):  # following the ring from fedcdl.silo 0 visits every silo once: one cycle
         seen.append(at)
         at = successor[at]
     assert sorted(seen) == list(range(11)) and at == 0
@@ -126,8 +126,8 @@ def _check_readme_layout(run_dir, summary, n: int, rounds: int, rebuild: bool) -
     from safetensors.numpy import load_file
     from typer.testing import CliRunner
 
-    from cli.app import app
-    from silo.aggregate import state_hash
+    from fedcdl.cli.app import app
+    from fedcdl.silo.aggregate import state_hash
 
     root = run_dir.root
     assert RunConfig.load(root / "config.toml").rounds == rounds
@@ -168,8 +168,8 @@ def test_a_silo_started_at_a_later_round_keeps_that_rounds_inputs(toy_dataset):
     """A resumed silo starts at round k: a neighbour's round-k weights that arrive before its
     first local steps must be kept (a fresh inbox buffered rounds 0..window only: they were
     dropped and the neighbour later seen as 'ahead', and the resumed run left its recorded weights)."""
-    from launch.engine import build_roles
-    from proto import keys
+    from fedcdl.launch.engine import build_roles
+    from fedcdl.proto import keys
 
     config = RunConfig().with_overrides(run_id="late", mode="dfl", algo="plain", topology="gaia", overlay="ring",
                                         silos=11, rounds=40, batch_size=8)
@@ -180,7 +180,7 @@ def test_a_silo_started_at_a_later_round_keeps_that_rounds_inputs(toy_dataset):
     tensors = silos[source].learner.backbone_arrays()
     fresh = type(late)(config, 0, toy_dataset(silos=11, per_silo=16, size=32).train(0), 32, late.secret, late.overlay)
     fresh.first_round = 30  # past a fresh inbox's window (11 rounds here)
-    from proto.memory_bus import MemoryHub
+    from fedcdl.proto.memory_bus import MemoryHub
 
     hub = MemoryHub()
     fresh.connect(hub.endpoint())
@@ -197,13 +197,13 @@ def test_a_dfl_tracking_round_mixes_the_trackers_by_the_same_row_and_hands_the_m
     """Gradient tracking's second mix in the DFL role: silo i's tracker after round k is
     sum_j A_ij s_j over the trackers s_j its in-neighbours sent (their own pre-mix outgoing),
     by the very row that mixed the backbones, and that mix is what the objective gets back."""
-    import silo.dfl
-    from silo import drift
-    from silo.objectives import GradientTracking
+    from fedcdl.silo import dfl as silo_dfl
+    from fedcdl.silo import drift
+    from fedcdl.silo.objectives import GradientTracking
 
     mixes: dict[tuple[int, int], dict] = {}
     counts: dict[int, int] = {}
-    real_mix = silo.dfl.robust_mix
+    real_mix = silo_dfl.robust_mix
 
     def spy(self_id, row, own, received, robustness):
         out = real_mix(self_id, row, own, received, robustness)
@@ -223,7 +223,7 @@ def test_a_dfl_tracking_round_mixes_the_trackers_by_the_same_row_and_hands_the_m
         handed_back.append(next(key for key, m in mixes.items() if m["out"] is tensors))
         return real_incoming(self, tensors)
 
-    monkeypatch.setattr(silo.dfl, "robust_mix", spy)
+    monkeypatch.setattr(silo_dfl, "robust_mix", spy)
     monkeypatch.setattr(GradientTracking, "incoming", incoming)
     ds = toy_dataset(silos=11, per_silo=16, size=32)
     _run(tmp_path, "tracking", _config("dfl", "tracking", rounds=2), ds)

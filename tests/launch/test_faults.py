@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from launch.launcher import prepare
-from runtime.rundir import RunDir
-from runtime.settings import RunConfig
-from proto import keys
-from proto.wire import Message, encode
+from fedcdl.launch.launcher import prepare
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.proto import keys
+from fedcdl.proto.wire import Message, encode
 from runs_support import Launched, Processes, fedcdl, records, tiny_config, wait_for
 
 pytestmark = pytest.mark.process  # every test here starts real fedcdl processes
@@ -52,7 +52,7 @@ def _memory_hashes(config, tmp_path: Path) -> dict:
     """The same run on the in-memory bus: the clean reference."""
     import dataclasses
 
-    from launch.engine import run_memory
+    from fedcdl.launch.engine import run_memory
 
     clean = dataclasses.replace(config, bus=dataclasses.replace(config.bus, kind="memory"))
     run_dir = RunDir(tmp_path / "clean").create()
@@ -116,8 +116,8 @@ def test_a_silo_that_cannot_start_is_absent_and_the_run_goes_on(triangle, tmp_pa
     without it; the summary says so, the exit status is non-zero."""
     import socket
 
-    from launch.launcher import launch
-    from proto.zenoh_bus import free_port_range
+    from fedcdl.launch.launcher import launch
+    from fedcdl.proto.zenoh_bus import free_port_range
 
     gml, data = triangle
     base = free_port_range(4)
@@ -141,7 +141,7 @@ def test_a_silo_that_cannot_start_is_absent_and_the_run_goes_on(triangle, tmp_pa
     assert failures["silo-1"] == {"exit": 3, "why": "failed to start"}
     log = (tmp_path / "run" / "logs" / "silo-1.log").read_text()
     assert "failed to start" in log and "Address already in use" in log
-    # On the directed ring exactly one of the others receives from silo 1: it names silo 1 dead
+    # On the directed ring exactly one of the others receives from fedcdl.silo 1: it names silo 1 dead
     # in every round (the roster came before round 0); the other never names it.
     missed = {i: [row["missed"] for row in records(tmp_path / "run", f"silo-{i}")] for i in (0, 2)}
     listeners = [i for i in (0, 2) if missed[i] == [{"1": "dead"}] * 4]
@@ -347,8 +347,8 @@ def _rogue(config, secret: bytes, stop_after_s: float, run_root: Path | None = N
     """Connect to every silo and publish forged, garbage, NaN and wrong-shape weights on their keys;
     with the insider key also weights of another run, of a round beyond the horizon, and (once
     every silo's records are past round 1: the silos must not be in it) of round 0, now stale."""
-    from proto.zenoh_bus import ZenohBus, ZenohConfig
-    from silo.learner import init_model, state_arrays
+    from fedcdl.proto.zenoh_bus import ZenohBus, ZenohConfig
+    from fedcdl.silo.learner import init_model, state_arrays
 
     good = state_arrays(init_model(config.model, 64, 0))
     nan = {k: np.full_like(v, np.nan) for k, v in good.items()}
@@ -408,7 +408,7 @@ def test_a_rogue_publisher_changes_nothing(triangle, tmp_path):
         rogue = subprocess.Popen([sys.executable, "-c", (
             f"import sys; sys.path[:0] = [{str(Path(__file__).parent)!r}, {str(Path(__file__).parents[1])!r}]; "
             "from test_faults import _rogue; "
-            "from runtime.settings import RunConfig; from runtime.rundir import RunDir; "
+            "from fedcdl.runtime.settings import RunConfig; from fedcdl.runtime.rundir import RunDir; "
             f"d = RunDir(__import__('pathlib').Path({str(run_dir.root)!r})); "
             f"_rogue(RunConfig.load(d.config), d.read_secret(), 120, d.root, {str(ready)!r})")])
         wait_for(ready.exists, 240, "the rogue to connect to every silo")

@@ -8,10 +8,10 @@ import sys
 import psutil
 import pytest
 
-from launch.launcher import big_run, fork_silos_wanted
+from fedcdl.launch.launcher import big_run, fork_silos_wanted
 from runs_support import ROUNDS, fedcdl, missed_and_logs, run_args, summary_of
-from runtime.settings import RunConfig
-from launch.forkserver import parse_ids
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.launch.forkserver import parse_ids
 
 
 def test_parse_ids():
@@ -26,8 +26,8 @@ def test_big_runs_are_exodus_on_a_laptop_not_gaia():
 def test_big_runs_hand_freed_memory_back_and_the_others_keep_it():
     """A big run's environment tunes glibc, so its silos leave the allocator alone
     (runtime.allocator); an 11-silo run's does not, so its silos keep freed memory."""
-    from launch.launcher import child_environment
-    from runtime.allocator import tuned_by_environment
+    from fedcdl.launch.launcher import child_environment
+    from fedcdl.runtime.allocator import tuned_by_environment
 
     clean = {"PATH": "/usr/bin"}
     big, small = child_environment(RunConfig(silos=200), clean), child_environment(RunConfig(silos=11), clean)
@@ -42,7 +42,7 @@ def test_a_forked_child_is_named_after_its_role(tmp_path):
     import os
     from pathlib import Path
 
-    from launch.forkserver import exit_status, forked_child
+    from fedcdl.launch.forkserver import exit_status, forked_child
 
     out = tmp_path / "comm"
     pid = os.fork()
@@ -55,12 +55,12 @@ def test_a_forked_child_is_named_after_its_role(tmp_path):
 
 def test_a_launch_caps_concurrent_steps_at_the_cores_for_many_silos_per_core(tmp_path, monkeypatch):
     """What the launcher writes into the run's config.toml (the silos read it from there)."""
-    import launch.launcher
-    import runtime.slots
-    from launch.launcher import prepare
-    from runtime.rundir import RunDir
+    from fedcdl.launch import launcher as launch_launcher
+    from fedcdl.runtime import slots as runtime_slots
+    from fedcdl.launch.launcher import prepare
+    from fedcdl.runtime.rundir import RunDir
 
-    for module in (runtime.slots, launch.launcher):
+    for module in (runtime_slots, launch_launcher):
         monkeypatch.setattr(module, "usable_cores", lambda: 2)
     for silos, asked, written in [(79, 0, 2), (11, 0, 0), (79, 5, 5)]:
         run_dir = RunDir(tmp_path / f"run-{silos}-{asked}")

@@ -8,10 +8,10 @@ import json
 import pytest
 import torch
 
-from launch.launcher import ResumeError, plan_resume
-from runtime.checkpoint import save_checkpoint
-from runtime.rundir import RunDir
-from runtime.settings import RunConfig
+from fedcdl.launch.launcher import ResumeError, plan_resume
+from fedcdl.runtime.checkpoint import save_checkpoint
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import RunConfig
 
 
 def _run(tmp_path, **given):

@@ -29,9 +29,9 @@ import numpy as np
 import pytest
 
 from conftest import ToyDataset
-from launch.engine import run_cll, run_memory
-from runtime.rundir import RunDir
-from runtime.settings import RunConfig
+from fedcdl.launch.engine import run_cll, run_memory
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import RunConfig
 
 DATA = Path(__file__).parent / "data"
 BEFORE = "hashes_before_round_driver.json"

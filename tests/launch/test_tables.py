@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from launch.engine import run_memory
-from runtime.rundir import RunDir
-from launch.tables import (SCALES, TableError, load_table, parse_seeds, plan, row_config, run_table,
+from fedcdl.launch.engine import run_memory
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.launch.tables import (SCALES, TableError, load_table, parse_seeds, plan, row_config, run_table,
                                 table_rows, write_table)
-from runtime.settings import RunConfig, TrainConfig
-from silo.models import MODELS
-from topologies import load_underlay
+from fedcdl.runtime.settings import RunConfig, TrainConfig
+from fedcdl.silo.models import MODELS
+from fedcdl.topologies import load_underlay
 
 EXPERIMENTS = sorted(glob.glob(str(Path(__file__).resolve().parents[2] / "experiments" / "*.toml")))
 OVERLAYS = ("ring", "mst", "mbst", "matcha", "matcha_plus", "complete", "star")
@@ -95,10 +95,10 @@ def test_bad_experiment_files_name_the_problem(tmp_path):
 
 
 def test_rows_pick_the_heterogeneity_of_their_synthetic_set(tmp_path):
-    from launch.tables import ensure_dataset
+    from fedcdl.launch.tables import ensure_dataset
     from runs_support import triangle_gml
-    from silo.data import open_dataset
-    from silo.data.synth import HETEROGENEITY_DEFAULT
+    from fedcdl.silo.data import open_dataset
+    from fedcdl.silo.data.synth import HETEROGENEITY_DEFAULT
 
     spec = tmp_path / "h.toml"
     head = ('[table]\nname = "h"\ntopology = "{}"\n[scale.smoke]\ndata_preset = "tiny"\nimage_size = 16\n'
@@ -118,7 +118,7 @@ def test_rows_pick_the_heterogeneity_of_their_synthetic_set(tmp_path):
 
 
 def test_matcha_matrices_vary_by_round_in_a_real_run(tmp_path, toy_dataset):
-    from runtime.session import build_run_overlay
+    from fedcdl.runtime.session import build_run_overlay
 
     ds = toy_dataset(silos=11, per_silo=16, size=32)
     config = RunConfig(run_id="matcha", mode="dfl", algo="plain", topology="gaia", overlay="matcha", silos=11,
@@ -248,7 +248,7 @@ def _write(path, text):
 def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
     """Two `fedcdl table` processes on one file share its rows: a (row, seed) whose lock is
     held elsewhere is neither run nor started over (its unfinished directory survives)."""
-    from runtime.slots import release_lock, try_lock
+    from fedcdl.runtime.slots import release_lock, try_lock
 
     path = tmp_path / "mini.toml"
     path.write_text(MINI)
@@ -277,7 +277,7 @@ def test_a_row_another_process_is_running_is_left_to_it(tmp_path):
 
 def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
     """The damage table's plot: one line per (method, settings) across H, mean ± sample std over seeds."""
-    from launch.tables import dial_panels
+    from fedcdl.launch.tables import dial_panels
 
     table = load_table("experiments/noniid.toml")
     rmse = {"dfl": {0.0: [0.14, 0.15, 0.13], 0.5: [0.15, 0.15], 1.0: [0.22, 0.23, 0.24]},
@@ -305,7 +305,7 @@ def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
 def test_learning_curves_sit_on_one_step_axis_and_panel_by_scheme(tmp_path):
     """x is SGD steps over all silos (u = 5 rows end 5x further than u = 1); a scheme's panel
     name leaves H out, so a method's H = 0 and H = 1 curves share one panel."""
-    from launch.tables import convergence_series, without_h
+    from fedcdl.launch.tables import convergence_series, without_h
 
     assert without_h("DFL ring, H = 1, u = 5") == "DFL ring, u = 5" and without_h("SFL, H = 0.5") == "SFL"
     table = load_table("experiments/noniid_methods.toml")

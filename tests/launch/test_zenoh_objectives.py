@@ -10,8 +10,8 @@ import dataclasses
 import pytest
 
 from runs_support import fedcdl, run_args, summary_of
-from runtime.rundir import RunDir
-from runtime.settings import RunConfig
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import RunConfig
 
 pytestmark = pytest.mark.process
 
@@ -34,7 +34,7 @@ def _args(triangle, out, mode, bus, algo, *extra):
 
 def _both_buses(triangle, tmp_path, mode, algo, *extra):
     """The run over Zenoh (CLI, 4 processes), then its config.toml on the in-memory engine."""
-    from launch.engine import run_memory
+    from fedcdl.launch.engine import run_memory
 
     zenoh_run = fedcdl(*_args(triangle, tmp_path / "zenoh", mode, "zenoh", algo, *extra))
     assert zenoh_run.returncode == 0, zenoh_run.stdout + zenoh_run.stderr

@@ -19,7 +19,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from proto.zenoh_bus import free_tcp_port
+from fedcdl.proto.zenoh_bus import free_tcp_port
 from runs_support import ROUNDS, fedcdl, memory_twin, records, run_args, summary_of, triangle_gml, wait_for
 
 pytestmark = pytest.mark.process  # every test here starts real fedcdl processes
@@ -37,7 +37,7 @@ def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
     """Peer mode, one process per silo: the same seed ends on the in-memory run's weights. Three
     silos say what eleven would (the 11-silo Gaia run over Zenoh is test_forkserver's capped run).
     Silos exec'd, each its own interpreter (FEDCDL_LAUNCH=exec; every other launcher run here
-    forks them from launch.forkserver, the default on Linux)."""
+    forks them from fedcdl.launch.forkserver, the default on Linux)."""
     zenoh_run = fedcdl(*_triangle_args(triangle, tmp_path / "zenoh", "dfl"), env={"FEDCDL_LAUNCH": "exec"})
     assert zenoh_run.returncode == 0, zenoh_run.stdout + zenoh_run.stderr
     z = summary_of(tmp_path / "zenoh")
@@ -142,9 +142,9 @@ def _far_triangle_run(triangle, tmp_path, name: str, *extra: str, rounds: int = 
 def _mixes_before_arrival(out: Path, rounds: int) -> tuple[list[tuple[int, int, int]], int]:
     """(i, j, k) where silo i mixed j's round-k message before it could have crossed the link
     (j sends round k once it has ended round k-1), and how many (i, j, k) were checked."""
-    from runtime.session import build_run_overlay
-    from runtime.settings import RunConfig
-    from silo.learner import exchanged_float_count, init_model
+    from fedcdl.runtime.session import build_run_overlay
+    from fedcdl.runtime.settings import RunConfig
+    from fedcdl.silo.learner import exchanged_float_count, init_model
 
     config = RunConfig.load(out / "config.toml")
     overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, 64, 0)))
@@ -166,7 +166,7 @@ def _mixes_before_arrival(out: Path, rounds: int) -> tuple[list[tuple[int, int, 
 def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, tmp_path):
     """With --emulate-wan no silo may mix round k before each in-neighbour's round-k message
     could have crossed its link (the control below shows the condition is not free)."""
-    from runtime.settings import RunConfig
+    from fedcdl.runtime.settings import RunConfig
 
     out = _far_triangle_run(triangle, tmp_path, "run", "--emulate-wan")
     assert RunConfig.load(out / "config.toml").bus.emulate_wan
@@ -179,7 +179,7 @@ def test_emulate_wan_holds_each_message_until_its_delay_model_arrival(triangle, 
 def test_without_emulate_wan_the_same_triangle_mixes_before_the_modelled_arrival(triangle, tmp_path):
     """The control: the same run without the hold mixes a neighbour's message long before its
     1.3 s+ link could have carried it (a tiny triangle's round takes a fraction of that)."""
-    from runtime.settings import RunConfig
+    from fedcdl.runtime.settings import RunConfig
 
     out = _far_triangle_run(triangle, tmp_path, "control", rounds=2)
     assert not RunConfig.load(out / "config.toml").bus.emulate_wan

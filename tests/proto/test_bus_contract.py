@@ -15,7 +15,7 @@ import traceback
 
 import pytest
 
-from proto.bus import Bus
+from fedcdl.proto.bus import Bus
 
 RUN = "contract"
 CTX = mp.get_context("spawn")
@@ -104,7 +104,7 @@ CASES = {name: fn for name, fn in globals().items() if name.startswith("case_")}
 
 
 def _memory_pair() -> tuple[Bus, Bus]:
-    from proto.memory_bus import MemoryHub
+    from fedcdl.proto.memory_bus import MemoryHub
 
     hub = MemoryHub()
     return hub.endpoint(), hub.endpoint()
@@ -112,7 +112,7 @@ def _memory_pair() -> tuple[Bus, Bus]:
 
 def _zenoh_case(name: str, port_a: int, port_b: int, results) -> None:
     """Child process: two peer sessions, b connected to a, then the case."""
-    from proto.zenoh_bus import ZenohBus, ZenohConfig, loopback
+    from fedcdl.proto.zenoh_bus import ZenohBus, ZenohConfig, loopback
 
     a = ZenohBus(ZenohConfig(listen=(loopback(port_a),)))
     b = None
@@ -142,7 +142,7 @@ def test_memory_bus_keeps_the_contract(name):
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_zenoh_bus_keeps_the_contract(name):
-    from proto.zenoh_bus import free_port_range
+    from fedcdl.proto.zenoh_bus import free_port_range
 
     base = free_port_range(2)
     results = CTX.Queue()

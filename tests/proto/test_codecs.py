@@ -6,9 +6,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from proto import codecs, wire
-from proto.codecs import StcEncoder
-from proto.wire import Message, WireError, decode, encode
+from fedcdl.proto import codecs, wire
+from fedcdl.proto.codecs import StcEncoder
+from fedcdl.proto.wire import Message, WireError, decode, encode
 from wire_support import SECRET, message, resnet8_tensors, signed_frame
 
 

@@ -7,10 +7,10 @@ import threading
 import numpy as np
 import pytest
 
-from proto import keys
-from proto.memory_bus import MemoryHub
-from proto.inbox import Inbox
-from proto.wire import Message, encode, expected_shapes_of
+from fedcdl.proto import keys
+from fedcdl.proto.memory_bus import MemoryHub
+from fedcdl.proto.inbox import Inbox
+from fedcdl.proto.wire import Message, encode, expected_shapes_of
 from wire_support import SECRET
 
 RUN = "run1"
@@ -132,10 +132,10 @@ def test_wait_returns_when_all_arrive():
 
 
 def test_wait_returns_at_its_deadline_and_not_before(monkeypatch):
-    import proto.inbox
+    from fedcdl.proto import inbox as proto_inbox
 
     clock = FakeClock()
-    monkeypatch.setattr(proto.inbox, "time", clock)
+    monkeypatch.setattr(proto_inbox, "time", clock)
     box = inbox()
     box.on_message(keys.weights(RUN, "silo-1"), frame())
     assert set(box.wait(0, {"silo-1", "silo-2"}, deadline_s=0.5)) == {"silo-1"}

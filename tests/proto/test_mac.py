@@ -9,8 +9,8 @@ import blake3
 import numpy as np
 import pytest
 
-from proto import wire
-from proto.wire import Message, WireError, decode, encode
+from fedcdl.proto import wire
+from fedcdl.proto.wire import Message, WireError, decode, encode
 
 SECRET = b"mac-test-secret-of-thirty-two-bytes"
 

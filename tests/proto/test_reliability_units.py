@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from proto import keys
-from proto.channel import WAN_HOLD_TOLERANCE_S, Channel, EmulatedWan
-from proto.control import Roster, listen, send_roster, send_status
-from proto.inbox import DEAD_GRACE_S, Inbox
-from proto.liveness import Liveness
-from proto.memory_bus import MemoryHub
-from proto.wire import Message, encode, peek_header
+from fedcdl.proto import keys
+from fedcdl.proto.channel import WAN_HOLD_TOLERANCE_S, Channel, EmulatedWan
+from fedcdl.proto.control import Roster, listen, send_roster, send_status
+from fedcdl.proto.inbox import DEAD_GRACE_S, Inbox
+from fedcdl.proto.liveness import Liveness
+from fedcdl.proto.memory_bus import MemoryHub
+from fedcdl.proto.wire import Message, encode, peek_header
 from wire_support import SECRET
 
 RUN = "rel"
@@ -20,7 +20,7 @@ RUN = "rel"
 
 @pytest.mark.parametrize("secret", [b"", b"x", b"y" * 31])
 def test_short_secrets_are_refused_everywhere_a_run_uses_one(secret, tmp_path):
-    from runtime.rundir import RunDir
+    from fedcdl.runtime.rundir import RunDir
 
     with pytest.raises(ValueError, match="at least 32 bytes"):
         Inbox(secret, RUN, "weights")
@@ -171,7 +171,7 @@ def test_roster_and_status_travel_signed_on_the_control_stream():
 
 
 def test_the_coordinators_closed_word_reaches_the_silos_and_nobody_else_can_send_it():
-    from proto.control import closed_key, send_closed
+    from fedcdl.proto.control import closed_key, send_closed
 
     hub = MemoryHub()
     coordinator = Channel(hub.endpoint(), SECRET, RUN, keys.COORDINATOR)
@@ -188,7 +188,7 @@ def test_the_coordinators_closed_word_reaches_the_silos_and_nobody_else_can_send
 
 @pytest.mark.parametrize("mode", [0o640, 0o604, 0o620, 0o602, 0o660, 0o644, 0o666, 0o610, 0o601])
 def test_a_group_or_world_accessible_secret_is_refused(mode, tmp_path):
-    from runtime.rundir import RunDir
+    from fedcdl.runtime.rundir import RunDir
 
     layout = RunDir(tmp_path).create()
     key = layout.write_secret()

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from proto import wire
-from proto.wire import Limits, Message, WireError, decode, encode, peek_header
+from fedcdl.proto import wire
+from fedcdl.proto.wire import Limits, Message, WireError, decode, encode, peek_header
 
 from wire_support import SECRET, message, resnet8_tensors, signed_frame  # noqa: E402
 
@@ -401,8 +401,8 @@ def _inbox_frame(round_: int, sender: str) -> bytes:
 @settings(**_FAST)
 @given(st.integers(1, 50), st.integers(0, 200), st.integers(0, 3), st.integers(0, 6))
 def test_the_inbox_rejects_stale_and_future_rounds_by_reason(current, round_, window, extra):
-    from proto import keys
-    from proto.inbox import Inbox
+    from fedcdl.proto import keys
+    from fedcdl.proto.inbox import Inbox
 
     box = Inbox(SECRET, "run1", "weights", window_rounds=window, horizon_rounds=window + extra)
     box.advance(current)
@@ -420,8 +420,8 @@ def test_the_inbox_rejects_stale_and_future_rounds_by_reason(current, round_, wi
 @settings(**_FAST)
 @given(_IDS, _IDS)
 def test_the_inbox_rejects_a_sender_not_named_by_its_key(on_key, sender):
-    from proto import keys
-    from proto.inbox import Inbox
+    from fedcdl.proto import keys
+    from fedcdl.proto.inbox import Inbox
 
     box = Inbox(SECRET, "run1", "weights")
     box.on_message(keys.weights("run1", on_key), _inbox_frame(0, sender))

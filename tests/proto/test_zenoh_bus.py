@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from proto import keys
-from proto.inbox import Inbox
-from proto.wire import FrameEncoder, Message, encode, expected_shapes_of
-from proto.zenoh_bus import ZenohBus, ZenohConfig, free_tcp_port, loopback, run_router
+from fedcdl.proto import keys
+from fedcdl.proto.inbox import Inbox
+from fedcdl.proto.wire import FrameEncoder, Message, encode, expected_shapes_of
+from fedcdl.proto.zenoh_bus import ZenohBus, ZenohConfig, free_tcp_port, loopback, run_router
 from wire_support import SECRET, resnet8_tensors
 
 RUN = "ztest"
@@ -364,7 +364,7 @@ def test_weights_publishers_block_and_a_slow_subscriber_back_pressures_instead_o
 def test_run_ports_lie_below_the_ephemeral_range():
     """Between the launcher's check and a silo's bind, an outgoing connection may take any
     ephemeral port: run ports are picked below the kernel's floor."""
-    from proto.zenoh_bus import ephemeral_port_floor, free_port_range
+    from fedcdl.proto.zenoh_bus import ephemeral_port_floor, free_port_range
 
     floor = ephemeral_port_floor()
     with open("/proc/sys/net/ipv4/ip_local_port_range") as ports:
@@ -377,7 +377,7 @@ def test_run_ports_lie_below_the_ephemeral_range():
 
 def test_fedcdl_ports_bounds_where_run_ports_are_drawn(monkeypatch):
     """FEDCDL_PORTS=LO-HI (a firewall's opening; each xdist worker's slice): every run port in it."""
-    from proto.zenoh_bus import free_port_range, port_window
+    from fedcdl.proto.zenoh_bus import free_port_range, port_window
 
     monkeypatch.setenv("FEDCDL_PORTS", "23000-23019")
     for _ in range(20):
@@ -408,7 +408,7 @@ def test_a_token_declared_again_is_counted_even_if_its_absence_was_never_seen(bu
     told apart from one that never left: its token's declarations are counted. (The SFL silo
     republishes its last update on that count moving; a kill -9 and a warm restart of the
     server within 0.7 s stalled a run before.)"""
-    from proto.memory_bus import MemoryHub
+    from fedcdl.proto.memory_bus import MemoryHub
 
     token = keys.alive(RUN, "coordinator", "0")
     opened = []

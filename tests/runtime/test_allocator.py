@@ -19,7 +19,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 PROBE = """
 import ctypes, json, resource, sys
-from runtime.allocator import keep_freed_memory
+from fedcdl.runtime.allocator import keep_freed_memory
 done = keep_freed_memory() if sys.argv[1] == "keep" else "untouched"
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype, libc.malloc.argtypes, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_size_t], [ctypes.c_void_p]

@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from silo.aggregate import state_hash
-from runtime.checkpoint import CheckpointError, list_checkpoints, load_checkpoint, load_latest, save_checkpoint
-from runtime.settings import RunConfig, TrainConfig
-from silo.learner import LocalLearner
+from fedcdl.silo.aggregate import state_hash
+from fedcdl.runtime.checkpoint import CheckpointError, list_checkpoints, load_checkpoint, load_latest, save_checkpoint
+from fedcdl.runtime.settings import RunConfig, TrainConfig
+from fedcdl.silo.learner import LocalLearner
 
 
 def _learner(toy, algo="cdl"):
@@ -75,6 +75,6 @@ def test_another_runs_checkpoints_are_neither_pruned_nor_loaded(tmp_path):
     mine = load_latest(tmp_path, run_id="mine")
     assert mine.round == 2 and float(mine.tensors["w"][0]) == 2.0
     assert load_latest(tmp_path, run_id="third") is None
-    from runtime.checkpoint import available_rounds
+    from fedcdl.runtime.checkpoint import available_rounds
 
     assert available_rounds(tmp_path, "mine") == {1, 2} and available_rounds(tmp_path, "older") == {6, 7}

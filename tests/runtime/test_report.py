@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from runtime.report import process_outcomes, run_status
-from runtime.settings import RunConfig
+from fedcdl.runtime.report import process_outcomes, run_status
+from fedcdl.runtime.settings import RunConfig
 
 
 def _config() -> RunConfig:
@@ -39,9 +39,9 @@ def test_failures_and_membership_name_the_outcome_before_the_counts():
 def test_plots_are_drawn_once_per_content_and_again_when_the_records_change(tmp_path, toy_dataset, monkeypatch):
     """The coordinator and then the launcher finalize a run: the second call must not draw the
     same PNGs again (seconds of CPU), but a changed record must be drawn."""
-    from launch.engine import run_memory
-    from runtime import report
-    from runtime.rundir import RunDir
+    from fedcdl.launch.engine import run_memory
+    from fedcdl.runtime import report
+    from fedcdl.runtime.rundir import RunDir
 
     monkeypatch.setenv("FEDCDL_PLOTS", "1")
     layout = RunDir(tmp_path / "run").create()

@@ -1,6 +1,6 @@
 import pytest
 
-from runtime.settings import ConfigError, RunConfig
+from fedcdl.runtime.settings import ConfigError, RunConfig
 
 
 def test_round_trip(tmp_path):
@@ -52,7 +52,7 @@ def test_every_wait_and_knob_is_bounded(given, needle):
 def test_overrides_keep_everything_not_given_and_names_are_unique():
     import dataclasses
 
-    from runtime.settings import BusConfig, TrainConfig
+    from fedcdl.runtime.settings import BusConfig, TrainConfig
 
     names = [f.name for cls in (RunConfig, TrainConfig, BusConfig) for f in dataclasses.fields(cls)
              if f.name not in ("train", "bus")]

@@ -12,15 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from runtime.settings import ConfigError, RunConfig
-from runtime.slots import ComputeSlots
+from fedcdl.runtime.settings import ConfigError, RunConfig
+from fedcdl.runtime.slots import ComputeSlots
 
 ROOT = Path(__file__).resolve().parents[2]
 
 WORKER = textwrap.dedent("""
     import sys, time
     sys.path.insert(0, {root!r})
-    from runtime.slots import ComputeSlots
+    from fedcdl.runtime.slots import ComputeSlots
     folder, slots, me, log, hold_s = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], float(sys.argv[5])
     cap = ComputeSlots(folder, slots, preferred=me)
     for _ in range(2):
@@ -91,7 +91,7 @@ def _hold_in_child(folder: Path, slots: int, me: int, log: Path, hold_s: float) 
     code = textwrap.dedent(f"""
         import sys, time
         sys.path.insert(0, {str(ROOT)!r})
-        from runtime.slots import ComputeSlots
+        from fedcdl.runtime.slots import ComputeSlots
         cap = ComputeSlots({str(folder)!r}, {slots}, preferred={me})
         with cap.hold():
             open({str(log)!r}, "a").write("in {me}\\n")
@@ -157,7 +157,7 @@ def test_the_wait_for_a_slot_is_bounded(tmp_path: Path) -> None:
 RELAY = textwrap.dedent("""
     import sys, time
     sys.path.insert(0, {root!r})
-    from runtime.slots import ComputeSlots
+    from fedcdl.runtime.slots import ComputeSlots
     cap = ComputeSlots({folder!r}, 2, preferred=1, release_memory=False)
     for k in range({holds}):
         with cap.hold():  # released and taken again at once: the waiter, polling, rarely wins it

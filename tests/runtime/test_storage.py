@@ -7,7 +7,7 @@ import stat
 
 import pytest
 
-from runtime.storage import atomic_write_bytes, atomic_write_text
+from fedcdl.runtime.storage import atomic_write_bytes, atomic_write_text
 
 
 def test_default_mode_follows_the_umask_and_an_explicit_mode_is_kept(tmp_path):

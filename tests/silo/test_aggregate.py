@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 import torch
 
-from silo.aggregate import consensus_weights, fedavg, mix, state_hash, weighted_sum, average
-from runtime.settings import RunConfig, TrainConfig
-from silo.learner import LocalLearner
-from silo.objectives import proximal_term
+from fedcdl.silo.aggregate import consensus_weights, fedavg, mix, state_hash, weighted_sum, average
+from fedcdl.runtime.settings import RunConfig, TrainConfig
+from fedcdl.silo.learner import LocalLearner
+from fedcdl.silo.objectives import proximal_term
 
 
 def _state(value):

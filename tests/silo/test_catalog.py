@@ -9,16 +9,16 @@ from pathlib import Path
 
 import pytest
 
-from runtime.settings import ConfigError, RunConfig
-from silo import catalog
+from fedcdl.runtime.settings import ConfigError, RunConfig
+from fedcdl.silo import catalog
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_the_catalog_names_what_the_registries_implement():
-    from silo.compression import UPDATE_CODECS
-    from silo.models import MODELS
-    from silo.objectives import OBJECTIVES
+    from fedcdl.silo.compression import UPDATE_CODECS
+    from fedcdl.silo.models import MODELS
+    from fedcdl.silo.objectives import OBJECTIVES
 
     assert set(catalog.OBJECTIVES) == set(OBJECTIVES)
     assert set(catalog.MODELS) == set(MODELS)
@@ -36,8 +36,8 @@ def test_a_launch_checks_its_methods_without_importing_torch(tmp_path):
     code = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(ROOT)!r})
-        from launch.runner import resolve
-        from runtime.settings import RunConfig
+        from fedcdl.launch.runner import resolve
+        from fedcdl.runtime.settings import RunConfig
         resolve(RunConfig(algo="moon", mode="sfl", data={str(tmp_path)!r}, topology="gaia"), run_id="x")
         print("torch" in sys.modules)
     """)

@@ -2,9 +2,9 @@ import torch
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from silo.cdl import BetaSchedule, bernoulli_kl, cdl_losses
-from runtime.settings import RunConfig, TrainConfig
-from silo.learner import LocalLearner
+from fedcdl.silo.cdl import BetaSchedule, bernoulli_kl, cdl_losses
+from fedcdl.runtime.settings import RunConfig, TrainConfig
+from fedcdl.silo.learner import LocalLearner
 
 
 @settings(max_examples=200, deadline=None)

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.checkpoint import load_latest, save_checkpoint
-from runtime.settings import ConfigError, RunConfig
-from silo.cdl import (PairViews, cdl_terms, cdl_weights, divergence, gaussian_divergence, random_projection,
+from fedcdl.runtime.checkpoint import load_latest, save_checkpoint
+from fedcdl.runtime.settings import ConfigError, RunConfig
+from fedcdl.silo.cdl import (PairViews, cdl_terms, cdl_weights, divergence, gaussian_divergence, random_projection,
                       regression_loss, residual_variance, softmax_kl)
-from silo.catalog import check_methods
+from fedcdl.silo.catalog import check_methods
 
 from learner_support import same_state as _same, small_learner, state_copy as _state
 

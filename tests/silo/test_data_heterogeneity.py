@@ -12,9 +12,9 @@ import json
 import numpy as np
 import pytest
 
-from silo.data import DataError, open_dataset, synthesize
-from silo.data.inspect import heterogeneity_scores
-from silo.data.scenes import AXES, LIGHTS, WEATHERS, brightness
+from fedcdl.silo.data import DataError, open_dataset, synthesize
+from fedcdl.silo.data.inspect import heterogeneity_scores
+from fedcdl.silo.data.scenes import AXES, LIGHTS, WEATHERS, brightness
 
 FLEET = dict(silos=8, per_silo=48, image_size=32, test_size=64, val_fraction=0.25, seed=5)
 

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from silo.data import DataError, open_dataset
-from silo.data.loaders import crop_frame, import_dataset, partition
+from fedcdl.silo.data import DataError, open_dataset
+from fedcdl.silo.data.loaders import crop_frame, import_dataset, partition
 
 GAIA = 11
 

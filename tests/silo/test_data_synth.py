@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from silo.data import SYNTH_PRESETS, DataError, open_dataset, synthesize
-from silo.data.cache import sha256_file
-from silo.data.scenes import AXES
-from silo.data.synth import HETEROGENEITY_DEFAULT
+from fedcdl.silo.data import SYNTH_PRESETS, DataError, open_dataset, synthesize
+from fedcdl.silo.data.cache import sha256_file
+from fedcdl.silo.data.scenes import AXES
+from fedcdl.silo.data.synth import HETEROGENEITY_DEFAULT
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
-from silo.dfl import DflSilo
+from fedcdl.silo.dfl import DflSilo
 
 
 def test_a_dfl_silo_republishes_its_last_two_rounds_to_a_neighbour_that_came_back():

@@ -11,11 +11,11 @@ import pytest
 import torch
 from torch import nn
 
-from proto import keys, wire
-from runtime.settings import RunConfig, TrainConfig
-from silo import drift, exchange
-from silo.aggregate import Robustness, mix
-from silo.objectives import GradientTracking, Scaffold
+from fedcdl.proto import keys, wire
+from fedcdl.runtime.settings import RunConfig, TrainConfig
+from fedcdl.silo import drift, exchange
+from fedcdl.silo.aggregate import Robustness, mix
+from fedcdl.silo.objectives import GradientTracking, Scaffold
 
 
 class ScalarLearner:
@@ -146,7 +146,7 @@ def _quadratic_dfl(algo: str, optima: list[float], rounds: int, steps: int, lr: 
                    consensus: np.ndarray) -> np.ndarray:
     """DFL on f_i(w) = (w - b_i)^2, each round as a DFL silo does it: u local steps, publish
     the weights (and the objective's extra tensors), mix both with row i of A."""
-    from silo.objectives import Plain
+    from fedcdl.silo.objectives import Plain
 
     cls = GradientTracking if algo == "tracking" else Plain
     learners = [ScalarLearner(0.0, lr=lr) for _ in optima]
@@ -187,7 +187,7 @@ def toy3():
 
 
 def _roles(mode: str, algo: str, dataset):
-    from launch.engine import build_roles
+    from fedcdl.launch.engine import build_roles
 
     config = RunConfig().with_overrides(run_id=f"{mode}-{algo}", topology="gaia", silos=3, rounds=2, seed=1,
                                         batch_size=4, mode=mode, algo=algo)
@@ -224,8 +224,8 @@ def test_a_message_without_its_extra_tensors_or_with_wrong_shapes_is_rejected(mo
 
 
 def test_methods_refuse_the_wrong_mode_and_a_compressing_codec():
-    from launch.runner import resolve
-    from runtime.settings import ConfigError
+    from fedcdl.launch.runner import resolve
+    from fedcdl.runtime.settings import ConfigError
 
     for given, line in [(dict(mode="dfl", algo="scaffold"), "'scaffold' runs in mode sfl, not dfl"),
                         (dict(mode="sfl", algo="tracking"), "'tracking' runs in mode dfl, not sfl"),
@@ -240,7 +240,7 @@ def test_methods_refuse_the_wrong_mode_and_a_compressing_codec():
 
 @pytest.mark.parametrize("mode, algo", [("sfl", "scaffold"), ("dfl", "tracking")])
 def test_a_silo_checkpoint_keeps_the_objectives_state(mode, algo, toy3):
-    from silo.learner import LocalLearner
+    from fedcdl.silo.learner import LocalLearner
 
     config = RunConfig().with_overrides(mode=mode, algo=algo, silos=3, batch_size=4)
     learner = LocalLearner(config, toy3.train(0), 32, 0)
@@ -274,9 +274,9 @@ def test_the_scaffold_server_checkpoint_keeps_c(toy3, tmp_path: Path):
 def test_a_scaffold_round_sends_the_control_variates_beside_the_model(toy3, tmp_path: Path):
     """bytes_tx of a SCAFFOLD silo = FedAvg's + one float32 per parameter (delta c_i) + its
     table entries; the server's broadcast carries c the same way."""
-    from launch.engine import run_memory
-    from runtime.rundir import RunDir
-    from silo.learner import init_model
+    from fedcdl.launch.engine import run_memory
+    from fedcdl.runtime.rundir import RunDir
+    from fedcdl.silo.learner import init_model
 
     summaries = {}
     for algo in ("plain", "scaffold"):
@@ -300,8 +300,8 @@ def test_a_scaffold_round_sends_the_control_variates_beside_the_model(toy3, tmp_
 
 def test_round_zero_of_each_method_is_its_plain_counterparts_bit_for_bit(toy3, tmp_path: Path):
     """c = c_i = 0 and y = g_old = 0 at the start: the first round's corrections are zero."""
-    from launch.engine import run_memory
-    from runtime.rundir import RunDir
+    from fedcdl.launch.engine import run_memory
+    from fedcdl.runtime.rundir import RunDir
 
     for mode, algo in (("sfl", "scaffold"), ("dfl", "tracking")):
         hashes = []

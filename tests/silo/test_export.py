@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 import torch
 
-from launch.engine import run_cll
-from silo.export import export_run, load_global_backbone, predict_files, prepare_frame
-from runtime.rundir import RunDir
-from runtime.settings import RunConfig, TrainConfig
-from silo.evaluate import predict
+from fedcdl.launch.engine import run_cll
+from fedcdl.silo.export import export_run, load_global_backbone, predict_files, prepare_frame
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import RunConfig, TrainConfig
+from fedcdl.silo.evaluate import predict
 
 
 def _finished_run(tmp_path, toy_dataset, model="dronet", algo="cdl"):

@@ -1,10 +1,10 @@
 import pytest
 import torch
 
-from silo.learner import LocalLearner, exchanged_names
-from runtime.settings import RunConfig
-from silo.models import build_model, count_parameters
-from silo.models.dronet import DroNet, FADNet, trunk_sizes
+from fedcdl.silo.learner import LocalLearner, exchanged_names
+from fedcdl.runtime.settings import RunConfig
+from fedcdl.silo.models import build_model, count_parameters
+from fedcdl.silo.models.dronet import DroNet, FADNet, trunk_sizes
 
 
 def test_dronet_has_the_papers_parameter_count():

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.settings import RunConfig, TrainConfig
-from silo.learner import ArraySplit, LocalLearner
-from silo.models import PAPER_PARAMS, build_model, count_parameters
+from fedcdl.runtime.settings import RunConfig, TrainConfig
+from fedcdl.silo.learner import ArraySplit, LocalLearner
+from fedcdl.silo.models import PAPER_PARAMS, build_model, count_parameters
 
 BASELINES = ["mobilenet_v2", "vgg16", "inception_v3"]
 

@@ -8,10 +8,10 @@ import math
 import pytest
 import torch
 
-from runtime.checkpoint import load_latest, save_checkpoint
-from runtime.settings import ConfigError, RunConfig
-from silo.objectives import OBJECTIVES, moon_contrastive
-from silo.catalog import check_methods
+from fedcdl.runtime.checkpoint import load_latest, save_checkpoint
+from fedcdl.runtime.settings import ConfigError, RunConfig
+from fedcdl.silo.objectives import OBJECTIVES, moon_contrastive
+from fedcdl.silo.catalog import check_methods
 
 from learner_support import same_state as _same, small_learner, state_copy as _state
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from silo import optim
+from fedcdl.silo import optim
 
 
 def _net(seed: int) -> nn.Module:
@@ -85,8 +85,8 @@ def test_a_silo_trains_without_importing_torch_dynamo():
     in every silo); a LocalLearner's round must not."""
     probe = (
         "import sys, numpy as np\n"
-        "from runtime.settings import RunConfig, TrainConfig\n"
-        "from silo.learner import ArraySplit, LocalLearner\n"
+        "from fedcdl.runtime.settings import RunConfig, TrainConfig\n"
+        "from fedcdl.silo.learner import ArraySplit, LocalLearner\n"
         "\n"
         "rng = np.random.default_rng(0)\n"
         "split = ArraySplit(rng.integers(0, 256, (16, 1, 32, 32), dtype=np.uint8), rng.random(16, dtype=np.float32))\n"

@@ -13,12 +13,12 @@ import pytest
 import torch
 from torch import nn
 
-from launch.engine import run_memory
+from fedcdl.launch.engine import run_memory
 from runs_support import fedcdl, run_args, summary_of
-from runtime.rundir import RunDir
-from runtime.settings import ConfigError, RunConfig, TrainConfig
-from silo import precision
-from silo.learner import LocalLearner, state_arrays, tensor_specs
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import ConfigError, RunConfig, TrainConfig
+from fedcdl.silo import precision
+from fedcdl.silo.learner import LocalLearner, state_arrays, tensor_specs
 
 SETTINGS = [("fp32", "channels_last"), ("fp32", "contiguous"), ("bf16", "channels_last"), ("bf16", "contiguous")]
 BF16_RUNS = precision.bf16_support("cpu").usable
@@ -165,7 +165,7 @@ def test_cpu_support_follows_the_flags():
 
 
 def test_run_flags_override_the_config_file_and_default_to_it(tmp_path):
-    from cli.common import given_settings, run_settings
+    from fedcdl.cli.common import given_settings, run_settings
 
     base = dataclasses.replace(RunConfig(), train=TrainConfig(memory_format="contiguous")).validate()
     base.save(tmp_path / "base.toml")
@@ -216,7 +216,7 @@ def test_configure_torch_makes_kernels_deterministic_without_importing_dynamo():
     import torch
 
     assert torch.are_deterministic_algorithms_enabled() and not torch.is_deterministic_algorithms_warn_only_enabled()
-    probe = ("import sys, torch; from silo.learner import configure_torch; configure_torch(); "
+    probe = ("import sys, torch; from fedcdl.silo.learner import configure_torch; configure_torch(); "
              "print(torch.are_deterministic_algorithms_enabled(), 'torch._dynamo' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert out.stdout.split() == ["True", "False"], out.stdout + out.stderr

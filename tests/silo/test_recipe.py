@@ -7,12 +7,12 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from launch.engine import run_memory
-from runtime.rundir import RunDir
-from runtime.settings import ConfigError, RunConfig, TrainConfig
-from silo.learner import LocalLearner, init_model, model_recipe, round_labels
-from silo.models import build_model, count_parameters
-from silo.models.dronet import REFERENCE_RECIPE, Recipe, SameConv2d, normalise
+from fedcdl.launch.engine import run_memory
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import ConfigError, RunConfig, TrainConfig
+from fedcdl.silo.learner import LocalLearner, init_model, model_recipe, round_labels
+from fedcdl.silo.models import build_model, count_parameters
+from fedcdl.silo.models.dronet import REFERENCE_RECIPE, Recipe, SameConv2d, normalise
 
 
 @pytest.mark.parametrize("recipe", [Recipe(), REFERENCE_RECIPE, Recipe(conv_padding="same")])
@@ -93,7 +93,7 @@ def test_the_observer_evaluates_with_the_silos_recipe(tmp_path, toy_dataset):
     summary = run_memory(config, run_dir, dataset=ds)
     from safetensors.numpy import load_file
 
-    from silo.evaluate import evaluate_state
+    from fedcdl.silo.evaluate import evaluate_state
 
     state = load_file(str(run_dir.global_backbone))
     same = evaluate_state(init_model("dronet", 32, 0, model_recipe(config.train)), state, ds.test())
@@ -104,7 +104,7 @@ def test_the_observer_evaluates_with_the_silos_recipe(tmp_path, toy_dataset):
 def test_run_flags_reach_the_run_config(tmp_path, gaia_tiny):
     from typer.testing import CliRunner
 
-    from cli.app import app
+    from fedcdl.cli.app import app
 
     out = tmp_path / "run"
     result = CliRunner().invoke(app, ["run", "--mode", "dfl", "--algo", "plain", "--bus", "memory", "--rounds", "1",

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from silo.aggregate import Robustness, clipped, coordinatewise, robust_fedavg, robust_mix
+from fedcdl.silo.aggregate import Robustness, clipped, coordinatewise, robust_fedavg, robust_mix
 
 
 def _states(*values):
@@ -46,7 +46,7 @@ def test_clipping_pulls_inputs_within_the_radius_of_the_center():
 
 
 def test_mean_is_exactly_the_plain_rules():
-    from silo.aggregate import fedavg, mix
+    from fedcdl.silo.aggregate import fedavg, mix
 
     states = _states([1, 2], [3, 5], [7, 11])
     row = np.array([0.5, 0.25, 0.25])
@@ -66,10 +66,10 @@ SITES = {"dfl": ("random:5", 5), "sfl": ("gaia", 11)}
 def _attacked_run(toy_dataset, mode, overlay, aggregator, attacker: int | None):
     """A whole in-memory run (the same roles and driver a Zenoh run uses) where
     silo ``attacker`` holds the key and publishes weights of 1e6 every round."""
-    from coordinator.roles import coordinator_role
-    from launch.engine import build_roles
-    from runtime.driver import drive
-    from runtime.settings import RunConfig
+    from fedcdl.coordinator.roles import coordinator_role
+    from fedcdl.launch.engine import build_roles
+    from fedcdl.runtime.driver import drive
+    from fedcdl.runtime.settings import RunConfig
 
     topology, silos = SITES[mode]
     config = RunConfig().with_overrides(run_id="insider", mode=mode, algo="plain", topology=topology, overlay=overlay,
@@ -110,7 +110,7 @@ def test_one_insider_cannot_blow_up_the_honest_silos(toy_dataset, mode, overlay,
 def test_with_the_mean_one_insider_blows_up_its_victims(toy_dataset, mode, overlay):
     """The control of the test above: the same attack with the mean makes the victims' weights
     leave the finite range within three rounds (they diverge)."""
-    from silo.base import Diverged
+    from fedcdl.silo.base import Diverged
 
     with pytest.raises(Diverged, match="weights are not finite"):
         _attacked_run(toy_dataset, mode, overlay, "mean", attacker=3)

@@ -7,8 +7,8 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from topologies import build_overlay, load_underlay
-from topologies.underlay import great_circle_km, random_underlay
+from fedcdl.topologies import build_overlay, load_underlay
+from fedcdl.topologies.underlay import great_circle_km, random_underlay
 
 
 def test_random_underlays_are_connected_sparse_and_reproducible():
@@ -33,7 +33,7 @@ def test_each_site_links_its_two_nearest_neighbours():
 
 
 def test_a_run_on_a_random_underlay_gets_its_silo_count_and_an_overlay():
-    from launch.data import topology_silos
+    from fedcdl.launch.data import topology_silos
 
     assert topology_silos("random:12:5") == 12
     ring = build_overlay("random:12:5", "ring")

@@ -12,11 +12,11 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from topologies import (DRONET_BACKBONE_BITS, MARFOQ_DELAY, NETWORKS, OVERLAYS, DelayModel, build_overlay,
+from fedcdl.topologies import (DRONET_BACKBONE_BITS, MARFOQ_DELAY, NETWORKS, OVERLAYS, DelayModel, build_overlay,
                         cycle_time_ms, load_underlay, max_cycle_mean)
-from topologies.matcha import matchings_of, misra_gries_colouring, round_robin_matchings
-from topologies.spanning import christofides_tour, cube_hamiltonian_path, tour_length
-from topologies.overlays import _Pairs
+from fedcdl.topologies.matcha import matchings_of, misra_gries_colouring, round_robin_matchings
+from fedcdl.topologies.spanning import christofides_tour, cube_hamiltonian_path, tour_length
+from fedcdl.topologies.overlays import _Pairs
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -32,7 +32,7 @@ SIZES = {"gaia": 11, "amazon_us": 22, "geantdistance": 40, "exodus": 79, "ebone"
 
 
 # Invariants of the committed data files (no outside file needed): silos, links, total link
-# length in km, and the sha256 of the canonical JSON. `python -m topologies.tools_build_data
+# length in km, and the sha256 of the canonical JSON. `python -m fedcdl.topologies.tools_build_data
 # REFERENCE_DIR --check` is what compares them with the reference GML files.
 DATA_INVARIANTS = {
     "gaia": (11, 55, 527888.631, "b3d0bd8c60f75396f155ccd8c6e940473a67b02bc456edc775237524e221ed11"),
@@ -58,7 +58,7 @@ def gml_of(data: dict) -> str:
 
 
 def committed(name: str) -> dict:
-    from topologies.tools_build_data import DATA_DIR
+    from fedcdl.topologies.tools_build_data import DATA_DIR
 
     return json.loads((DATA_DIR / f"{name}.json").read_text(encoding="utf-8"))
 
@@ -68,7 +68,7 @@ def committed(name: str) -> dict:
 
 @pytest.mark.parametrize("name", NETWORKS)
 def test_builtin_data_keeps_its_pinned_invariants(name):
-    from topologies.tools_build_data import data_digest
+    from fedcdl.topologies.tools_build_data import data_digest
 
     silos, links, total_km, digest = DATA_INVARIANTS[name]
     underlay = load_underlay(name)
@@ -82,7 +82,7 @@ def test_builtin_data_keeps_its_pinned_invariants(name):
 def test_build_tool_writes_and_checks_the_data_files(tmp_path, capsys):
     """The tool turns GML files into the committed JSON files, byte for byte, and --check
     names a file that no longer matches."""
-    from topologies.tools_build_data import DATA_DIR, main
+    from fedcdl.topologies.tools_build_data import DATA_DIR, main
 
     reference = tmp_path / "networks"
     reference.mkdir()
@@ -363,7 +363,7 @@ def test_matcha_schedule_is_shared_and_unbiased():
     schedule = built.schedule
     assert np.sum(schedule.activation_probabilities) <= 0.5 * len(schedule.matchings) + 1e-6
     # every silo computes A(k) on its own: a fresh schedule object gives the same matrices
-    from topologies.overlays import MatchaSchedule
+    from fedcdl.topologies.overlays import MatchaSchedule
     fresh = MatchaSchedule(num_silos=schedule.num_silos, matchings=schedule.matchings,
                            activation_probabilities=schedule.activation_probabilities.copy(),
                            alpha=schedule.alpha, rho=schedule.rho, seed=3)
@@ -432,7 +432,7 @@ def test_bad_overlay_arguments():
 def test_cli_show_table_and_plot(tmp_path):
     from typer.testing import CliRunner
 
-    from cli.app import app
+    from fedcdl.cli.app import app
 
     runner = CliRunner()
     result = runner.invoke(app, ["topology", "show", "gaia", "--overlay", "mst", "--model-bits", "44961717",
@@ -478,7 +478,7 @@ def _ring_matrix(n: int = 4) -> tuple[np.ndarray, list[tuple[int, int]]]:
 
 
 def test_validate_consensus_rejects_each_kind_of_bad_matrix():
-    from topologies.overlays import validate_consensus
+    from fedcdl.topologies.overlays import validate_consensus
 
     def check(matrix, edges, match, doubly=True, positive=True):
         with pytest.raises(ValueError, match=match):
@@ -508,7 +508,7 @@ def test_an_overlay_whose_matrix_fails_validation_is_not_built(monkeypatch):
     matrix stops build_overlay (a delay model of its own, so no cached overlay is returned)."""
     import dataclasses
 
-    import topologies.overlays as overlays
+    import fedcdl.topologies.overlays as overlays
 
     real = overlays.metropolis_hastings_matrix
     monkeypatch.setattr(overlays, "metropolis_hastings_matrix", lambda n, edges: real(n, edges) * 1.01)
@@ -545,7 +545,7 @@ README_TABLES = {
 def test_topology_table_prints_the_readme_tables_every_column(args):
     from typer.testing import CliRunner
 
-    from cli.app import app
+    from fedcdl.cli.app import app
 
     assert OVERLAYS == ("star", "ring", "mst", "mbst", "matcha", "matcha_plus", "complete")
     result = CliRunner().invoke(app, ["topology", "table", "--json", *args])
@@ -563,9 +563,9 @@ def test_topology_table_prints_the_readme_tables_every_column(args):
 
 def test_the_committed_data_files_match_the_reference_gml_files(capsys):
     """README: the data files are generated from Marfoq et al.'s GML files by
-    `python -m topologies.tools_build_data`, and a test compares them with the reference
+    `python -m fedcdl.topologies.tools_build_data`, and a test compares them with the reference
     files (tests/topologies/reference, copied unchanged; see its SOURCES.md)."""
-    from topologies.tools_build_data import check_data, data_digest, data_for, main
+    from fedcdl.topologies.tools_build_data import check_data, data_digest, data_for, main
 
     reference = Path(__file__).resolve().parent / "reference"
     assert check_data(reference) == []

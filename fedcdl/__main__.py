@@ -1,0 +1,5 @@
+"""``python -m fedcdl ...`` is ``fedcdl ...``."""
+
+from fedcdl.cli.app import main
+
+main()

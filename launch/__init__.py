@@ -1,0 +1,1 @@
+"""Starting a run: the launcher, the fork server, the in-memory engine, compose and chaos."""
