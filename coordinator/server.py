@@ -1,4 +1,4 @@
-"""The SFL server (DESIGN.md round protocol).
+"""The SFL server (docs/DESIGN.md, Round protocol).
 
 Round k: publish the global model k; gather the silos' round-k updates until every live
 silo has sent one or the deadline passes (at least ``min_fraction`` of them); aggregate

@@ -454,7 +454,7 @@ def write_table(table: Table, scale: str, seeds: list[int], out: Path) -> dict[s
              "test set; per-silo spread = std (max-min) over silos of the global model's RMSE on each silo's "
              "held-out frames. Measured cycle time: memory-bus runs step every silo in one process, one after "
              "the other (so it is the sum of the silos' work), Zenoh runs are one process per silo. Simulated: the "
-             "delay model of DESIGN.md on the run's topology with the measured compute time. Paper columns: "
+             "delay model of docs/DESIGN.md on the run's topology with the measured compute time. Paper columns: "
              "CDL paper Table II, Udacity+ (Gaia).", ""]
     if table.note:
         lines += [table.note, ""]

@@ -34,7 +34,7 @@ def weighted_sum(states: Mapping[int, State], weights: Mapping[int, float]) -> d
 def consensus_weights(row: np.ndarray, self_id: int, heard: set[int]) -> dict[int, float]:
     """Row ``self_id`` of A restricted to the neighbours heard; missing mass goes back to self.
 
-    DESIGN.md round protocol: theta_i <- sum_j A_ij theta_j with the weight of every
+    docs/DESIGN.md, Round protocol: theta_i <- sum_j A_ij theta_j with the weight of every
     in-neighbour that did not arrive by the deadline added to A_ii.
     """
     weights: dict[int, float] = {}

@@ -1,6 +1,6 @@
 """What every silo role shares: the learner, the channel, records, checkpoints, final weights.
 
-A silo's life (DESIGN.md round protocol, STYLE.md's lifecycle): start -> join (subscribe,
+A silo's life (docs/DESIGN.md, Round protocol; docs/STYLE.md, a silo's life): start -> join (subscribe,
 then liveliness) -> rounds (open: train and publish; close: gather and mix, or finish) ->
 checkpoint -> leave. :mod:`runtime.driver` drives the rounds, one role per process over
 Zenoh, or every role of a run in lockstep on the in-memory bus; the roles only ever talk
@@ -48,7 +48,7 @@ class Diverged(RuntimeError):
 
 @dataclass
 class RoundRecord:
-    """One silo's row for one round (the columns of DESIGN.md's records)."""
+    """One silo's row for one round (the columns of docs/DESIGN.md's records)."""
 
     silo: int
     round: int

@@ -1,4 +1,4 @@
-"""Contrastive Divergence Loss (Do et al., ICRA 2024), as DESIGN.md specifies it.
+"""Contrastive Divergence Loss (Do et al., ICRA 2024), as docs/DESIGN.md describes it.
 
 The Siamese pair is a backbone b (aggregated with the neighbours) and a sub-network s
 (kept in the silo). With f = sigmoid of the scalar steering output and H the Bernoulli

@@ -1,4 +1,4 @@
-"""The DFL silo role (DESIGN.md round protocol).
+"""The DFL silo role (docs/DESIGN.md, Round protocol).
 
 Round k: u local steps; publish the backbone (parameters and BN buffers); wait for the
 round-k backbones of every in-neighbour of A(k) until the deadline (peers whose liveliness

@@ -9,7 +9,7 @@
 - ``out.json``: the sidecar: architecture, image size, input layout and normalisation, the
   frame rule for camera images of another size, provenance (run id, RMSE), file hashes.
 
-``predict`` reads image files (grayscale; DESIGN.md's resize-and-crop rule when not HxW) and
+``predict`` reads image files (grayscale; docs/DESIGN.md's resize-and-crop rule when not HxW) and
 returns steering per image with the per-frame latency.
 """
 
@@ -108,7 +108,7 @@ def export_run(run_dir: str | Path, out: str | Path) -> dict[str, Path]:
 
 
 def prepare_frame(gray: np.ndarray, size: int) -> np.ndarray:
-    """A grayscale frame as the model's (size, size) uint8 input (DESIGN.md's crop rule if needed)."""
+    """A grayscale frame as the model's (size, size) uint8 input (docs/DESIGN.md's crop rule if needed)."""
     import cv2
 
     if gray.shape == (size, size):

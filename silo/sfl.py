@@ -1,4 +1,4 @@
-"""The SFL silo role (DESIGN.md round protocol).
+"""The SFL silo role (docs/DESIGN.md, Round protocol).
 
 Round k: load the coordinator's global model k, run u local steps, publish the update
 (the whole backbone, or with ``[train] codec = "stc"`` STAR's compressed delta). After the

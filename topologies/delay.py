@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 DRONET_PARAMETERS = 314_657
-"""Trainable parameters of the ResNet-8 "DroNet" backbone (DESIGN.md, Models)."""
+"""Trainable parameters of the ResNet-8 "DroNet" backbone (docs/DESIGN.md, Models)."""
 
 DRONET_BN_BUFFER_FLOATS = 2 * (32 + 32 + 32 + 64 + 64 + 128)
 """BN running mean + running variance of the trunk's six BN layers (32, 32, 32, 64, 64, 128
@@ -35,10 +35,10 @@ DEFAULT_CORE_BPS = 1e9
 """Default core-link capacity, bit/s, shared by the hops of a path (Marfoq et al.'s setting)."""
 
 MARFOQ_INATURALIST_BITS = 44_961_717
-"""Model size of Marfoq et al.'s iNaturalist ResNet, the setting of DESIGN.md's test vectors."""
+"""Model size of Marfoq et al.'s iNaturalist ResNet, the setting of docs/DESIGN.md's test vectors."""
 
 MARFOQ_INATURALIST_COMPUTE_MS = 25.4
-"""Computation time of Marfoq et al.'s iNaturalist model, the setting of DESIGN.md's test vectors."""
+"""Computation time of Marfoq et al.'s iNaturalist model, the setting of docs/DESIGN.md's test vectors."""
 
 
 def _positive_finite(name: str, value: float) -> float:
@@ -90,7 +90,7 @@ class DelayModel:
 
 MARFOQ_DELAY = DelayModel(model_bits=MARFOQ_INATURALIST_BITS, compute_ms=MARFOQ_INATURALIST_COMPUTE_MS,
                           access_bps=1e10, core_bps=1e9)
-"""Marfoq et al.'s published setting (DESIGN.md's test vectors)."""
+"""Marfoq et al.'s published setting (docs/DESIGN.md's test vectors)."""
 
 
 def edge_delays_ms(edges: np.ndarray, latency_ms: np.ndarray, transfer_ms: np.ndarray,

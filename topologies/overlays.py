@@ -1,7 +1,7 @@
 """Overlays: which silos exchange models, their consensus matrices and their cycle times.
 
-`build_overlay(network, name, delay)` follows Marfoq et al. (NeurIPS 2020), see DESIGN.md
-"Topologies and cycle time". The DFL update is theta_i <- sum_j A_ij theta_j, so row i of A
+`build_overlay(network, name, delay)` follows Marfoq et al. (NeurIPS 2020), see docs/DESIGN.md
+"Topologies, delay model and cycle time". The DFL update is theta_i <- sum_j A_ij theta_j, so row i of A
 holds the weights of i's in-neighbours.
 
 Consensus rules:

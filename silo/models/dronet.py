@@ -1,6 +1,6 @@
 """ResNet-8 "DroNet" steering regressor and FADNet, both on 1xHxW grayscale uint8 input.
 
-DroNet (Loquercio et al., RA-L 2018) with one steering output, as DESIGN.md: conv5x5/2 (32)
+DroNet (Loquercio et al., RA-L 2018) with one steering output, as docs/DESIGN.md: conv5x5/2 (32)
 -> maxpool3/2 -> three residual stages (32, 64, 128) -> flatten -> ReLU -> dropout 0.5 ->
 Linear(., 1). At 200x200 the flattened features are 128x7x7 = 6272 and the model has
 314,657 parameters (BN affine weights included, running statistics are buffers).

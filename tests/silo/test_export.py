@@ -61,7 +61,7 @@ def test_predict_reads_images_and_applies_the_crop_rule(tmp_path, toy_dataset):
     np.testing.assert_allclose(result.steering[0], predict(model, frame[None, None])[0], rtol=1e-5, atol=1e-6)
     assert len(result.steering) == 2 and all(np.isfinite(result.steering))
     assert all(ms > 0 for ms in result.latency_ms)
-    # the camera frame went through the rule written out by hand (DESIGN.md): resized to
+    # the camera frame went through the rule written out by hand (docs/DESIGN.md): resized to
     # 320x240, rows 40-239 and cols 60-259 kept, then down to the model's input size
     size = frame.shape[0]
     camera_pixels = cv2.imread(str(camera), cv2.IMREAD_GRAYSCALE)

@@ -20,7 +20,7 @@ from fedcdl.topologies.overlays import _Pairs
 
 REPO = Path(__file__).resolve().parents[2]
 
-# DESIGN.md test vectors: star, MST, delta-MBST, ring (ms), M=44,961,717, T_c=25.4, core 1e9, access 1e10
+# docs/DESIGN.md test vectors: star, MST, delta-MBST, ring (ms), M=44,961,717, T_c=25.4, core 1e9, access 1e10
 VECTORS = {
     "gaia": (390.9, 138.1, 138.1, 118.1),
     "amazon_us": (288.1, 89.7, 89.7, 81.3),
