@@ -6,13 +6,20 @@ from pathlib import Path
 
 import typer
 
-from fedcdl.cli.common import one_line_errors, print_summary
+from fedcdl.cli.common import console, one_line_errors, print_summary
 
 
-def report(run_dir: Path = typer.Argument(..., help="a run directory")) -> None:
+def report(run_dir: Path = typer.Argument(..., help="a run directory"),
+           log: str = typer.Option("none", "--log", help="also write the records as: none | tensorboard "
+                                                         "(RUN_DIR/tensorboard/, needs the tensorboard extra)")) -> None:
     """Rebuild summary.json and the plots of a run from its records."""
     from fedcdl.runtime.report import finalize
+    from fedcdl.runtime.tracking import require, track
 
     with one_line_errors():
+        require(log)
         summary = finalize(run_dir)
+        written = track(log, run_dir)
     print_summary(summary, run_dir)
+    if written is not None:
+        console.print(f"{log}: {written}")

@@ -88,18 +88,25 @@ def run(
     out: Optional[Path] = typer.Option(None, help="run directory [default: runs/<run id>]"),
     force: bool = typer.Option(False, help="--out holds a run: move it aside (named) instead of refusing"),
     resume: Optional[Path] = typer.Option(None, help="continue the stopped Zenoh run in this run directory"),
+    log: str = typer.Option("none", "--log", help="also write the records as: none | tensorboard (RUN_DIR/"
+                                                  "tensorboard/, needs the tensorboard extra)"),
 ) -> None:
     """Train one configuration and write its run directory."""
-    flags = {k: v for k, v in locals().items() if k not in ("set_", "config", "image_size", "out", "force", "resume")}
+    flags = {k: v for k, v in locals().items()
+             if k not in ("set_", "config", "image_size", "out", "force", "resume", "log")}
     with one_line_errors():
+        from fedcdl.runtime.tracking import require
+
+        require(log)  # before anything is generated or created
         if resume is not None:
-            raise typer.Exit(_resume(resume))
+            raise typer.Exit(_resume(resume, log))
         settings = run_settings(config, given_settings(flags, set_), image_size=image_size)
-        raise typer.Exit(execute_and_report(settings, out, force))
+        raise typer.Exit(execute_and_report(settings, out, force, log))
 
 
-def execute_and_report(settings, out: Path | None, force: bool = False) -> int:
-    """Run ``settings`` with a progress bar and print the results table; the exit status."""
+def execute_and_report(settings, out: Path | None, force: bool = False, log: str = "none") -> int:
+    """Run ``settings`` with a progress bar and print the results table; the exit status.
+    ``log``: a tracker (runtime/tracking.py) written from the run directory once the run ends."""
     from fedcdl.launch.runner import claim_run_dir, execute
 
     layout = claim_run_dir(out or Path("runs") / settings.run_id, force, say=console.print)
@@ -110,10 +117,19 @@ def execute_and_report(settings, out: Path | None, force: bool = False) -> int:
         code, summary = execute(settings, layout, progress, say=console.print)
     if summary:
         print_summary(summary, layout.root)
+        _track(log, layout)
     return code
 
 
-def _resume(path: Path) -> int:
+def _track(log: str, layout) -> None:
+    from fedcdl.runtime.tracking import track
+
+    written = track(log, layout)
+    if written is not None:
+        console.print(f"{log}: {written}")
+
+
+def _resume(path: Path, log: str = "none") -> int:
     from fedcdl.launch.runner import resume
     from fedcdl.runtime.rundir import RunDir
 
@@ -121,4 +137,5 @@ def _resume(path: Path) -> int:
     code, summary = resume(layout, say=console.print)
     if summary:
         print_summary(summary, layout.root)
+        _track(log, layout)
     return code
