@@ -32,9 +32,9 @@ def main() -> None:
 
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
-    from fedcdl.silo.data import open_dataset, synthesize
-    from fedcdl.silo.data.scenes import SceneRenderer, make_profiles, render_frames
-    from fedcdl.silo.data.synth import BATCH_FRAMES
+    from fedcdl.learn.data import open_dataset, synthesize
+    from fedcdl.learn.data.scenes import SceneRenderer, make_profiles, render_frames
+    from fedcdl.learn.data.synth import BATCH_FRAMES
 
     profiles = make_profiles(args.silos, 0)
     renderers = [SceneRenderer(p, 0, 200) for p in profiles]

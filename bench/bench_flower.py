@@ -8,11 +8,11 @@ own, outside the repository, made once with
     python3 -m venv /work/flower-venv
     /work/flower-venv/bin/pip install "torch==2.13.0"              # the CPU wheel first: a bare torch pulls CUDA
     /work/flower-venv/bin/pip install "flwr[simulation]==1.42.0"   # Ray comes with it
-    /work/flower-venv/bin/pip install tomli-w opencv-python-headless   # what silo.learner / silo.data import
+    /work/flower-venv/bin/pip install tomli-w opencv-python-headless   # what learn.learner / learn.data import
 
-The Flower side imports fedcdl's model, step and data (silo.learner, silo.data, silo.evaluate,
+The Flower side imports fedcdl's model, step and data (learn.learner, learn.data, learn.evaluate,
 runtime.settings: none of them touches Zenoh, proto/ or the coordinator), so both frameworks run
-the same ResNet-8 (DroNet) at 200x200, the same :class:`silo.learner.LocalLearner` step (algo
+the same ResNet-8 (DroNet) at 200x200, the same :class:`learn.learner.LocalLearner` step (algo
 ``plain``, Adam 1e-3, batch 32, u = 1) on the same silo train splits; only the framework differs.
 
 Six phases, one after the other in this one run, all on the same machine:
@@ -95,8 +95,8 @@ def _learner(data: str, partition: int, rounds: int, seed: int, allocator: str =
     if key not in _LEARNERS:
         from fedcdl.runtime.allocator import use_allocator
         from fedcdl.runtime.settings import RunConfig
-        from fedcdl.silo.data import open_dataset
-        from fedcdl.silo.learner import LocalLearner, configure_torch
+        from fedcdl.learn.data import open_dataset
+        from fedcdl.learn.learner import LocalLearner, configure_torch
 
         configure_torch()
         use_allocator(allocator)  # "system" by default: Flower as it comes
@@ -109,7 +109,7 @@ def _learner(data: str, partition: int, rounds: int, seed: int, allocator: str =
 def flower_train(msg, context):
     """The ClientApp's train: load the global model, u local steps, reply with the weights."""
     from flwr.app import ArrayRecord, Message, MetricRecord, RecordDict
-    from fedcdl.silo.learner import exchanged_names
+    from fedcdl.learn.learner import exchanged_names
 
     cfg = msg.content["config"]
     learner = _learner(str(cfg["data"]), int(context.node_config["partition-id"]), int(cfg["rounds"]),
@@ -147,9 +147,9 @@ def flower_side(data: str, rounds: int, seed: int, result_path: Path, allocator:
     from flwr.simulation import run_simulation
 
     from fedcdl.runtime.settings import RunConfig
-    from fedcdl.silo.data import open_dataset
-    from fedcdl.silo.evaluate import evaluate_state
-    from fedcdl.silo.learner import configure_torch, exchanged_names, init_model, model_recipe, state_arrays
+    from fedcdl.learn.data import open_dataset
+    from fedcdl.learn.evaluate import evaluate_state
+    from fedcdl.learn.learner import configure_torch, exchanged_names, init_model, model_recipe, state_arrays
 
     configure_torch()
     imported_ns = time.time_ns()

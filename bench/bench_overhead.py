@@ -5,7 +5,7 @@
 Three phases, interleaved so all see the same (shared, noisy) machine:
 
 1. plain A: the same local steps with no framework: ``--workers`` (default: the core count)
-   processes, each owning every ``workers``-th silo's :class:`silo.learner.LocalLearner`
+   processes, each owning every ``workers``-th silo's :class:`learn.learner.LocalLearner`
    (the Siamese ResNet-8 pair, Adam, the sampler, the CDL objective: exactly the step a
    silo runs) and running one step per silo per round, rounds back to back, no messages,
    no mixing, no records, one torch thread each.
@@ -47,8 +47,8 @@ def plain_worker(data: str, silos: list[int], rounds: int, seed: int, conn, algo
     os.environ["OMP_NUM_THREADS"] = "1"
     from fedcdl.runtime.allocator import use_allocator
     from fedcdl.runtime.settings import RunConfig
-    from fedcdl.silo.data import open_dataset
-    from fedcdl.silo.learner import LocalLearner, configure_torch
+    from fedcdl.learn.data import open_dataset
+    from fedcdl.learn.learner import LocalLearner, configure_torch
 
     configure_torch()
     use_allocator(allocator)

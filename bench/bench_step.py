@@ -3,7 +3,7 @@
 Run:  python bench/bench_step.py [--models dronet,fadnet|all] [--steps 11] [--warmup 2]
                                  [--batch-size 32] [--image-size 200] [--compile]
 
-One process, one torch thread (``silo.learner.configure_torch``). Each variant is a real
+One process, one torch thread (``learn.learner.configure_torch``). Each variant is a real
 ``LocalLearner`` (plain objective, the step every silo takes: batch from the sampler,
 forward, MSE, backward, Adam) built from the same seed on the same random frames; its
 ``[train] precision`` and ``memory_format`` are the variant. The variants of a model step
@@ -63,7 +63,7 @@ def build_variants(model: str, args: argparse.Namespace, specs) -> list[Variant]
     import torch
 
     from fedcdl.runtime.settings import RunConfig, TrainConfig
-    from fedcdl.silo.learner import ArraySplit, LocalLearner
+    from fedcdl.learn.learner import ArraySplit, LocalLearner
 
     rng = np.random.default_rng(0)
     size = args.image_size
@@ -155,7 +155,7 @@ def allocators(args: argparse.Namespace) -> float:
 
 
 def machine() -> str:
-    from fedcdl.silo.precision import bf16_support, cpu_flags
+    from fedcdl.learn.precision import bf16_support, cpu_flags
 
     name = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                  if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else ""
@@ -182,8 +182,8 @@ def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
-    from fedcdl.silo.learner import configure_torch
-    from fedcdl.silo.models import MODELS
+    from fedcdl.learn.learner import configure_torch
+    from fedcdl.learn.models import MODELS
 
     configure_torch()
     if args.allocator_child is not None:
@@ -196,7 +196,7 @@ def main() -> None:
     if args.steps < 1 or args.warmup < 0:
         parser.error("--steps must be >= 1 and --warmup >= 0")
     specs = VARIANTS + (COMPILED if args.compile else ())
-    from fedcdl.silo.precision import bf16_support
+    from fedcdl.learn.precision import bf16_support
 
     support = bf16_support("cpu")
     if support.kind == "none":  # [train] precision = "bf16" is refused here: nothing to time

@@ -50,7 +50,7 @@ def synth(
         None, "--heterogeneity", "-H", min=0.0, max=1.0,
         help="0 deals the fleet's frames IID over the silos, 1 gives every silo its own vehicle's frames "
              "alone (every axis at its strongest); default: the tables' non-IID set, "
-             "HETEROGENEITY_DEFAULT in silo/data/synth.py."),
+             "HETEROGENEITY_DEFAULT in learn/data/synth.py."),
     iid: bool = typer.Option(False, "--iid", help="Same as --heterogeneity 0."),
     axes: Optional[str] = typer.Option(
         None, "--axes", help="Comma-separated heterogeneity axes to switch on (default all): calibration, "
@@ -60,10 +60,10 @@ def synth(
     val_fraction: Optional[float] = typer.Option(None, "--val-fraction", help="Held-out frames per silo / per_silo."),
     overwrite: bool = typer.Option(False, help="Replace an existing cache folder."),
 ) -> None:
-    """Render a synthetic driving cache at heterogeneity H (see silo/data/synth.py)."""
+    """Render a synthetic driving cache at heterogeneity H (see learn/data/synth.py)."""
     import time
 
-    from fedcdl.silo.data import DataError, synthesize_preset
+    from fedcdl.learn.data import DataError, synthesize_preset
 
     started = time.perf_counter()
     try:
@@ -73,7 +73,7 @@ def synth(
                                  axes=tuple(a.strip() for a in axes.split(",") if a.strip()) if axes else None)
     except (DataError, FileExistsError) as error:
         _fail(str(error))
-    from fedcdl.silo.data import open_dataset
+    from fedcdl.learn.data import open_dataset
 
     dataset = open_dataset(path)
     counts = dataset.manifest["counts"]
@@ -102,8 +102,8 @@ def import_(
     overwrite: bool = typer.Option(False, help="Replace an existing cache folder."),
 ) -> None:
     """Convert the AIOZ release layout, raw Udacity or DroNet folders into a cache."""
-    from fedcdl.silo.data import DataError
-    from fedcdl.silo.data.loaders import import_dataset
+    from fedcdl.learn.data import DataError
+    from fedcdl.learn.data.loaders import import_dataset
 
     try:
         path, report = import_dataset(format.value, root, out, network=network, silos=silos,
@@ -112,7 +112,7 @@ def import_(
                                       seed=seed, dataset=dataset, overwrite=overwrite)
     except (DataError, FileExistsError) as error:
         _fail(str(error))
-    from fedcdl.silo.data import open_dataset
+    from fedcdl.learn.data import open_dataset
 
     counts = open_dataset(path).manifest["counts"]
     typer.echo(f"wrote {path}: train {counts['train']}, val {counts['val_total']}, test {counts['test_total']}; "
@@ -134,8 +134,8 @@ def export(
     network: Optional[str] = typer.Option(None, help="Network folder name; default from the silo count."),
 ) -> None:
     """Write a cache in the AIOZ layout that `data import --format aioz` and the reference code read."""
-    from fedcdl.silo.data import DataError
-    from fedcdl.silo.data.export import export_aioz
+    from fedcdl.learn.data import DataError
+    from fedcdl.learn.data.export import export_aioz
 
     try:
         written = export_aioz(cache, out, dataset_name=dataset, network=network)
@@ -157,8 +157,8 @@ def inspect(
     from rich.console import Console
     from rich.table import Table
 
-    from fedcdl.silo.data import DataError, open_dataset
-    from fedcdl.silo.data.inspect import (AXIS_MEASURES, heterogeneity_scores, non_iid_score, silo_distributions, silo_stats,
+    from fedcdl.learn.data import DataError, open_dataset
+    from fedcdl.learn.data.inspect import (AXIS_MEASURES, heterogeneity_scores, non_iid_score, silo_distributions, silo_stats,
                                    write_histograms, write_sample_frames)
 
     try:

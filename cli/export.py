@@ -12,7 +12,7 @@ from fedcdl.cli.common import fail
 def export(run_dir: Path = typer.Argument(..., help="a finished run directory"),
            out: Path = typer.Option(..., help="TorchScript file to write, e.g. model.pt (+ .safetensors, .json)")) -> None:
     """Write the run's global backbone as TorchScript + safetensors + a JSON sidecar."""
-    from fedcdl.silo.export import export_run
+    from fedcdl.learn.export import export_run
 
     try:
         paths = export_run(run_dir, out)
@@ -26,7 +26,7 @@ def predict(model: Path = typer.Argument(..., help="TorchScript file written by 
             images: list[Path] = typer.Argument(..., help="image files"),
             threads: int = typer.Option(1, min=1, help="CPU threads (1: the per-core latency)")) -> None:
     """Print the steering the exported model predicts for each image, and the per-frame latency."""
-    from fedcdl.silo.export import predict_files
+    from fedcdl.learn.export import predict_files
 
     try:
         result = predict_files(model, list(images), threads=threads)

@@ -22,11 +22,11 @@ from fedcdl.proto.channel import Channel
 from fedcdl.proto.control import Roster, listen, roster_key, send_roster
 from fedcdl.proto.inbox import Inbox
 from fedcdl.proto.liveness import Liveness, alive_silos
+from fedcdl.runtime.session import emulated_wan
 from fedcdl.runtime.settings import RunConfig
-from fedcdl.silo.evaluate import evaluate_state, predict, scores
-from fedcdl.silo.base import emulated_wan
-from fedcdl.silo.learner import ArraySplit, init_model, model_recipe, state_arrays
-from fedcdl.silo.precision import prepare_model
+from fedcdl.learn.evaluate import evaluate_state, predict, scores
+from fedcdl.learn.learner import ArraySplit, init_model, model_recipe, state_arrays
+from fedcdl.learn.precision import prepare_model
 
 MAX_VAL_FRAMES_PER_SILO = 256  # per-silo view: first N held-out frames of each silo (bounds eval cost)
 
@@ -301,7 +301,7 @@ def val_splits_of(dataset: Any, silos: int) -> list[Any]:
 
 def baselines(dataset: Any) -> dict[str, dict[str, float]]:
     """Random and Constant on the test set, from the union of the silos' training labels."""
-    from fedcdl.silo.evaluate import constant_baseline, random_baseline
+    from fedcdl.learn.evaluate import constant_baseline, random_baseline
 
     train = dataset.union_train().labels
     test = dataset.test().labels
@@ -313,8 +313,8 @@ def write_run_facts(layout: Any, config: RunConfig, model: Any, dataset: Any, wa
     """The final global model and records/run.json (what the report reads besides the records)."""
     from fedcdl.runtime.report import write_run_meta
     from fedcdl.runtime.storage import save_arrays
-    from fedcdl.silo.aggregate import state_hash
-    from fedcdl.silo.learner import exchanged_float_count, run_parameter_count
+    from fedcdl.learn.aggregate import state_hash
+    from fedcdl.learn.learner import exchanged_float_count, run_parameter_count
 
     save_arrays(layout.global_backbone, global_state,
                 {"model": config.model, "image_size": str(dataset.image_size), "run": config.run_id})

@@ -13,7 +13,7 @@ from typing import Any
 
 from fedcdl.coordinator.base import CoordinatorRecord, Evaluator
 from fedcdl.runtime.settings import RunConfig
-from fedcdl.silo.learner import LocalLearner
+from fedcdl.learn.learner import LocalLearner
 
 
 class CentralLearner:

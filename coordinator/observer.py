@@ -10,9 +10,9 @@ from __future__ import annotations
 from fedcdl.coordinator.base import Coordinator, CoordinatorRecord
 from fedcdl.proto import keys
 from fedcdl.proto.inbox import Inbox
-from fedcdl.silo import exchange
-from fedcdl.silo.aggregate import average, state_hash
-from fedcdl.silo.learner import tensor_specs
+from fedcdl.learn import exchange
+from fedcdl.learn.aggregate import average, state_hash
+from fedcdl.learn.learner import tensor_specs
 
 
 class DflObserver(Coordinator):

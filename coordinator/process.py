@@ -21,15 +21,14 @@ from fedcdl.proto.bus import Bus
 from fedcdl.proto.control import closed_key, send_closed
 from fedcdl.proto.liveness import alive_silos
 from fedcdl.runtime.driver import drive
-from fedcdl.runtime.records import JsonlWriter, truncate_records
+from fedcdl.runtime.records import JsonlWriter, refuse_to_forget, truncate_records
 from fedcdl.runtime.report import finalize
 from fedcdl.runtime.rundir import RunDir
 from fedcdl.runtime.session import (EXIT_BAD_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm, use_configured_mac,
                              zenoh_config_for)
 from fedcdl.runtime.storage import atomic_write_json, os_error_line
 from fedcdl.runtime.settings import RunConfig
-from fedcdl.silo.aggregate import state_hash
-from fedcdl.silo.process import refuse_to_forget
+from fedcdl.learn.aggregate import state_hash
 
 log = logging.getLogger("fedcdl.coordinator")
 
@@ -57,8 +56,8 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
     from fedcdl.coordinator.roles import coordinator_role
     from fedcdl.proto.zenoh_bus import ZenohBus
     from fedcdl.runtime.allocator import keep_freed_memory
-    from fedcdl.silo.data import open_dataset
-    from fedcdl.silo.learner import configure_torch, exchanged_float_count, init_model
+    from fedcdl.learn.data import open_dataset
+    from fedcdl.learn.learner import configure_torch, exchanged_float_count, init_model
 
     exit_on_sigterm()
     configure_torch()

@@ -17,10 +17,9 @@ from fedcdl.coordinator.base import Coordinator, CoordinatorRecord
 from fedcdl.proto import keys
 from fedcdl.proto.inbox import Inbox
 from fedcdl.proto.wire import Message
-from fedcdl.silo.aggregate import state_hash
-from fedcdl.silo.base import robustness_of
-from fedcdl.silo import exchange
-from fedcdl.silo.compression import parameter_names, update_codec
+from fedcdl.learn.aggregate import robustness_of, state_hash
+from fedcdl.learn import exchange
+from fedcdl.learn.compression import parameter_names, update_codec
 
 log = logging.getLogger("fedcdl.coordinator")
 REPUBLISH_S = 2.0   # re-send the global model this often to silos still missing

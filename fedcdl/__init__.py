@@ -2,8 +2,8 @@
 with the Contrastive Divergence Loss of Do et al. (ICRA 2024).
 
 The roles are subpackages: ``fedcdl.proto`` (the wire), ``fedcdl.topologies`` (graphs and
-time), ``fedcdl.runtime`` (settings, run directory, records), ``fedcdl.silo`` (one vehicle),
-``fedcdl.coordinator`` (server, observer, cycle-time recorder), ``fedcdl.launch`` (starting a
+time), ``fedcdl.runtime`` (settings, run directory, records), ``fedcdl.learn`` (models, data,
+objectives, aggregation), ``fedcdl.silo`` (one vehicle), ``fedcdl.coordinator`` (server, observer, cycle-time recorder), ``fedcdl.launch`` (starting a
 run) and ``fedcdl.cli`` (the console script). In the source tree each sits at the top level
 (``proto/``, ``silo/``, ...); installed, all live under this one name.
 """

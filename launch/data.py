@@ -36,7 +36,7 @@ def synthetic_name(preset: str, silos: int, image_size: int, heterogeneity: floa
                    **overrides: Any) -> str:
     """Every parameter the set depends on, the generator version included (so a cache from an
     older generator is never reused)."""
-    from fedcdl.silo.data.synth import GENERATOR_VERSION
+    from fedcdl.learn.data.synth import GENERATOR_VERSION
 
     extra = "".join(f"-{key}{overrides[key]}" for key in sorted(overrides))
     return (f"synthetic-{preset}-{silos}silos-{image_size}px-h{heterogeneity:g}{extra}"
@@ -49,8 +49,8 @@ def synthetic_dataset(preset: str, silos: int, image_size: int | None = None, he
     """The built-in synthetic driving set of ``preset`` for ``silos`` silos at heterogeneity H
     (None: the generator's default; 0 is the IID deal), generated into the cache on first use
     (``build=False``: only its path). ``overrides``: per_silo, test_size, ..."""
-    from fedcdl.silo.data import SYNTH_PRESETS, synthesize
-    from fedcdl.silo.data.synth import HETEROGENEITY_DEFAULT
+    from fedcdl.learn.data import SYNTH_PRESETS, synthesize
+    from fedcdl.learn.data.synth import HETEROGENEITY_DEFAULT
 
     if preset not in SYNTH_PRESETS:
         raise ValueError(f"unknown synthetic preset {preset!r}; known: {', '.join(SYNTH_PRESETS)}")

@@ -24,7 +24,7 @@ from fedcdl.runtime.report import finalize
 from fedcdl.runtime.rundir import RunDir
 from fedcdl.runtime.session import build_run_overlay
 from fedcdl.runtime.settings import RunConfig
-from fedcdl.silo.learner import configure_torch, exchanged_float_count, init_model
+from fedcdl.learn.learner import configure_torch, exchanged_float_count, init_model
 from fedcdl.silo.roles import silo_role
 
 Progress = Callable[[int, CoordinatorRecord | None], None]
@@ -32,7 +32,7 @@ Progress = Callable[[int, CoordinatorRecord | None], None]
 
 def open_run_data(config: RunConfig) -> Any:
     """The run's dataset, checked against the topology's silo count."""
-    from fedcdl.silo.data import open_dataset
+    from fedcdl.learn.data import open_dataset
 
     if not config.data:
         raise ValueError("[run] data: no dataset given (use --data DIR or let `fedcdl run` build the default)")
@@ -100,7 +100,7 @@ def run_memory(config: RunConfig, run_dir: RunDir, progress: Progress | None = N
 def run_cll(config: RunConfig, run_dir: RunDir, progress: Progress | None = None,
             dataset: Any = None) -> dict[str, Any]:
     """Centralized local learning (coordinator.central), driven like every other run."""
-    from fedcdl.silo.aggregate import state_hash
+    from fedcdl.learn.aggregate import state_hash
 
     configure_torch()
     keep_freed_memory()

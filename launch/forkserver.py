@@ -58,8 +58,8 @@ def warm_up(run_dir: Path) -> None:
     from fedcdl.runtime.settings import RunConfig
     from fedcdl.coordinator import process as coordinator_process, roles as coordinator_roles  # noqa: F401
     from fedcdl.silo import process, roles  # noqa: F401
-    from fedcdl.silo.data import open_dataset
-    from fedcdl.silo.learner import exchanged_float_count, init_model
+    from fedcdl.learn.data import open_dataset
+    from fedcdl.learn.learner import exchanged_float_count, init_model
 
     layout = RunDir(run_dir)
     config = RunConfig.load(layout.config)

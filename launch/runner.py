@@ -38,7 +38,7 @@ def resolve(config: RunConfig, *, run_id: str | None = None, image_size: int | N
     is new unless given; without ``[run] data`` the built-in synthetic set for the topology
     (``image_size`` px) is generated into the cache once and used."""
     from fedcdl.launch.data import synthetic_dataset, topology_silos
-    from fedcdl.silo.catalog import check_methods
+    from fedcdl.learn.catalog import check_methods
 
     silos = config.silos if keep_silos and config.mode == "cll" else topology_silos(config.topology)
     data = config.data

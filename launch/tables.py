@@ -193,7 +193,7 @@ def run_id_for(table: Table, row: Row, scale: str, seed: int) -> str:
 def row_config(table: Table, row: Row, scale: str, seed: int, data: str | Path) -> RunConfig:
     """The RunConfig of one row at one scale and seed, validated (the error names the row)."""
     from fedcdl.launch.data import topology_silos
-    from fedcdl.silo.catalog import check_methods
+    from fedcdl.learn.catalog import check_methods
 
     if row.is_baseline:
         raise TableError(f"row {row.name}: a {row.baseline} baseline has no run")
@@ -369,9 +369,9 @@ def paper_params_of(table: Table, row: Row) -> int | None:
         return row.paper_params
     if row.is_baseline:
         return None
-    from fedcdl.silo.models import PAPER_PARAMS
+    from fedcdl.learn.models import PAPER_PARAMS
 
-    from fedcdl.silo.objectives import objective_class
+    from fedcdl.learn.objectives import objective_class
 
     config = table.base(row)
     base = PAPER_PARAMS.get(config.model)

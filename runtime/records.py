@@ -80,3 +80,10 @@ def truncate_records(path: str | os.PathLike, after_round: int) -> None:
         return
     rows = [row for row in read_jsonl(path) if int(row.get("round", -1)) < after_round]
     atomic_write_text(path, "".join(json.dumps(row, sort_keys=True) + "\n" for row in rows))
+
+
+def refuse_to_forget(records: Path, start_round: int, who: str) -> None:
+    """A resume that found no checkpoint would start over and truncate rounds it cannot replay."""
+    if start_round == 0 and records.exists() and read_jsonl(records):
+        raise ValueError(f"{who}: --resume found no checkpoint of this run in its checkpoints folder, and "
+                         f"{records} holds rounds it could not replay; not starting over")

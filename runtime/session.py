@@ -8,8 +8,10 @@ how long start-up may take, and the exit status of a process that never joined.
 from __future__ import annotations
 
 import signal
+from collections.abc import Callable
 from typing import Any
 
+from fedcdl.proto.channel import EmulatedWan
 from fedcdl.runtime.settings import RunConfig
 
 ROSTER_MARGIN_S = 30.0     # a silo waits this much past the join deadline for the coordinator's roster
@@ -32,6 +34,14 @@ def exit_reason(code: int) -> str:
     if code < 0:
         return f"killed (signal {-code})"
     return EXIT_REASONS.get(code, f"failed (exit {code})")
+
+
+def emulated_wan(config: RunConfig, transit_ms: Callable[[str], float]) -> EmulatedWan | None:
+    """The run's emulated WAN into one process (None when the run does not emulate one)."""
+    bus = config.bus
+    if not bus.emulate_wan:
+        return None
+    return EmulatedWan(transit_ms, bus.wan_extra_latency_ms, bus.wan_loss, config.seed)
 
 
 def zenoh_config_for(config: RunConfig, role: str, silo_id: int | None = None, sources: list[int] | None = None):

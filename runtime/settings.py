@@ -5,7 +5,7 @@ writes it, ``fedcdl silo`` and ``fedcdl coordinator`` load it. The dataclass def
 are the only defaults of a run: command-line flags, experiment tables and compose files
 start from them (or from a config file) and change only what they were given, through
 :meth:`RunConfig.with_overrides`. Which algorithm, model and codec names exist is the
-catalog's business (``silo.catalog.check_methods``), not this file's.
+catalog's business (``learn.catalog.check_methods``), not this file's.
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ MAX_WAIT_S = 86_400.0      # no wait of a run is unbounded: a day at the most
 MIN_LEASE_MS, MAX_LEASE_MS = 500, 600_000  # Zenoh keep-alives every lease/4; below 0.5 s a busy host drops links
 BUSES = ("memory", "zenoh")
 ZENOH_MODES = ("peer", "client")
-PRECISIONS = ("fp32", "bf16")                      # silo/precision.py runs them
+PRECISIONS = ("fp32", "bf16")                      # learn/precision.py runs them
 MEMORY_FORMATS = ("channels_last", "contiguous")
-OPTIMIZERS = ("adam", "sgd")                       # silo/learner.py builds them
+OPTIMIZERS = ("adam", "sgd")                       # learn/learner.py builds them
 
 
 class ConfigError(ValueError):
@@ -49,19 +49,19 @@ class TrainConfig:
     fedprox_mu: float = 0.01
     codec: str = "raw"
     stc_sparsity: float = 0.0025
-    aggregator: str = "mean"          # mean | median | trimmed_mean | clip (silo/aggregate.py): DFL mixing and SFL
+    aggregator: str = "mean"          # mean | median | trimmed_mean | clip (learn/aggregate.py): DFL mixing and SFL
     trim_fraction: float = 0.2        # trimmed_mean: share of the inputs cut at each end, per coordinate
     clip_factor: float = 2.0          # clip: radius = factor x median distance of the inputs from the center
     clip_radius: float = 0.0          # clip: a fixed L2 radius instead (0: the adaptive one)
     precision: str = "fp32"           # fp32 | bf16 (autocast forward; weights, loss, Adam, wire stay fp32)
     memory_format: str = "channels_last"  # channels_last | contiguous (convolutional models and batches)
-    # How DroNet/FADNet are built (silo.models.dronet.Recipe; docs/REFERENCE.md has the evidence)
+    # How DroNet/FADNet are built (learn.models.dronet.Recipe; docs/REFERENCE.md has the evidence)
     input_norm: str = "unit"          # unit: x/255 | reference: ReLU((x/255 - 0.5)/0.5), as aioz-ai/CDL
     conv_init: str = "default"        # default: PyTorch's U(+-1/sqrt(fan_in)), the reference's | kaiming: He-normal, zero bias
     head_init: str = "zero"           # zero: the untrained model predicts 0 | default: nn.Linear's own, the reference's (docs/REFERENCE.md section 6)
     conv_padding: str = "symmetric"   # symmetric | same: TensorFlow 'same' (odd pixel at the bottom/right)
     label_step: float = 0.0           # round training labels to multiples of this (aioz-ai/CDL: 0.01); 0: off
-    # CDL's readings (silo/cdl.py, docs/METHODS.md): the defaults are today's reading, except
+    # CDL's readings (learn/cdl.py, docs/METHODS.md): the defaults are today's reading, except
     # cdl_sub_init, where the default is the paper's "shares the same weights ... during the
     # first communication round".
     cdl_on: str = "output"            # where H applies: output (steering) | features | projection

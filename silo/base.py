@@ -22,13 +22,14 @@ import numpy as np
 
 from fedcdl.proto import keys
 from fedcdl.proto.bus import Bus
-from fedcdl.proto.channel import Channel, EmulatedWan
+from fedcdl.proto.channel import Channel
 from fedcdl.proto.control import Roster, listen, send_status
 from fedcdl.proto.liveness import Liveness
+from fedcdl.runtime.session import emulated_wan
 from fedcdl.runtime.settings import RunConfig
-from fedcdl.silo import exchange
-from fedcdl.silo.aggregate import Robustness, state_hash
-from fedcdl.silo.learner import LocalLearner, SplitLike
+from fedcdl.learn import exchange
+from fedcdl.learn.aggregate import robustness_of, state_hash
+from fedcdl.learn.learner import LocalLearner, SplitLike
 
 Clock = Callable[[], float]
 log = logging.getLogger("fedcdl.silo")
@@ -76,19 +77,6 @@ class RoundRecord:
         self.loss = losses.get("loss", float("nan"))
         self.regression = losses.get("regression", float("nan"))
         self.divergence = losses.get("divergence", float("nan"))
-
-
-def robustness_of(config: RunConfig) -> Robustness:
-    train = config.train
-    return Robustness(train.aggregator, train.trim_fraction, train.clip_factor, train.clip_radius)
-
-
-def emulated_wan(config: RunConfig, transit_ms: Callable[[str], float]) -> EmulatedWan | None:
-    """The run's emulated WAN into one process (None when the run does not emulate one)."""
-    bus = config.bus
-    if not bus.emulate_wan:
-        return None
-    return EmulatedWan(transit_ms, bus.wan_extra_latency_ms, bus.wan_loss, config.seed)
 
 
 class SiloRole:
@@ -275,7 +263,7 @@ class SiloRole:
                          encode: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None,
                          codec: str = "raw") -> None:
         """Publish this round's backbone (through the update codec's ``encode`` where given), with
-        the extra tensors the objective exchanges (silo/exchange.py) in the same message."""
+        the extra tensors the objective exchanges (learn/exchange.py) in the same message."""
         assert self.channel is not None
         start = self.clock()
         tensors = self.learner.backbone_arrays()

@@ -14,9 +14,9 @@ import numpy as np
 
 from fedcdl.proto import keys
 from fedcdl.proto.inbox import Inbox
-from fedcdl.silo import exchange
-from fedcdl.silo.aggregate import robust_mix
-from fedcdl.silo.learner import tensor_specs
+from fedcdl.learn import exchange
+from fedcdl.learn.aggregate import robust_mix
+from fedcdl.learn.learner import tensor_specs
 from fedcdl.silo.base import RoundRecord, SiloRole
 
 log = logging.getLogger("fedcdl.silo")

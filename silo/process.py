@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from fedcdl.runtime.driver import drive
-from fedcdl.runtime.records import JsonlWriter, truncate_records
+from fedcdl.runtime.records import JsonlWriter, refuse_to_forget, truncate_records
 from fedcdl.runtime.rundir import RunDir
 from fedcdl.runtime.session import (EXIT_ABSENT, EXIT_DIVERGED, EXIT_STARTUP_FAILED, ROSTER_MARGIN_S, build_run_overlay,
                              exit_on_sigterm, use_configured_mac, zenoh_config_for)
@@ -35,15 +35,6 @@ class StartupFailed(RuntimeError):
     """The silo could not join its run (config, data, session or peers); nothing was trained."""
 
 
-def refuse_to_forget(records: Path, start_round: int, who: str) -> None:
-    """A resume that found no checkpoint would start over and truncate rounds it cannot replay."""
-    from fedcdl.runtime.records import read_jsonl
-
-    if start_round == 0 and records.exists() and read_jsonl(records):
-        raise ValueError(f"{who}: --resume found no checkpoint of this run in its checkpoints folder, and "
-                         f"{records} holds rounds it could not replay; not starting over")
-
-
 def run_silo(run_dir: Path, silo_id: int, resume: bool = False) -> int:
     from fedcdl.silo.base import LeftOut
 
@@ -60,8 +51,8 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
     """Everything up to a joined role: load, restore, open the session, wait for the peers."""
     from fedcdl.proto.zenoh_bus import ZenohBus
     from fedcdl.runtime.allocator import keep_freed_memory
-    from fedcdl.silo.data import open_dataset
-    from fedcdl.silo.learner import configure_torch, exchanged_float_count, init_model
+    from fedcdl.learn.data import open_dataset
+    from fedcdl.learn.learner import configure_torch, exchanged_float_count, init_model
     from fedcdl.silo.roles import silo_role
 
     phases, mark = {}, time.monotonic()

@@ -13,8 +13,8 @@ import time
 from fedcdl.proto import keys
 from fedcdl.proto.inbox import Inbox
 from fedcdl.proto.wire import Message
-from fedcdl.silo import exchange
-from fedcdl.silo.compression import parameter_names, update_codec
+from fedcdl.learn import exchange
+from fedcdl.learn.compression import parameter_names, update_codec
 from fedcdl.silo.base import RoundRecord, SiloRole
 
 log = logging.getLogger("fedcdl.silo")

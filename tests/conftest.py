@@ -18,7 +18,7 @@ from hypothesis import settings  # noqa: E402
 from hypothesis.configuration import set_hypothesis_home_dir  # noqa: E402
 
 from runs_support import triangle_gml  # noqa: E402
-from fedcdl.silo.learner import ArraySplit, configure_torch  # noqa: E402
+from fedcdl.learn.learner import ArraySplit, configure_torch  # noqa: E402
 
 configure_torch()
 # Runs in tests (and the processes they start, which inherit this) draw no PNGs: drawing costs a
@@ -102,7 +102,7 @@ def toy_dataset():
 @pytest.fixture(scope="session")
 def gaia_tiny(tmp_path_factory):
     """The built-in synthetic driving scenes for Gaia's 11 silos, at 64x64, a few frames each."""
-    from fedcdl.silo.data import synthesize
+    from fedcdl.learn.data import synthesize
 
     path = tmp_path_factory.mktemp("data") / "tiny11"
     synthesize(path, silos=11, per_silo=24, seed=0, image_size=64, test_size=64, val_fraction=0.25)
@@ -114,7 +114,7 @@ def gaia_tiny(tmp_path_factory):
 @pytest.fixture(scope="session")
 def triangle(tmp_path_factory) -> tuple[Path, Path]:
     """A 3-silo underlay (a Topology-Zoo-style GML given by path) and a matching tiny data set."""
-    from fedcdl.silo.data import synthesize
+    from fedcdl.learn.data import synthesize
 
     root = tmp_path_factory.mktemp("triangle")
     (root / "triangle.gml").write_text(triangle_gml(100.0, 200.0, 250.0))

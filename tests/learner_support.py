@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from fedcdl.runtime.settings import RunConfig
-from fedcdl.silo.learner import LocalLearner
+from fedcdl.learn.learner import LocalLearner
 
 
 def small_learner(toy, algo: str, **train) -> LocalLearner:

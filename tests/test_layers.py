@@ -1,7 +1,7 @@
 """The tree's architecture, checked from the code's own imports (every import, lazy ones too).
 
-Roles import in one direction (docs/DESIGN.md): proto, topologies <- runtime <- silo <-
-coordinator <- launch <- cli; proto and topologies import nothing of ours, cli is imported
+Roles import in one direction (docs/ARCHITECTURE.md): proto, topologies <- runtime <- learn <-
+silo, coordinator <- launch <- cli (the two roles never import each other); proto and topologies import nothing of ours, cli is imported
 by nothing, and no files import each other in a circle. Every import of ours goes through
 the one installed name, ``fedcdl.<role>``: a bare ``import proto`` would load a second copy
 of a module (or someone else's ``proto``). The checker is tested on a small
@@ -14,7 +14,8 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-LAYERS = {"proto": 0, "topologies": 0, "runtime": 1, "silo": 2, "coordinator": 3, "launch": 4, "cli": 5}
+# silo and coordinator share a floor: neither role imports the other; both build on learn
+LAYERS = {"proto": 0, "topologies": 0, "runtime": 1, "learn": 2, "silo": 3, "coordinator": 3, "launch": 4, "cli": 5}
 
 
 def module_name(root: Path, path: Path) -> str:

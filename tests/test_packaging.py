@@ -15,7 +15,7 @@ import zipfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-ROLES = ("proto", "topologies", "runtime", "silo", "coordinator", "launch", "cli")
+ROLES = ("proto", "topologies", "runtime", "learn", "silo", "coordinator", "launch", "cli")
 
 
 def build_wheel(tmp_path: Path) -> Path:

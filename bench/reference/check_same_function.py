@@ -11,9 +11,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, os.path.join(sys.argv[1], "aioz-cdl"))
-from fedcdl.silo.data.cache import open_dataset              # noqa: E402
-from fedcdl.silo.learner import init_model                    # noqa: E402
-from fedcdl.silo.models.dronet import REFERENCE_RECIPE       # noqa: E402
+from fedcdl.learn.data.cache import open_dataset              # noqa: E402
+from fedcdl.learn.learner import init_model                    # noqa: E402
+from fedcdl.learn.models.dronet import REFERENCE_RECIPE       # noqa: E402
 from models.driving.resnet8_switch import ResNet8      # noqa: E402
 
 torch.manual_seed(1234)

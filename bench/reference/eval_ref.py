@@ -15,7 +15,7 @@ scratch, run, rnd, cache = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[
 REF = os.path.join(scratch, "aioz-cdl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, REF)
-from fedcdl.silo.data.cache import open_dataset                   # noqa: E402
+from fedcdl.learn.data.cache import open_dataset                   # noqa: E402
 from loaders.complex_driving import load_img               # noqa: E402
 from models.driving.resnet8_switch import ResNet8          # noqa: E402
 

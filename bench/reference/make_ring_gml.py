@@ -6,7 +6,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.runtime.session import build_run_overlay
-from fedcdl.silo.learner import exchanged_float_count, init_model
+from fedcdl.learn.learner import exchanged_float_count, init_model
 
 out = sys.argv[1]
 config = RunConfig(topology="gaia", overlay="ring", mode="dfl", algo="plain", model="dronet", silos=11)

@@ -6,7 +6,7 @@ import numpy as np
 from typer.testing import CliRunner
 
 from fedcdl.cli.app import app
-from fedcdl.silo.data import open_dataset
+from fedcdl.learn.data import open_dataset
 
 runner = CliRunner()
 

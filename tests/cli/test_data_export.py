@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fedcdl.cli.app import app
-from fedcdl.silo.data import open_dataset, synthesize
+from fedcdl.learn.data import open_dataset, synthesize
 
 runner = CliRunner()
 

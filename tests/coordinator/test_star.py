@@ -16,10 +16,10 @@ from fedcdl.runtime.rundir import RunDir
 from fedcdl.coordinator.server import SflServer
 from fedcdl.runtime.driver import drive
 from fedcdl.proto.memory_bus import MemoryHub
-from fedcdl.silo.aggregate import state_hash
-from fedcdl.silo.compression import StarServer, StarSilo
+from fedcdl.learn.aggregate import state_hash
+from fedcdl.learn.compression import StarServer, StarSilo
 from fedcdl.runtime.settings import RunConfig, TrainConfig
-from fedcdl.silo.learner import init_model, state_arrays
+from fedcdl.learn.learner import init_model, state_arrays
 from fedcdl.proto.codecs import stc_k
 from fedcdl.silo.sfl import SflSilo
 
@@ -109,7 +109,7 @@ def test_the_per_silo_view_is_recorded(tmp_path, toy_dataset, monkeypatch):
 
 @pytest.mark.slow
 def test_star_over_zenoh_matches_the_in_memory_run(tmp_path):
-    from fedcdl.silo.data import synthesize
+    from fedcdl.learn.data import synthesize
 
     data = tmp_path / "tiny11"
     synthesize(data, silos=11, per_silo=24, seed=0, image_size=64, test_size=64, val_fraction=0.25)

@@ -35,7 +35,7 @@ RUN_DIR = "/runs/dfl-cdl-dronet-gaia-ring-s0"
 @pytest.fixture(scope="module")
 def gaia_tiny(tmp_path_factory) -> Path:
     """The tiny synthetic preset for Gaia's 11 silos: 64x64 frames."""
-    from fedcdl.silo.data import synthesize_preset
+    from fedcdl.learn.data import synthesize_preset
 
     return synthesize_preset(tmp_path_factory.mktemp("data") / "tiny11", "tiny", silos=11)
 

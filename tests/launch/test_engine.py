@@ -127,7 +127,7 @@ def _check_readme_layout(run_dir, summary, n: int, rounds: int, rebuild: bool) -
     from typer.testing import CliRunner
 
     from fedcdl.cli.app import app
-    from fedcdl.silo.aggregate import state_hash
+    from fedcdl.learn.aggregate import state_hash
 
     root = run_dir.root
     assert RunConfig.load(root / "config.toml").rounds == rounds
@@ -198,8 +198,8 @@ def test_a_dfl_tracking_round_mixes_the_trackers_by_the_same_row_and_hands_the_m
     sum_j A_ij s_j over the trackers s_j its in-neighbours sent (their own pre-mix outgoing),
     by the very row that mixed the backbones, and that mix is what the objective gets back."""
     from fedcdl.silo import dfl as silo_dfl
-    from fedcdl.silo import drift
-    from fedcdl.silo.objectives import GradientTracking
+    from fedcdl.learn import drift
+    from fedcdl.learn.objectives import GradientTracking
 
     mixes: dict[tuple[int, int], dict] = {}
     counts: dict[int, int] = {}

@@ -348,7 +348,7 @@ def _rogue(config, secret: bytes, stop_after_s: float, run_root: Path | None = N
     with the insider key also weights of another run, of a round beyond the horizon, and (once
     every silo's records are past round 1: the silos must not be in it) of round 0, now stale."""
     from fedcdl.proto.zenoh_bus import ZenohBus, ZenohConfig
-    from fedcdl.silo.learner import init_model, state_arrays
+    from fedcdl.learn.learner import init_model, state_arrays
 
     good = state_arrays(init_model(config.model, 64, 0))
     nan = {k: np.full_like(v, np.nan) for k, v in good.items()}

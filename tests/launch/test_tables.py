@@ -17,7 +17,7 @@ from fedcdl.runtime.rundir import RunDir
 from fedcdl.launch.tables import (SCALES, TableError, load_table, parse_seeds, plan, row_config, run_table,
                                 table_rows, write_table)
 from fedcdl.runtime.settings import RunConfig, TrainConfig
-from fedcdl.silo.models import MODELS
+from fedcdl.learn.models import MODELS
 from fedcdl.topologies import load_underlay
 
 EXPERIMENTS = sorted(glob.glob(str(Path(__file__).resolve().parents[2] / "experiments" / "*.toml")))
@@ -97,8 +97,8 @@ def test_bad_experiment_files_name_the_problem(tmp_path):
 def test_rows_pick_the_heterogeneity_of_their_synthetic_set(tmp_path):
     from fedcdl.launch.tables import ensure_dataset
     from runs_support import triangle_gml
-    from fedcdl.silo.data import open_dataset
-    from fedcdl.silo.data.synth import HETEROGENEITY_DEFAULT
+    from fedcdl.learn.data import open_dataset
+    from fedcdl.learn.data.synth import HETEROGENEITY_DEFAULT
 
     spec = tmp_path / "h.toml"
     head = ('[table]\nname = "h"\ntopology = "{}"\n[scale.smoke]\ndata_preset = "tiny"\nimage_size = 16\n'

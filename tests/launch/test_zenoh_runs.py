@@ -144,7 +144,7 @@ def _mixes_before_arrival(out: Path, rounds: int) -> tuple[list[tuple[int, int, 
     (j sends round k once it has ended round k-1), and how many (i, j, k) were checked."""
     from fedcdl.runtime.session import build_run_overlay
     from fedcdl.runtime.settings import RunConfig
-    from fedcdl.silo.learner import exchanged_float_count, init_model
+    from fedcdl.learn.learner import exchanged_float_count, init_model
 
     config = RunConfig.load(out / "config.toml")
     overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, 64, 0)))

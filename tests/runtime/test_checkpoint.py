@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from fedcdl.silo.aggregate import state_hash
+from fedcdl.learn.aggregate import state_hash
 from fedcdl.runtime.checkpoint import CheckpointError, list_checkpoints, load_checkpoint, load_latest, save_checkpoint
 from fedcdl.runtime.settings import RunConfig, TrainConfig
-from fedcdl.silo.learner import LocalLearner
+from fedcdl.learn.learner import LocalLearner
 
 
 def _learner(toy, algo="cdl"):

@@ -1,0 +1,70 @@
+"""Metrics of a steering model over a whole split: RMSE and MAE, not batch-averaged, not rounded."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from fedcdl.learn.precision import memory_format_of, prepare_batch
+
+
+@dataclass(frozen=True)
+class Scores:
+    rmse: float
+    mae: float
+    count: int
+
+    def as_dict(self) -> dict[str, float]:
+        return {"rmse": self.rmse, "mae": self.mae, "count": self.count}
+
+
+def scores(predictions: np.ndarray, labels: np.ndarray) -> Scores:
+    err = np.asarray(predictions, dtype=np.float64) - np.asarray(labels, dtype=np.float64)
+    if err.size == 0:
+        raise ValueError("cannot score an empty split")
+    return Scores(float(np.sqrt(np.mean(err**2))), float(np.mean(np.abs(err))), int(err.size))
+
+
+@torch.no_grad()
+def predict(model: nn.Module, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
+    """Steering for every image, in eval mode (BN running statistics, no dropout), fp32,
+    batches in the model's memory format."""
+    layout = memory_format_of(model)  # precision hook
+    was_training = model.training
+    model.eval()
+    out = np.empty(len(images), dtype=np.float32)
+    try:
+        for start in range(0, len(images), batch_size):
+            batch = prepare_batch(torch.from_numpy(np.ascontiguousarray(images[start : start + batch_size])), layout)
+            out[start : start + len(batch)] = model(batch).numpy()
+    finally:
+        model.train(was_training)
+    return out
+
+
+def evaluate(model: nn.Module, split, batch_size: int = 256) -> Scores:
+    return scores(predict(model, split.images, batch_size), split.labels)
+
+
+def random_baseline(train_labels: np.ndarray, test_labels: np.ndarray, seed: int = 0) -> Scores:
+    """DroNet's Random baseline: uniform in the training label range."""
+    rng = np.random.default_rng(seed)
+    low, high = float(np.min(train_labels)), float(np.max(train_labels))
+    return scores(rng.uniform(low, high, size=len(test_labels)), test_labels)
+
+
+def constant_baseline(train_labels: np.ndarray, test_labels: np.ndarray) -> Scores:
+    """DroNet's Constant baseline: always the training mean."""
+    return scores(np.full(len(test_labels), float(np.mean(train_labels))), test_labels)
+
+
+def evaluate_state(model: nn.Module, state: Mapping[str, np.ndarray], split) -> Scores:
+    """Load exchanged arrays into a scratch model and score it."""
+    from fedcdl.learn.learner import load_state_arrays
+
+    load_state_arrays(model, state)
+    return evaluate(model, split)
