@@ -286,7 +286,7 @@ def run_fedcdl(data: str, rounds: int, out: Path, timeout_s: float, extra: list[
 
     if out.exists():
         shutil.rmtree(out)
-    cmd = [sys.executable, "-m", "cli", "run", "--mode", "sfl", "--algo", "plain", "--bus", "zenoh",
+    cmd = [sys.executable, "-m", "fedcdl", "run", "--mode", "sfl", "--algo", "plain", "--bus", "zenoh",
            "--topology", "gaia", "--rounds", str(rounds), "--batch-size", "32", "--local-steps", "1",
            "--eval-every", str(rounds), "--data", data, "--out", str(out)] + list(extra or [])
     watched = watch(cmd, fedcdl_env(), out.parent / "bench_flower.fedcdl.log", timeout_s)
@@ -398,7 +398,7 @@ def main() -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     if not Path(args.data, "manifest.json").exists():
         print(f"making the data cache {args.data} ...", flush=True)
-        subprocess.run([sys.executable, "-m", "cli", "data", "synth", "--preset", "small", "--silos", str(SILOS),
+        subprocess.run([sys.executable, "-m", "fedcdl", "data", "synth", "--preset", "small", "--silos", str(SILOS),
                         "--out", args.data], check=True, env=fedcdl_env())
     loads = {"start": load_average()}
     # the ideal twice: with freed memory kept (as in a fedcdl silo) and with the system allocator

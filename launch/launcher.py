@@ -40,7 +40,7 @@ def die_with_parent() -> None:
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
-FEDCDL = [sys.executable, "-m", "cli"]  # the `fedcdl` console script, in this interpreter
+FEDCDL = [sys.executable, "-m", "fedcdl"]  # the `fedcdl` console script, in this interpreter
 
 
 def child_command(role: str, run_dir: Path, silo_id: int | None = None, resume: bool = False) -> list[str]:

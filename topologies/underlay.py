@@ -256,7 +256,7 @@ def resolve_network_name(network: str) -> str:
 
 @functools.lru_cache(maxsize=None)
 def _load_builtin(name: str) -> Underlay:
-    text = resources.files("topologies").joinpath("data", f"{name}.json").read_text(encoding="utf-8")
+    text = resources.files("fedcdl.topologies").joinpath("data", f"{name}.json").read_text(encoding="utf-8")
     return underlay_from_json(json.loads(text))
 
 

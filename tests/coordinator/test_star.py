@@ -116,7 +116,7 @@ def test_star_over_zenoh_matches_the_in_memory_run(tmp_path):
     summaries = {}
     for bus in ("zenoh", "memory"):
         out = tmp_path / bus
-        proc = subprocess.run([sys.executable, "-m", "cli", "run", "--mode", "sfl", "--algo", "plain",
+        proc = subprocess.run([sys.executable, "-m", "fedcdl", "run", "--mode", "sfl", "--algo", "plain",
                                "--codec", "stc", "--topology", "gaia", "--rounds", str(ROUNDS), "--seed", "3",
                                "--batch-size", "8", "--data", str(data), "--bus", bus, "--deadline", "60",
                                "--out", str(out)], capture_output=True, text=True, timeout=300)

@@ -72,7 +72,7 @@ def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
 
 def test_sfl_through_a_router_matches_the_in_memory_run(triangle, tmp_path):
     port = free_tcp_port()
-    router = subprocess.Popen([sys.executable, "-m", "cli", "router", "--listen",
+    router = subprocess.Popen([sys.executable, "-m", "fedcdl", "router", "--listen",
                                f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         zenoh_run = fedcdl(*_triangle_args(triangle, tmp_path / "zenoh", "sfl", "--zenoh-mode", "client",
@@ -97,7 +97,7 @@ def test_stopping_the_launcher_leaves_no_process_behind(triangle, tmp_path, sign
     args = run_args(data, out, "dfl", "zenoh")
     args[args.index("--rounds") + 1] = "500"
     args[args.index("--topology") + 1] = str(gml)
-    launcher = subprocess.Popen([sys.executable, "-m", "cli", *args],
+    launcher = subprocess.Popen([sys.executable, "-m", "fedcdl", *args],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     children: list[int] = []
     try:
