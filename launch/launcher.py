@@ -107,8 +107,8 @@ def big_run(config: RunConfig, cores: int | None = None) -> bool:
 def fork_silos_wanted(config: RunConfig) -> bool:
     """FEDCDL_LAUNCH=fork|exec forces the choice; otherwise fork on Linux whenever there are two
     or more silos. Forking saves each silo its interpreter's start-up (importing torch is ~2.5 s
-    of CPU: a 3-silo run over Zenoh costs 16.2 s of CPU exec'd, 9.3-10.7 s forked, docs/
-    PERFORMANCE.md section 6); each silo is still its own process with its own session opened
+    of CPU: a 3-silo run over Zenoh costs 16.2 s of CPU exec'd, 9.3-10.7 s forked,
+    docs/PERFORMANCE.md section 6); each silo is still its own process with its own session opened
     after the fork. Elsewhere (macOS: fork after importing torch is unsafe) silos are exec'd."""
     return forking_wanted(config.silos)
 

@@ -564,7 +564,7 @@ def test_topology_table_prints_the_readme_tables_every_column(args):
 def test_the_committed_data_files_match_the_reference_gml_files(capsys):
     """README: the data files are generated from Marfoq et al.'s GML files by
     `python -m fedcdl.topologies.tools_build_data`, and a test compares them with the reference
-    files (tests/topologies/reference, copied unchanged; see its SOURCES.md)."""
+    files (copied unchanged; see tests/topologies/reference/SOURCES.md)."""
     from fedcdl.topologies.tools_build_data import check_data, data_digest, data_for, main
 
     reference = Path(__file__).resolve().parent / "reference"
