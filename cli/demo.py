@@ -17,7 +17,7 @@ from fedcdl.cli.run import execute_and_report
 
 # 64 px frames make a local step ~10x cheaper than 200 px on this CPU, so 11 silo processes on
 # two cores take 100 rounds of u = 2 in about four minutes: enough to reach ~60 % of the
-# Constant baseline's RMSE (measured: README, "The two commands").
+# Constant baseline's RMSE (measured: docs/PERFORMANCE.md, section 8).
 DEMO = {"mode": "dfl", "algo": "cdl", "model": "dronet", "topology": "gaia", "overlay": "ring",
         "bus.kind": "zenoh", "rounds": 100, "local_steps": 2, "eval_every": 10, "seed": 0}
 DEMO_IMAGE_SIZE = 64

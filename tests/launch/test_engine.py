@@ -119,7 +119,7 @@ def test_a_cll_round_takes_as_many_steps_as_the_federation(tmp_path, toy_dataset
 
 
 def _check_readme_layout(run_dir, summary, n: int, rounds: int, rebuild: bool) -> None:
-    """README "Reading a run directory" (every run, memory included): config, records with
+    """docs/RUNTIME.md "Reading a run directory" (every run, memory included): config, records with
     their fields, run.json, final backbones (global included, its hash the summary's), the
     summary's fields, plots; with ``rebuild``, `fedcdl report RUN_DIR` rebuilds summary.json
     and the plots from the records alone."""

@@ -430,7 +430,7 @@ def test_a_rogue_publisher_changes_nothing(triangle, tmp_path):
 
 @pytest.mark.parametrize("role", ["silo", "coordinator"])
 def test_a_process_refuses_a_world_readable_secret_before_it_joins(triangle, tmp_path, role):
-    """README: "the processes refuse a group- or world-readable one": a silo or coordinator
+    """docs/DESIGN.md, Security: "the processes refuse a group- or world-readable one": a silo or coordinator
     started on a run directory whose secret is mode 0644 exits non-zero, naming the file."""
     gml, data = triangle
     run_dir = RunDir(tmp_path / "run")

@@ -52,7 +52,7 @@ def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
         rows = records(tmp_path / "zenoh", f"silo-{i}")
         assert [r["round"] for r in rows] == list(range(ROUNDS))
         assert all(r["bytes_tx"] > 100_000 and r["bytes_rx"] > 100_000 and len(r["heard"]) == 1 for r in rows)
-    # README "Reading a run directory", the parts only a process run has: the 0600 secret,
+    # docs/RUNTIME.md "Reading a run directory", the parts only a process run has: the 0600 secret,
     # pids.json, each role's log, and checkpoints/<role>/ (every silo checkpoints after its last round)
     out = tmp_path / "zenoh"
     assert stat.S_IMODE((out / "secret").stat().st_mode) == 0o600

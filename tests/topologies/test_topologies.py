@@ -504,7 +504,7 @@ def test_validate_consensus_rejects_each_kind_of_bad_matrix():
 
 
 def test_an_overlay_whose_matrix_fails_validation_is_not_built(monkeypatch):
-    """README: each consensus matrix is "validated when built": a broken Metropolis-Hastings
+    """docs/TOPOLOGIES.md: each consensus matrix is "validated when built": a broken Metropolis-Hastings
     matrix stops build_overlay (a delay model of its own, so no cached overlay is returned)."""
     import dataclasses
 
@@ -519,9 +519,9 @@ def test_an_overlay_whose_matrix_fails_validation_is_not_built(monkeypatch):
     build_overlay("gaia", "ring", delay)  # (I + P) / 2 does not use it
 
 
-# ------------------------------------------------------------------ the README's numbers
+# ---------------------------------------------------------- docs/TOPOLOGIES.md's numbers
 
-# README's first `fedcdl topology table` (defaults: DroNet backbone 10,091,552 bits, T_c 300 ms,
+# docs/TOPOLOGIES.md's first `fedcdl topology table` (defaults: DroNet backbone 10,091,552 bits, T_c 300 ms,
 # access 1e10, core 1e9) and Marfoq et al.'s setting; columns in OVERLAYS order.
 README_TABLES = {
     (): {
@@ -562,7 +562,7 @@ def test_topology_table_prints_the_readme_tables_every_column(args):
 
 
 def test_the_committed_data_files_match_the_reference_gml_files(capsys):
-    """README: the data files are generated from Marfoq et al.'s GML files by
+    """docs/TOPOLOGIES.md: the data files are generated from Marfoq et al.'s GML files by
     `python -m fedcdl.topologies.tools_build_data`, and a test compares them with the reference
     files (copied unchanged; see tests/topologies/reference/SOURCES.md)."""
     from fedcdl.topologies.tools_build_data import check_data, data_digest, data_for, main
