@@ -7,9 +7,10 @@ from typing import Optional
 import typer
 
 from fedcdl.cli import chaos, compose, data, demo, export, report, roles, router, run, table, topology
+from fedcdl.cli.common import RegistryCommand, plain_help
 
 app = typer.Typer(help="fedcdl: federated autonomous driving with Contrastive Divergence Loss over Zenoh.",
-                  no_args_is_help=True, pretty_exceptions_show_locals=False, add_completion=False)
+                  no_args_is_help=True, pretty_exceptions_show_locals=False)
 
 
 def _version(value: bool) -> None:
@@ -29,11 +30,11 @@ def main_options(version: Optional[bool] = typer.Option(None, "--version", callb
     """fedcdl: federated autonomous driving with Contrastive Divergence Loss over Zenoh."""
 
 
-app.command("run")(run.run)
+app.command("run", cls=RegistryCommand)(run.run)
 app.command("demo")(demo.demo)
 app.command("table")(table.table)
 app.command("report")(report.report)
-app.command("chaos")(chaos.chaos)
+app.command("chaos", cls=chaos.ChaosCommand)(chaos.chaos)
 app.add_typer(data.app, name="data")
 app.add_typer(topology.app, name="topology")
 app.command("compose")(compose.compose)
@@ -43,6 +44,9 @@ app.command("predict")(export.predict)
 app.command("router", help="Run a Zenoh router-mode session (for client-mode runs).")(router.router)
 app.command("silo")(roles.silo)
 app.command("coordinator")(roles.coordinator)
+
+
+plain_help(app)
 
 
 def main() -> None:

@@ -6,12 +6,40 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from typer.core import TyperCommand
 
 from fedcdl.cli.common import console, fail, one_line_errors
 
+SCENARIO_HELP = "scenario(s) to run (repeatable): {names} [default: all]"
+
+
+def scenario_names() -> list[str]:
+    """The scenarios of the suite's registry (launch/chaos.py), loaded only when asked for:
+    importing the launcher costs every other command a second."""
+    from fedcdl.launch.chaos import SCENARIOS
+
+    return list(SCENARIOS)
+
+
+class ChaosCommand(TyperCommand):
+    """`fedcdl chaos`, whose --help names every scenario the registry holds at the time it is read."""
+
+    def format_help(self, ctx, formatter) -> None:
+        from rich.markup import escape
+
+        for param in self.params:
+            if param.name == "scenario":
+                param.help = escape(SCENARIO_HELP.format(names=", ".join(scenario_names())))
+        super().format_help(ctx, formatter)
+
+
+def _complete_scenario(incomplete: str) -> list[str]:
+    return [name for name in scenario_names() if name.startswith(incomplete)]
+
 
 def chaos(
-    scenario: Optional[list[str]] = typer.Option(None, "--scenario", help="scenario(s) to run [default: all]"),
+    scenario: Optional[list[str]] = typer.Option(None, "--scenario", help=SCENARIO_HELP.format(names="see --help"),
+                                                 autocompletion=_complete_scenario),
     topology: str = typer.Option("gaia", help="underlay network (a .gml path too)"),
     rounds: int = typer.Option(8, min=4, help="rounds of each run"),
     seed: int = typer.Option(0, min=0, help="seed of the faults (and of the run)"),

@@ -6,9 +6,10 @@ import contextlib
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, Optional
 
 import typer
+from typer.core import TyperCommand
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -67,10 +68,108 @@ def default_of(key: str) -> Any:
     return RunConfig().get(SETTING_OF_FLAG.get(key, key))
 
 
+def shown(value: Any) -> str:
+    """A default as help shows it: booleans as on/off, an empty tuple as none."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if value in ((), "", None):
+        return "none"
+    if isinstance(value, tuple):
+        return ", ".join(map(str, value))
+    return str(value)
+
+
+def with_default(text: str, default: Any) -> str:
+    """Help text ending in ``[default: X]`` (help texts are plain text: :func:`plain_help`)."""
+    return f"{text} [default: {shown(default)}]"
+
+
+def plain_help(app: typer.Typer) -> typer.Typer:
+    """Escape every option's and argument's help of ``app`` and its groups, once: typer renders
+    help as rich markup, where a plain ``[default: X]`` reads as a tag and vanishes. Help texts
+    are written as plain text; this is the one place that makes them so."""
+    import inspect
+
+    from typer.models import ParameterInfo
+
+    callbacks = [command.callback for command in app.registered_commands]
+    for group in app.registered_groups:
+        plain_help(group.typer_instance)
+    for callback in filter(None, callbacks):
+        for parameter in inspect.signature(callback).parameters.values():
+            info = parameter.default
+            if isinstance(info, ParameterInfo) and info.help and not getattr(info, "_plain", False):
+                info.help = escape(info.help)
+                info._plain = True  # an OptionInfo shared by two commands is escaped once
+    return app
+
+
 def setting_help(key: str, text: str) -> str:
     """Help text that shows the setting's one true default (runtime/settings.py)."""
-    value = default_of(key)
-    return f"{text} [default: {value if value != () else 'none'}]"
+    return with_default(text, default_of(key))
+
+
+def setting_choices(key: str) -> Any:
+    """The names a setting accepts, as runtime/settings.py checks them, as a ``Literal`` type:
+    typer shows it as a choice, completes it and refuses anything else (exit 2)."""
+    from fedcdl.runtime.settings import choices_of
+
+    return Literal[choices_of(SETTING_OF_FLAG.get(key, key))]
+
+
+def registry_names(name: str) -> tuple[tuple[str, ...], dict[str, str]]:
+    """The names one registry holds (algo, model, codec, overlay) and other spellings it accepts."""
+    if name == "overlay":
+        from fedcdl.topologies.overlays import OVERLAY_ALIASES, OVERLAYS
+
+        return OVERLAYS, OVERLAY_ALIASES
+    from fedcdl.learn import catalog
+
+    names = {"algo": tuple(catalog.OBJECTIVES), "model": catalog.MODELS, "codec": catalog.UPDATE_CODECS}
+    return names[name], {}
+
+
+REGISTRY_FLAGS: dict[str, str] = {}  # parameter name -> the registry its choices come from
+
+
+def registry_option(key: str, text: str, panel: str | None = None, registry: str | None = None) -> Any:
+    """A run-setting flag whose value is one of a registry's names (a method added there is a
+    choice here). The registry is imported only when the flag is given, completed or shown
+    (:class:`RegistryCommand`): importing the topologies and the method catalog would cost every
+    command about a second."""
+    registry = registry or key
+    REGISTRY_FLAGS[key] = registry
+
+    def check(value: Optional[str]) -> Optional[str]:
+        if value is None:
+            return None
+        names, aliases = registry_names(registry)
+        value = aliases.get(value, value)
+        if value not in names:
+            raise typer.BadParameter(f"{value!r} is not one of {', '.join(names)}")
+        return value
+
+    def complete(incomplete: str) -> list[str]:
+        return [name for name in registry_names(registry)[0] if name.startswith(incomplete)]
+
+    return typer.Option(None, help=setting_help(key, text), rich_help_panel=panel, callback=check,
+                        autocompletion=complete, metavar="NAME")
+
+
+class RegistryCommand(TyperCommand):
+    """A command whose --help shows the registry flags' choices as they are when it is read."""
+
+    def format_help(self, ctx: Any, formatter: Any) -> None:
+        for param in self.params:
+            if param.name in REGISTRY_FLAGS:
+                param.metavar = "<" + "|".join(registry_names(REGISTRY_FLAGS[param.name])[0]) + ">"
+        super().format_help(ctx, formatter)
+
+
+def setting_option(key: str, text: str, panel: str | None = None, *names: str, **option: Any) -> Any:
+    """A flag for one run setting: None (not given) by default, its help naming the setting's
+    default, in ``panel`` of --help (its choices come from its type: :func:`setting_choices`)."""
+    return typer.Option(None, *names, help=setting_help(key, text), rich_help_panel=panel, **option)
 
 
 def given_settings(flags: dict[str, Any], sets: list[str] | None = None) -> dict[str, Any]:

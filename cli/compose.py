@@ -46,7 +46,7 @@ def prepare(
     deadline: Optional[float] = typer.Option(None, help=setting_help("deadline", "longest wait for a round, s")),
     data: Optional[Path] = typer.Option(None, help="dataset cache [default: the built-in synthetic set, "
                                                    "generated into $FEDCDL_CACHE]"),
-    set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE; repeatable"),
+    set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE; repeatable [default: none]"),
     config: Optional[Path] = typer.Option(None, help="start from this config.toml; flags given change it"),
     out: Path = typer.Option(..., "--out", help="the run directory to write"),
     router: list[str] = typer.Option(..., "--router", help="router endpoint the processes connect to, "
@@ -81,7 +81,7 @@ def prepare(
 
 
 def compose(
-    topology: Optional[str] = typer.Option(None, help="underlay network: gaia, amazon_us (nws), exodus, ..."),
+    topology: Optional[str] = typer.Option(None, help="underlay network: gaia, amazon_us (nws), exodus, ... [default: none: required unless --run-local]"),
     overlay: Optional[str] = typer.Option(None, help=setting_help("overlay", "DFL overlay")),
     mode: Optional[str] = typer.Option(None, help=setting_help("mode", "sfl | dfl")),
     algo: Optional[str] = typer.Option(None, help=setting_help("algo", "plain | fedprox | cdl")),
@@ -102,7 +102,7 @@ def compose(
     image: Optional[str] = typer.Option(None, help="fedcdl image name [default: fedcdl:latest]"),
     router_image: Optional[str] = typer.Option(None, help="Zenoh router image [default: eclipse/zenoh:1.6.2]"),
     out: Optional[Path] = typer.Option(None, help="compose file to write [default: standard output]"),
-    run_local: Optional[Path] = typer.Option(None, help="run this compose file's services as local processes"),
+    run_local: Optional[Path] = typer.Option(None, help="run this compose file's services as local processes [default: none]"),
     workdir: Optional[Path] = typer.Option(None, help="--run-local: folder for the volumes [default: a new temp dir]"),
     timeout: float = typer.Option(3600.0, help="--run-local: stop everything after this, s"),
 ) -> None:

@@ -35,29 +35,31 @@ class Preset(str, Enum):
 
 
 def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code=1)
+    """Bad input (a missing folder, a malformed cache): one line, exit 2 as every usage error."""
+    from fedcdl.cli.common import fail
+
+    raise fail(message)
 
 
 @app.command()
 def synth(
     out: Path = typer.Option(..., "--out", help="Cache folder to create."),
     preset: Preset = typer.Option(Preset.gaia, help="Sizes: tiny (tests), small (demo), gaia (paper-like)."),
-    silos: Optional[int] = typer.Option(None, help="Number of silos (vehicles); default from the preset."),
-    per_silo: Optional[int] = typer.Option(None, "--per-silo", help="Train frames per silo."),
+    silos: Optional[int] = typer.Option(None, help="Number of silos (vehicles). [default: the preset's]"),
+    per_silo: Optional[int] = typer.Option(None, "--per-silo", help="Train frames per silo. [default: the preset's]"),
     seed: int = typer.Option(0, help="Seed: the same seed gives byte-identical arrays."),
     heterogeneity: Optional[float] = typer.Option(
         None, "--heterogeneity", "-H", min=0.0, max=1.0,
         help="0 deals the fleet's frames IID over the silos, 1 gives every silo its own vehicle's frames "
-             "alone (every axis at its strongest); default: the tables' non-IID set, "
-             "HETEROGENEITY_DEFAULT in learn/data/synth.py."),
-    iid: bool = typer.Option(False, "--iid", help="Same as --heterogeneity 0."),
+             "alone (every axis at its strongest). [default: the tables' non-IID set, "
+             "HETEROGENEITY_DEFAULT in learn/data/synth.py]"),
+    iid: bool = typer.Option(False, "--iid", help="Same as --heterogeneity 0. [default: off]"),
     axes: Optional[str] = typer.Option(
         None, "--axes", help="Comma-separated heterogeneity axes to switch on (default all): calibration, "
-                             "mount, traffic, conditions, label_skew, quantity."),
-    image_size: Optional[int] = typer.Option(None, "--image-size", help="Square frame size in pixels."),
-    test_size: Optional[int] = typer.Option(None, "--test-size", help="Frames in the shared test split."),
-    val_fraction: Optional[float] = typer.Option(None, "--val-fraction", help="Held-out frames per silo / per_silo."),
+                             "mount, traffic, conditions, label_skew, quantity. [default: all]"),
+    image_size: Optional[int] = typer.Option(None, "--image-size", help="Square frame size in pixels. [default: the preset's]"),
+    test_size: Optional[int] = typer.Option(None, "--test-size", help="Frames in the shared test split. [default: the preset's]"),
+    val_fraction: Optional[float] = typer.Option(None, "--val-fraction", help="Held-out frames per silo / per_silo. [default: the preset's]"),
     overwrite: bool = typer.Option(False, help="Replace an existing cache folder."),
 ) -> None:
     """Render a synthetic driving cache at heterogeneity H (see learn/data/synth.py)."""
@@ -91,10 +93,10 @@ def import_(
     root: Path = typer.Option(..., "--root", help="Source folder (or a CSV file for udacity)."),
     out: Path = typer.Option(..., "--out", help="Cache folder to create."),
     network: str = typer.Option("gaia", help="Underlay network; fixes the number of silos."),
-    partition: Optional[Partition] = typer.Option(None, help="source (default), quantile or iid."),
-    silos: Optional[int] = typer.Option(None, help="Must match the network's silo count if given."),
-    skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip and count bad frames instead of failing."),
-    dataset: Optional[str] = typer.Option(None, help="AIOZ dataset folder under --root (e.g. driving_gazebo)."),
+    partition: Optional[Partition] = typer.Option(None, help="source, quantile or iid. [default: source]"),
+    silos: Optional[int] = typer.Option(None, help="Must match the network's silo count if given. [default: the network's]"),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip and count bad frames instead of failing. [default: off]"),
+    dataset: Optional[str] = typer.Option(None, help="AIOZ dataset folder under --root (e.g. driving_gazebo). [default: the only one there]"),
     val_fraction: float = typer.Option(0.1, "--val-fraction", help="Held-out fraction per silo."),
     test_fraction: float = typer.Option(0.1, "--test-fraction", help="Raw sources: test share of every source."),
     alpha: float = typer.Option(0.5, help="Dirichlet concentration of --partition quantile."),
@@ -131,7 +133,7 @@ def export(
     format: ExportFormat = typer.Option(..., "--format", help="aioz: Gazebo/Carla file_names layout + PNGs."),
     out: Path = typer.Option(..., "--out", help="Folder to create (new or empty)."),
     dataset: str = typer.Option("synthetic", help="Dataset folder name under --out."),
-    network: Optional[str] = typer.Option(None, help="Network folder name; default from the silo count."),
+    network: Optional[str] = typer.Option(None, help="Network folder name. [default: from the silo count]"),
 ) -> None:
     """Write a cache in the AIOZ layout that `data import --format aioz` and the reference code read."""
     from fedcdl.learn.data import DataError
@@ -148,7 +150,7 @@ def export(
 @app.command()
 def inspect(
     directory: Path = typer.Argument(..., help="Cache folder."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Where to write the PNGs (default: the cache folder)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Where to write the PNGs. [default: the cache folder]"),
     verify: bool = typer.Option(False, help="Also check the sha256 of the image files."),
     pictures: bool = typer.Option(True, help="Write data_samples.png and data_histograms.png."),
 ) -> None:

@@ -12,7 +12,7 @@ from typing import Optional
 
 import typer
 
-from fedcdl.cli.common import console, one_line_errors, run_settings
+from fedcdl.cli.common import console, one_line_errors, run_settings, setting_choices
 from fedcdl.cli.run import execute_and_report
 
 # 64 px frames make a local step ~10x cheaper than 200 px on this CPU, so 11 silo processes on
@@ -23,12 +23,14 @@ DEMO = {"mode": "dfl", "algo": "cdl", "model": "dronet", "topology": "gaia", "ov
 DEMO_IMAGE_SIZE = 64
 PAPER = {**DEMO, "rounds": 40, "local_steps": 1, "eval_every": 5}
 PAPER_IMAGE_SIZE = 200
+Bus = setting_choices("bus")
 
 
 def demo(
     rounds: Optional[int] = typer.Option(None, min=1, help=f"communication rounds [default: {DEMO['rounds']}]"),
     out: Optional[Path] = typer.Option(None, help="run directory [default: runs/<run id>]"),
-    bus: Optional[str] = typer.Option(None, help="zenoh (12 OS processes) | memory [default: zenoh]"),
+    bus: Optional[Bus] = typer.Option(None, help="zenoh: 12 OS processes | memory: one, in lockstep "
+                                                 f"[default: {DEMO['bus.kind']}]"),
     emulate_wan: bool = typer.Option(False, help="hold messages until their delay-model arrival time"),
     paper: bool = typer.Option(False, help=f"the paper's {PAPER_IMAGE_SIZE}x{PAPER_IMAGE_SIZE} frames, u = 1, "
                                            f"{PAPER['rounds']} rounds (much slower)"),

@@ -28,11 +28,11 @@ def router(listen: list[str] = typer.Option(DEFAULT_ROUTER_LISTEN, "--listen",
                                             help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)"),
            connect: list[str] = typer.Option([], "--connect",
                                              help="another host's router to mesh with, e.g. tcp/hostb:7447 "
-                                                  "or tls/hostb:7448 (repeatable; retried until it is up)"),
+                                                  "or tls/hostb:7448 (repeatable; retried until it is up) [default: none]"),
            tls_root_ca: Optional[Path] = typer.Option(None, help="CA certificate (PEM) that signed the routers' "
-                                                                 "certificates; enables mutual TLS on tls/ links"),
-           tls_cert: Optional[Path] = typer.Option(None, help="this router's certificate (PEM) for tls/ links"),
-           tls_key: Optional[Path] = typer.Option(None, help="this router's private key (PEM) for tls/ links"),
+                                                                 "certificates; enables mutual TLS on tls/ links [default: none, no TLS]"),
+           tls_cert: Optional[Path] = typer.Option(None, help="this router's certificate (PEM) for tls/ links [default: none]"),
+           tls_key: Optional[Path] = typer.Option(None, help="this router's private key (PEM) for tls/ links [default: none]"),
            ) -> None:
     """Run a Zenoh router until SIGINT/SIGTERM; the session is closed on the way out."""
     from fedcdl.proto.zenoh_bus import run_router

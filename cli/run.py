@@ -7,89 +7,120 @@ from typing import Optional
 
 import typer
 
-from fedcdl.cli.common import (RoundProgress, console, given_settings, one_line_errors, print_summary, run_settings,
-                        setting_help)
+from fedcdl.cli.common import (RoundProgress, console, given_settings, one_line_errors, print_summary, registry_option,
+                               run_settings, setting_choices, setting_option, with_default)
+
+# the choices of the flags that have a fixed set of names: the registries' and the settings'
+Mode = setting_choices("mode")
+InputNorm = setting_choices("input_norm")
+ConvInit = setting_choices("conv_init")
+HeadInit = setting_choices("head_init")
+ConvPadding = setting_choices("conv_padding")
+BetaSchedule = setting_choices("beta_schedule")
+CdlOn = setting_choices("cdl_on")
+CdlDivergence = setting_choices("cdl_divergence")
+CdlWeight = setting_choices("cdl_weight")
+CdlSub = setting_choices("cdl_sub")
+CdlSubInit = setting_choices("cdl_sub_init")
+CdlTargetMode = setting_choices("cdl_target_mode")
+Bus = setting_choices("bus")
+ZenohMode = setting_choices("zenoh_mode")
+Precision = setting_choices("precision")
+MemoryFormat = setting_choices("memory_format")
+
+# the panels of `fedcdl run --help`
+RUN, TRAINING, METHOD, BUS, FAULTS, PERFORMANCE = "Run", "Training", "Method", "Bus", "Faults", "Performance"
 
 
 def run(
-    mode: Optional[str] = typer.Option(None, help=setting_help("mode", "cll | sfl | dfl")),
-    algo: Optional[str] = typer.Option(None, help=setting_help(
-        "algo", "local objective: plain | fedprox | cdl | moon | scaffold (sfl) | tracking (dfl)")),
-    model: Optional[str] = typer.Option(None, help=setting_help("model", "backbone: dronet | fadnet | ...")),
-    topology: Optional[str] = typer.Option(None, help=setting_help("topology", "underlay: gaia, amazon_us (nws), "
-                                                                               "exodus, ..., a .gml path, or random:N[:SEED]")),
-    overlay: Optional[str] = typer.Option(None, help=setting_help("overlay", "DFL overlay: ring | mst | mbst | "
-                                                                             "matcha | matcha_plus | complete")),
-    rounds: Optional[int] = typer.Option(None, min=1, help=setting_help("rounds", "communication rounds")),
-    local_steps: Optional[int] = typer.Option(None, min=1, help=setting_help("local_steps", "u: local steps a round")),
-    seed: Optional[int] = typer.Option(None, min=0, help=setting_help("seed", "seed of init and sampling")),
-    bus: Optional[str] = typer.Option(None, help=setting_help("bus", "zenoh (one OS process per silo) | memory")),
-    data: Optional[Path] = typer.Option(None, help="dataset cache (fedcdl data ...) [default: the built-in "
-                                                   "synthetic set for the topology]"),
-    batch_size: Optional[int] = typer.Option(None, min=1, help=setting_help("batch_size", "batch size")),
-    lr: Optional[float] = typer.Option(None, help=setting_help("lr", "Adam learning rate")),
-    beta: Optional[float] = typer.Option(None, help=setting_help("beta", "CDL weight beta in [0, 1]")),
-    beta_schedule: Optional[str] = typer.Option(None, help=setting_help("beta_schedule", "constant | linear | exp")),
-    mu: Optional[float] = typer.Option(None, help=setting_help("mu", "FedProx proximal mu")),
-    eval_every: Optional[int] = typer.Option(None, min=1, help=setting_help("eval_every", "evaluate every N rounds")),
-    eval_frames: Optional[int] = typer.Option(None, min=0, help=setting_help(
-        "eval_frames", "test frames every curve point is scored on (0: all; the last round also scores all)")),
-    deadline: Optional[float] = typer.Option(None, help=setting_help("deadline", "longest wait for a round's "
-                                                                                 "messages, s")),
-    codec: Optional[str] = typer.Option(None, help=setting_help("codec", "SFL updates: raw | stc (STAR)")),
-    zenoh_mode: Optional[str] = typer.Option(None, help=setting_help("zenoh_mode", "peer | client (via --router)")),
-    router: Optional[list[str]] = typer.Option(None, help="router endpoint(s) for client mode, e.g. "
-                                                          "tcp/127.0.0.1:7447 (repeatable)"),
-    emulate_wan: Optional[bool] = typer.Option(None, "--emulate-wan/--no-emulate-wan", help=setting_help(
-        "emulate_wan", "hold every message until its delay-model arrival time")),
-    matcha_budget: Optional[float] = typer.Option(None, help=setting_help("matcha_budget", "MATCHA budget")),
-    checkpoint_every: Optional[int] = typer.Option(None, min=0, help=setting_help(
-        "checkpoint_every", "silos checkpoint every K rounds (0: never)")),
-    precision: Optional[str] = typer.Option(None, help=setting_help(
-        "precision", "fp32 | bf16: forward pass in bf16 autocast (weights, loss, Adam, wire stay fp32)")),
-    memory_format: Optional[str] = typer.Option(None, help=setting_help(
-        "memory_format", "channels_last | contiguous layout of conv models and batches")),
-    input_norm: Optional[str] = typer.Option(None, help=setting_help(
-        "input_norm", "unit: x/255 | reference: ReLU((x/255-0.5)/0.5)")),
-    conv_init: Optional[str] = typer.Option(None, help=setting_help(
-        "conv_init", "default: PyTorch's U(+-1/sqrt(fan_in)) | kaiming: He-normal")),
-    head_init: Optional[str] = typer.Option(None, help=setting_help("head_init", "default: nn.Linear's own | zero")),
-    conv_padding: Optional[str] = typer.Option(None, help=setting_help(
-        "conv_padding", "symmetric | same (TensorFlow 'same')")),
-    label_step: Optional[float] = typer.Option(None, help=setting_help(
-        "label_step", "round training labels to multiples of this; 0: off")),
-    # CDL's readings and MOON (docs/METHODS.md)
-    cdl_on: Optional[str] = typer.Option(None, help=setting_help(
-        "cdl_on", "CDL: where H applies: output | features (before the head) | projection (fixed random)")),
-    cdl_divergence: Optional[str] = typer.Option(None, help=setting_help(
-        "cdl_divergence", "CDL: H is bernoulli (KL of sigmoids) | gaussian (/2 sigma^2) | softmax (features)")),
-    cdl_temperature: Optional[float] = typer.Option(None, help=setting_help(
-        "cdl_temperature", "CDL softmax: temperature T (the term is T^2-scaled)")),
-    cdl_projection_dim: Optional[int] = typer.Option(None, min=1, help=setting_help(
-        "cdl_projection_dim", "CDL projection: its width")),
-    cdl_weight: Optional[str] = typer.Option(None, help=setting_help(
-        "cdl_weight", "CDL: the backbone term's weight: beta (Eq. 3) | one (Eq. 10)")),
-    cdl_lambda: Optional[float] = typer.Option(None, help=setting_help(
-        "cdl_lambda", "CDL: overall weight of both CDL terms")),
-    cdl_sub: Optional[str] = typer.Option(None, help=setting_help(
-        "cdl_sub", "CDL sub-network: distilled (Eq. 11) | expert (L_lr + L_cd-) | snapshot (pre-mix copy)")),
-    cdl_sub_init: Optional[str] = typer.Option(None, help=setting_help(
-        "cdl_sub_init", "CDL sub-network start: after_round0 (backbone after round 0) | init (untrained)")),
-    cdl_target_mode: Optional[str] = typer.Option(None, help=setting_help(
-        "cdl_target_mode", "CDL: the detached target in train | eval mode (no dropout)")),
-    moon_mu: Optional[float] = typer.Option(None, help=setting_help("moon_mu", "MOON: weight mu of l_con")),
-    moon_tau: Optional[float] = typer.Option(None, help=setting_help("moon_tau", "MOON: temperature tau")),
-    set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE (e.g. "
-                                                                 "train.weight_decay=0, bus.mac=blake3); repeatable"),
-    config: Optional[Path] = typer.Option(None, help="start from this config.toml: its values are kept, only the "
-                                                     "flags given here change them"),
-    image_size: Optional[int] = typer.Option(None, min=16, help="frame size of the default synthetic set "
-                                                                "[default: 200]"),
-    out: Optional[Path] = typer.Option(None, help="run directory [default: runs/<run id>]"),
-    force: bool = typer.Option(False, help="--out holds a run: move it aside (named) instead of refusing"),
-    resume: Optional[Path] = typer.Option(None, help="continue the stopped Zenoh run in this run directory"),
+    mode: Optional[Mode] = setting_option("mode", "cll: one centralised learner | sfl: server-based | dfl: "
+                                         "decentralised", RUN),
+    topology: Optional[str] = setting_option("topology", "underlay: gaia, amazon_us (nws), exodus, ..., a .gml path, "
+                                             "or random:N[:SEED]", RUN),
+    overlay: Optional[str] = registry_option("overlay", "DFL overlay", RUN),
+    rounds: Optional[int] = setting_option("rounds", "communication rounds", RUN, min=1),
+    seed: Optional[int] = setting_option("seed", "seed of init and sampling", RUN, min=0),
+    data: Optional[Path] = typer.Option(None, help=with_default("dataset cache (fedcdl data ...)", "the built-in "
+                                        "synthetic set for the topology"), rich_help_panel=RUN),
+    image_size: Optional[int] = typer.Option(None, min=16, help=with_default(
+        "frame size, px: of the default synthetic set, or the one --data must hold", "200, or the cache's"),
+        rich_help_panel=RUN),
+    eval_every: Optional[int] = setting_option("eval_every", "evaluate every N rounds", RUN, min=1),
+    eval_frames: Optional[int] = setting_option(
+        "eval_frames", "test frames every curve point is scored on (0: all; the last round also scores all)", RUN,
+        min=0),
+    set_: Optional[list[str]] = typer.Option(None, "--set", help=with_default(
+        "any setting, KEY=VALUE (e.g. train.weight_decay=0, bus.mac=blake3); repeatable", "none"),
+        rich_help_panel=RUN),
+    config: Optional[Path] = typer.Option(None, help=with_default(
+        "start from this config.toml: its values are kept, only the flags given here change them",
+        "the defaults shown here"), rich_help_panel=RUN),
+    out: Optional[Path] = typer.Option(None, help=with_default("run directory", "runs/<run id>"),
+                                       rich_help_panel=RUN),
+    force: bool = typer.Option(False, help="--out holds a run: move it aside (named) instead of refusing",
+                               rich_help_panel=RUN),
+    resume: Optional[Path] = typer.Option(None, help=with_default(
+        "continue the stopped Zenoh run in this run directory", "a new run"), rich_help_panel=RUN),
     log: str = typer.Option("none", "--log", help="also write the records as: none | tensorboard (RUN_DIR/"
-                                                  "tensorboard/, needs the tensorboard extra)"),
+                                "tensorboard/, needs the tensorboard extra)", rich_help_panel=RUN),
+    # training
+    model: Optional[str] = registry_option("model", "backbone", TRAINING),
+    local_steps: Optional[int] = setting_option("local_steps", "u: local steps a round", TRAINING, min=1),
+    batch_size: Optional[int] = setting_option("batch_size", "batch size", TRAINING, min=1),
+    lr: Optional[float] = setting_option("lr", "learning rate", TRAINING),
+    input_norm: Optional[InputNorm] = setting_option("input_norm", "unit: x/255 | reference: ReLU((x/255-0.5)/0.5)",
+                                               TRAINING),
+    conv_init: Optional[ConvInit] = setting_option("conv_init", "default: PyTorch's U(+-1/sqrt(fan_in)) | kaiming: "
+                                              "He-normal", TRAINING),
+    head_init: Optional[HeadInit] = setting_option("head_init", "zero: the untrained model predicts 0 | default: "
+                                              "nn.Linear's own", TRAINING),
+    conv_padding: Optional[ConvPadding] = setting_option("conv_padding", "symmetric | same (TensorFlow 'same')", TRAINING),
+    label_step: Optional[float] = setting_option("label_step", "round training labels to multiples of this; 0: off",
+                                                 TRAINING),
+    # method (docs/METHODS.md)
+    algo: Optional[str] = registry_option("algo", "local objective: scaffold runs in sfl, tracking in dfl", METHOD),
+    beta: Optional[float] = setting_option("beta", "CDL weight beta in [0, 1]", METHOD),
+    beta_schedule: Optional[BetaSchedule] = setting_option("beta_schedule", "CDL: beta over the rounds", METHOD),
+    mu: Optional[float] = setting_option("mu", "FedProx proximal mu", METHOD),
+    codec: Optional[str] = registry_option("codec", "SFL updates: raw | stc (STAR)", METHOD),
+    matcha_budget: Optional[float] = setting_option("matcha_budget", "MATCHA budget", METHOD),
+    cdl_on: Optional[CdlOn] = setting_option(
+        "cdl_on", "CDL: where H applies: output | features (before the head) | projection (fixed random)", METHOD),
+    cdl_divergence: Optional[CdlDivergence] = setting_option(
+        "cdl_divergence", "CDL: H is bernoulli (KL of sigmoids) | gaussian (/2 sigma^2) | softmax (features)",
+        METHOD),
+    cdl_temperature: Optional[float] = setting_option(
+        "cdl_temperature", "CDL softmax: temperature T (the term is T^2-scaled)", METHOD),
+    cdl_projection_dim: Optional[int] = setting_option("cdl_projection_dim", "CDL projection: its width", METHOD,
+                                                       min=1),
+    cdl_weight: Optional[CdlWeight] = setting_option("cdl_weight", "CDL: the backbone term's weight: beta (Eq. 3) | one "
+                                               "(Eq. 10)", METHOD),
+    cdl_lambda: Optional[float] = setting_option("cdl_lambda", "CDL: overall weight of both CDL terms", METHOD),
+    cdl_sub: Optional[CdlSub] = setting_option(
+        "cdl_sub", "CDL sub-network: distilled (Eq. 11) | expert (L_lr + L_cd-) | snapshot (pre-mix copy)", METHOD),
+    cdl_sub_init: Optional[CdlSubInit] = setting_option(
+        "cdl_sub_init", "CDL sub-network start: after_round0 (backbone after round 0) | init (untrained)", METHOD),
+    cdl_target_mode: Optional[CdlTargetMode] = setting_option(
+        "cdl_target_mode", "CDL: the detached target in train | eval mode (no dropout)", METHOD),
+    moon_mu: Optional[float] = setting_option("moon_mu", "MOON: weight mu of l_con", METHOD),
+    moon_tau: Optional[float] = setting_option("moon_tau", "MOON: temperature tau", METHOD),
+    # bus
+    bus: Optional[Bus] = setting_option("bus", "zenoh: one OS process per silo | memory: one process, in lockstep",
+                                        BUS),
+    zenoh_mode: Optional[ZenohMode] = setting_option("zenoh_mode", "peer | client (via --router)", BUS),
+    router: Optional[list[str]] = setting_option("router", "router endpoint(s) for client mode, e.g. "
+                                                 "tcp/127.0.0.1:7447 (repeatable)", BUS),
+    # faults
+    deadline: Optional[float] = setting_option("deadline", "longest wait for a round's messages, s", FAULTS),
+    checkpoint_every: Optional[int] = setting_option("checkpoint_every", "silos checkpoint every K rounds (0: never)",
+                                                     FAULTS, min=0),
+    emulate_wan: Optional[bool] = setting_option("emulate_wan", "hold every message until its delay-model arrival "
+                                                 "time", FAULTS, "--emulate-wan/--no-emulate-wan"),
+    # performance
+    precision: Optional[Precision] = setting_option(
+        "precision", "fp32 | bf16: forward pass in bf16 autocast (weights, loss, Adam, wire stay fp32)", PERFORMANCE),
+    memory_format: Optional[MemoryFormat] = setting_option(
+        "memory_format", "layout of conv models and batches", PERFORMANCE),
 ) -> None:
     """Train one configuration and write its run directory."""
     flags = {k: v for k, v in locals().items()

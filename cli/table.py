@@ -13,12 +13,12 @@ from fedcdl.cli.common import console, fail
 def table(
     file: Path = typer.Argument(..., help="experiment file, e.g. experiments/table2.toml"),
     scale: str = typer.Option("smoke", help="smoke (minutes on a laptop) | small | paper (the paper's settings)"),
-    data: Optional[Path] = typer.Option(None, help="dataset cache for the non-IID rows (default: built-in synthetic)"),
-    data_iid: Optional[Path] = typer.Option(None, help="dataset cache for the IID rows (default: built-in synthetic)"),
+    data: Optional[Path] = typer.Option(None, help="dataset cache for the non-IID rows [default: the built-in synthetic set]"),
+    data_iid: Optional[Path] = typer.Option(None, help="dataset cache for the IID rows [default: the built-in synthetic set]"),
     seeds: str = typer.Option("0", help="comma-separated seeds, e.g. 0,1,2"),
     out: Path = typer.Option(Path("results"), help="results folder: run dirs under <out>/<table>/<scale>/"),
-    only: str = typer.Option("", help="comma-separated row names to run (default: every row)"),
-    report_only: bool = typer.Option(False, "--report-only", help="rebuild the table from finished rows, run nothing"),
+    only: str = typer.Option("", help="comma-separated row names to run [default: every row]"),
+    report_only: bool = typer.Option(False, "--report-only", help="rebuild the table from finished rows, run nothing [default: off]"),
 ) -> None:
     """Run every row of an experiment file (finished rows are kept) and write <out>/<table>-<scale>.md/.csv/.png."""
     import dataclasses

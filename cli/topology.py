@@ -52,8 +52,8 @@ def show(
     core_bps: Optional[float] = typer.Option(None, "--core-bps", help=_CORE_HELP),
     seed: int = typer.Option(0, "--seed", help="Seed of MATCHA's per-round draws."),
     matcha_budget: float = typer.Option(0.5, "--matcha-budget", help="MATCHA's communication budget in (0, 1]."),
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of tables."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the overlay over the underlay to this PNG."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of tables. [default: off]"),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the overlay over the underlay to this PNG. [default: no plot]"),
 ) -> None:
     """One overlay on one network: edges, consensus matrix, spectral gap and cycle time."""
     from fedcdl.topologies import build_overlay
@@ -79,7 +79,7 @@ def table(
     compute_ms: Optional[float] = typer.Option(None, "--compute-ms", help=_COMPUTE_HELP),
     access_bps: Optional[float] = typer.Option(None, "--access-bps", help=_ACCESS_HELP),
     core_bps: Optional[float] = typer.Option(None, "--core-bps", help=_CORE_HELP),
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table. [default: off]"),
 ) -> None:
     """Simulated cycle time (ms) of every overlay on every built-in network."""
     from fedcdl.topologies import NETWORKS, OVERLAYS, build_overlay, load_underlay

@@ -345,7 +345,23 @@ def _section(obj: Any, section: str | None) -> str:
     return {"TrainConfig": "train", "BusConfig": "bus"}.get(type(obj).__name__, "run")
 
 
+_CHOICES: dict[str, tuple[str, ...]] = {}  # "section.field" -> the names it accepts, as validate() checks them
+
+
+def choices_of(key: str) -> tuple[str, ...]:
+    """The names a setting accepts (``bus.kind``, ``beta_schedule``): the ones its check uses, so
+    the command line's choices and the config file's can never disagree."""
+    section, name = _locate(key, "choices_of")
+    if not _CHOICES:
+        RunConfig().validate()  # every check of a choice records its options
+    try:
+        return _CHOICES[f"{section}.{name}"]
+    except KeyError:
+        raise ConfigError(f"[{section}] {name}: not a setting with a fixed set of names") from None
+
+
 def _choice(obj: Any, name: str, options: tuple[str, ...], section: str | None = None) -> None:
+    _CHOICES[f"{_section(obj, section)}.{name}"] = tuple(options)
     value = getattr(obj, name)
     if value not in options:
         raise ConfigError(f"[{_section(obj, section)}] {name}: {value!r} is not one of {list(options)}")

@@ -62,14 +62,14 @@ def test_export_then_import_round_trips(cache_200, tmp_path):
 def test_export_bad_input_gets_one_clear_line(cache_200, tmp_path):
     missing = runner.invoke(app, ["data", "export", str(tmp_path / "nope"), "--format", "aioz",
                                   "--out", str(tmp_path / "o1")])
-    assert missing.exit_code == 1 and "nope" in missing.output and "manifest.json" in missing.output
+    assert missing.exit_code == 2 and "nope" in missing.output and "manifest.json" in missing.output
     assert len(missing.output.strip().splitlines()) == 1
 
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "keep.txt").write_text("x")
     result = runner.invoke(app, ["data", "export", str(cache_200), "--format", "aioz", "--out", str(busy)])
-    assert result.exit_code == 1 and "not an empty folder" in result.output
+    assert result.exit_code == 2 and "not an empty folder" in result.output
     assert len(result.output.strip().splitlines()) == 1 and sorted(os.listdir(busy)) == ["keep.txt"]
 
     empty = tmp_path / "empty"
@@ -79,7 +79,7 @@ def test_export_bad_input_gets_one_clear_line(cache_200, tmp_path):
 
     small = synthesize(tmp_path / "small", silos=11, per_silo=2, image_size=64, test_size=2, val_fraction=0.0)
     result = runner.invoke(app, ["data", "export", str(small), "--format", "aioz", "--out", str(tmp_path / "o2")])
-    assert result.exit_code == 1 and "64x64" in result.output and not (tmp_path / "o2").exists()
+    assert result.exit_code == 2 and "64x64" in result.output and not (tmp_path / "o2").exists()
 
 
 def test_export_where_no_folder_can_be_made_fails_cleanly(cache_200, tmp_path):
@@ -87,5 +87,5 @@ def test_export_where_no_folder_can_be_made_fails_cleanly(cache_200, tmp_path):
     blocker.write_text("x")
     result = runner.invoke(app, ["data", "export", str(cache_200), "--format", "aioz",
                                  "--out", str(blocker / "sub" / "out")])
-    assert result.exit_code == 1 and "is a file, not a folder" in result.output
+    assert result.exit_code == 2 and "is a file, not a folder" in result.output
     assert len(result.output.strip().splitlines()) == 1 and blocker.read_text() == "x"

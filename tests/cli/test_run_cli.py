@@ -73,7 +73,7 @@ def test_an_existing_run_is_never_overwritten(tmp_path, triangle):
     (["--set", "train.nonsense=1"], "unknown setting 'train.nonsense'"),
     (["--set", "lr"], "expected KEY=VALUE"),
     (["--lr", "-1"], "[train] lr: must be > 0"),
-    (["--algo", "sgd"], "[run] algo: 'sgd' is not one of"),
+    (["--set", "algo=sgd"], "[run] algo: 'sgd' is not one of"),
     (["--codec", "stc"], "[train] codec: 'stc' compresses server-based FL"),
 ])
 def test_bad_settings_are_one_line_naming_the_key(tmp_path, triangle, args, message):
