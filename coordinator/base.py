@@ -139,6 +139,7 @@ class Coordinator:
         self.evaluator = Evaluator(config, image_size, test_split, val_splits or [])
         self.model = self.evaluator.model
         self.global_state = state_arrays(self.model)
+        self.final_state: dict[str, np.ndarray] | None = None  # the last round's aggregate: the run's model
         self.channel = Channel(bus, secret, config.run_id, keys.COORDINATOR, clock=clock,
                                wan=emulated_wan(config, self._transit_ms) if overlay is not None else None)
         self.weights_inbox: Inbox | None = None
@@ -309,18 +310,33 @@ def baselines(dataset: Any) -> dict[str, dict[str, float]]:
 
 
 def write_run_facts(layout: Any, config: RunConfig, model: Any, dataset: Any, wall_s: float,
-                    backbone_hashes: dict[str, str], global_state: dict[str, np.ndarray]) -> None:
-    """The final global model and records/run.json (what the report reads besides the records)."""
+                    backbone_hashes: dict[str, str], final_state: dict[str, np.ndarray] | None,
+                    extra: dict[str, Any] | None = None) -> None:
+    """The final global model and records/run.json (what the report reads besides the records).
+
+    ``final_state``: the aggregate of the run's last round, None when the run has none (called
+    off, the last round never aggregated or observed): then no global model is written, never
+    an initial or an earlier round's one. The file is written once, atomically: one already
+    there (a finished run) is never replaced."""
+    import logging
+
     from fedcdl.runtime.report import write_run_meta
     from fedcdl.runtime.storage import save_arrays
     from fedcdl.learn.aggregate import state_hash
     from fedcdl.learn.learner import exchanged_float_count, run_parameter_count
 
-    save_arrays(layout.global_backbone, global_state,
-                {"model": config.model, "image_size": str(dataset.image_size), "run": config.run_id})
+    global_hash = None if final_state is None else state_hash(final_state)
+    if final_state is not None:
+        if layout.global_backbone.exists():
+            logging.getLogger("fedcdl.coordinator").error(
+                "%s exists already (a finished run's model): left as it is", layout.global_backbone)
+        else:
+            save_arrays(layout.global_backbone, final_state,
+                        {"model": config.model, "image_size": str(dataset.image_size), "run": config.run_id})
     write_run_meta(layout, {
         "params": run_parameter_count(model, config.algo),
         "exchanged_floats": exchanged_float_count(model, config.algo),
         "wall_s": wall_s, "image_size": dataset.image_size, "test_frames": len(dataset.test().labels),
-        "baselines": baselines(dataset), "backbone_hashes": backbone_hashes, "global_hash": state_hash(global_state),
+        "baselines": baselines(dataset), "backbone_hashes": backbone_hashes, "global_hash": global_hash,
+        **(extra or {}),
     })

@@ -28,6 +28,36 @@ class DflObserver(Coordinator):
                                   expected_shapes=exchange.with_extra(tensor_specs(self.model), self._extra),
                                   window_rounds=self.config.rounds + 1, admit_round=self.is_eval_round)
 
+    def _not_past(self, round_k: int):
+        """Who may still send round ``round_k``'s backbone: the live silos whose round-k metrics
+        have not arrived. Each publishes its backbone before its metrics, in order, so one whose
+        metrics of round k or later are here has had its backbone lost (we were paused, or
+        restarted): it is not waited for, and the round is recorded with what arrived."""
+        alive = self.liveness.polled()
+
+        def still_coming() -> set[str]:
+            return alive() - {s for s, r in dict(self.metrics_inbox.newest).items() if r >= round_k}
+        return still_coming
+
+    def final_from_backbones(self, layout, members: set[str]) -> dict | None:
+        """The last round scored from the silos' final backbones on disk, when the observer did
+        not get the last round's messages (it was away): their average, on the whole test set.
+        Returns the run facts' ``final`` entry (None when no silo left one)."""
+        from safetensors.numpy import load_file
+
+        states = {}
+        for name in sorted(members):
+            path = layout.backbone(keys.silo_id_of(name))
+            if path.exists():
+                states[keys.silo_id_of(name)] = load_file(str(path))
+        if not states:
+            return None
+        self.final_state = self.global_state = average(states)
+        record = CoordinatorRecord(self.config.rounds - 1)
+        self._score(self.final_state, record)  # the last round: the whole test set
+        return {"round": self.config.rounds - 1, "rmse": record.rmse, "mae": record.mae,
+                "from": "the silos' final backbones", "silos": sorted(states)}
+
     def close_round(self, round_k: int, deadline_s: float | None = None) -> CoordinatorRecord:
         return self.observe(round_k, deadline_s)
 
@@ -37,8 +67,8 @@ class DflObserver(Coordinator):
         start = self.clock()
         if self.is_eval_round(round_k):
             self.weights_inbox.advance(round_k)
-            got = self.channel.gather(self.weights_inbox, round_k, self.all_silos(), deadline, alive=self.liveness,
-                                      hold=False).messages
+            got = self.weights_inbox.wait(round_k, self.all_silos() - self.liveness.settled_dead(), deadline,
+                                          alive=self._not_past(round_k))
             record.bytes_rx = sum(m.nbytes for m in got.values())
             record.heard = sorted(keys.silo_id_of(s) for s in got)
             states = {keys.silo_id_of(s): exchange.split(m.tensors, self._extra)[0] for s, m in got.items()}
@@ -49,6 +79,8 @@ class DflObserver(Coordinator):
                 record.t_aggregate = self.clock() - start
                 record.global_hash = state_hash(mean_state)
                 self.global_state = mean_state
+                if round_k == self.config.rounds - 1:
+                    self.final_state = mean_state
                 self._score(mean_state, record)
             self.weights_inbox.advance(round_k + 1)
         self._collect_metrics(round_k, record, deadline)

@@ -24,7 +24,7 @@ from fedcdl.runtime.driver import drive
 from fedcdl.runtime.records import JsonlWriter, refuse_to_forget, truncate_records
 from fedcdl.runtime.report import finalize
 from fedcdl.runtime.rundir import RunDir
-from fedcdl.runtime.session import (EXIT_BAD_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm, use_configured_mac,
+from fedcdl.runtime.session import (EXIT_BAD_RESULT, EXIT_NO_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm, use_configured_mac,
                              zenoh_config_for)
 from fedcdl.runtime.storage import atomic_write_json, os_error_line
 from fedcdl.runtime.settings import RunConfig
@@ -65,6 +65,10 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
     started = time.perf_counter()
     layout = RunDir(Path(run_dir))
     config = RunConfig.load(layout.config)
+    if resume and layout.finished():
+        log.info("%s: the run is finished (its model is %s): nothing to resume, nothing changed", layout.root,
+                 layout.global_backbone)
+        return 0
     secret = layout.read_secret()
     use_configured_mac(config)
     dataset = open_dataset(config.data)
@@ -84,12 +88,19 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
             refuse_to_forget(layout.coordinator_records, start_round, "the SFL server")
         coordinator.on_membership = lambda facts: atomic_write_json(layout.membership, facts)
         coordinator.join()
+        if resume and config.mode == "dfl" and silos_done_on_disk(layout, config):
+            log.info("every silo has finished (its records and final backbone are on disk): the last round is "
+                     "scored from them")
+            send_closed(coordinator.channel, config.rounds - 1)  # a silo still waiting for us may leave
+            await_silos_leaving(bus, config.run_id, config.bus.lease_ms / 1e3 + LEAVE_MARGIN_S,
+                                resend=lambda: coordinator.channel.republish([closed_key(config.run_id)]))
+            return _close(layout, config, coordinator, dataset, started)
         coordinator.advance_to(start_round)
         roster = coordinator.settle_roster(config.bus.join_deadline(config.silos), lambda: exited_silos(layout))
         if roster.abort:
             log.error("run called off: %s", roster.reason)
             write_run_facts(layout, config, coordinator.model, dataset, time.perf_counter() - started,
-                            backbone_hashes(layout, config.silos), coordinator.global_state)
+                            backbone_hashes(layout, config.silos), None)
             finalize(layout)
             return EXIT_TOO_FEW
         log.info("%d silos are up in run %s%s", config.silos - len(roster.absent), config.run_id,
@@ -97,7 +108,7 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
         if resume and config.mode == "dfl":
             planned = layout.resume_round_limit(config.run_id)  # the whole run restarts after this round
             start_round = planned + 1 if planned is not None else \
-                observer_resume_round(coordinator, config.bus.deadline_s)
+                observer_resume_round(coordinator, config.bus.deadline_s, recorded_rounds(layout))
             coordinator.advance_to(start_round)
         if resume:
             truncate_records(layout.coordinator_records, start_round)
@@ -112,18 +123,52 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
         send_closed(coordinator.channel, config.rounds - 1)  # the silos may close their sessions now
         await_silos_leaving(bus, config.run_id, config.bus.deadline_s + config.bus.lease_ms / 1e3 + LEAVE_MARGIN_S,
                             resend=lambda: coordinator.channel.republish([closed_key(config.run_id)]))
-        write_run_facts(layout, config, coordinator.model, dataset, time.perf_counter() - started,
-                        backbone_hashes(layout, config.silos), coordinator.global_state)
-        summary = finalize(layout)
-        if not all(isinstance(v, float) and math.isfinite(v) for v in (summary.get("rmse"), summary.get("mae"))):
-            log.error("the final evaluation is not finite (RMSE %s, MAE %s): the run failed",
-                      summary.get("rmse"), summary.get("mae"))
-            return EXIT_BAD_RESULT
-        return 0
+        return _close(layout, config, coordinator, dataset, started)
     finally:
         if writer is not None:
             writer.close()
         bus.close()
+
+
+def _close(layout: RunDir, config: RunConfig, coordinator, dataset, started: float) -> int:
+    """The run's facts and summary; the exit status says whether it has a finite result."""
+    extra = {}
+    if config.mode == "dfl" and coordinator.final_state is None:  # the last round was not observed
+        final = coordinator.final_from_backbones(layout, coordinator.all_silos() - set(coordinator.out))
+        if final is not None:
+            log.warning("the last round was not observed: scored from the silos' final backbones (%s)",
+                        final["silos"])
+            extra["final"] = final
+    write_run_facts(layout, config, coordinator.model, dataset, time.perf_counter() - started,
+                    backbone_hashes(layout, config.silos), coordinator.final_state, extra)
+    summary = finalize(layout)
+    rmse, mae = summary.get("rmse"), summary.get("mae")
+    if rmse is None or mae is None:
+        log.error("the run has no final evaluation: its last round was neither observed nor left on disk")
+        return EXIT_NO_RESULT
+    if not all(math.isfinite(v) for v in (rmse, mae)):
+        log.error("the final evaluation is not finite (RMSE %s, MAE %s): the run failed", rmse, mae)
+        return EXIT_BAD_RESULT
+    return 0
+
+
+def silos_done_on_disk(layout: RunDir, config: RunConfig) -> bool:
+    """Whether every silo recorded the last round and saved its final backbone."""
+    from fedcdl.runtime.records import read_jsonl
+
+    for i in range(config.silos):
+        path = layout.silo_records(i)
+        if not layout.backbone(i).exists() or not path.exists() or \
+                all(row.get("round") != config.rounds - 1 for row in read_jsonl(path)):
+            return False
+    return True
+
+
+def recorded_rounds(layout: RunDir) -> set[int]:
+    from fedcdl.runtime.records import read_jsonl
+
+    path = layout.coordinator_records
+    return {int(row["round"]) for row in read_jsonl(path)} if path.exists() else set()
 
 
 def await_silos_leaving(bus: Bus, run_id: str, timeout_s: float, resend: Callable[[], None] = lambda: None) -> None:
@@ -140,13 +185,20 @@ def await_silos_leaving(bus: Bus, run_id: str, timeout_s: float, resend: Callabl
             next_refresh = time.monotonic() + 1.0
 
 
-def observer_resume_round(observer, wait_s: float) -> int:
-    """A restarted DFL observer starts at the round after the newest the silos have reported."""
+def observer_resume_round(observer, wait_s: float, recorded: set[int] = frozenset()) -> int:
+    """A restarted DFL observer starts at the newest round the silos have reported, or the one
+    before (they send their last two rounds again while they wait for us), if it has no record
+    of it; else at the round after. Rounds before it that it has no record of stay missing."""
     end = time.monotonic() + wait_s
     while observer.metrics_inbox.newest_round() < 0 and time.monotonic() < end:
         time.sleep(0.05)
     newest = observer.metrics_inbox.newest_round()
-    return newest + 1 if newest >= 0 else 0
+    if newest < 0:
+        return 0
+    for round_k in (newest - 1, newest):
+        if round_k >= 0 and round_k not in recorded:
+            return round_k
+    return newest + 1
 
 
 def main(run_dir: Path, resume: bool = False) -> int:

@@ -130,6 +130,8 @@ class SflServer(Coordinator):
         record.missed = {str(keys.silo_id_of(s)): self.out.get(s) or ("timeout" if s in alive else "dead")
                          for s in sorted(self.all_silos() - set(got))}
         record.global_hash = state_hash(self.global_state)
+        if round_k == self.config.rounds - 1:
+            self.final_state = self.global_state
         self.weights_inbox.advance(round_k + 1)
         self._collect_metrics(round_k, record, deadline)
         if self.is_eval_round(round_k):
@@ -168,5 +170,7 @@ class SflServer(Coordinator):
         self.global_state = {name: checkpoint.tensors[name].numpy() for name in self.global_state}
         if self.extra_rule is not None:
             self.extra_rule.load_state({name: checkpoint.tensors[name].numpy() for name in self.extra_specs})
+        if checkpoint.round == self.config.rounds - 1:  # it had aggregated the last round
+            self.final_state = self.global_state
         log.info("server resumed from %s", checkpoint.path)
         return checkpoint.round + 1

@@ -89,7 +89,7 @@ def run_memory(config: RunConfig, run_dir: RunDir, progress: Progress | None = N
             silo.save_backbone(run_dir.backbone(silo.silo_id))
             hashes[str(silo.silo_id)] = silo.final_hash()
         write_run_facts(run_dir, config, coordinator.model, dataset, time.perf_counter() - started, hashes,
-                        coordinator.global_state)
+                        coordinator.final_state)
     finally:
         for writer in writers.values():
             writer.close()

@@ -290,6 +290,10 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
     happens, a summary of what completed is written; the exit status is non-zero and names
     who failed and why.
     """
+    if resume and run_dir.finished():
+        say(f"{run_dir.root}: the run is finished (its model is {run_dir.global_backbone}): nothing to resume, "
+            "nothing changed; a new run needs another --out, or --force to move this one aside")
+        return 0, run_dir.read_summary()
     if resume:
         last = plan_resume(run_dir, config)
         say(f"resuming {run_dir.root} after round {last}")

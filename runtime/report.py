@@ -68,15 +68,46 @@ def _membership(run_dir: RunDir) -> dict[str, Any]:
 
 
 def run_status(finished_normally: bool, summary: dict[str, Any], failures: dict, membership: dict) -> str:
-    """complete: every process did every round; degraded: the run finished with a finite
-    result, some silos out (absent, diverged, failed, hung); failed: it did not finish, was
-    called off, or its result is not finite."""
+    """complete: every round of every process is recorded (each silo's, and the observer's or
+    server's), with a finite result; degraded: a finite result, but some round of some process
+    is missing (a silo out, failed, hung or skipping rounds; the observer missing rounds);
+    failed: no silo finished, the run did not finish, was called off, or has no finite result."""
     result_ok = all(isinstance(v, float) and np.isfinite(v) for v in (summary.get("rmse"), summary.get("mae")))
+    silos_finished = [name for name, outcome in summary["processes"].items()
+                      if name.startswith("silo-") and outcome.startswith("finished")]
     if not finished_normally or not result_ok or membership.get("abort") or "coordinator" in failures:
+        return "failed"
+    if summary.get("mode") != "cll" and not silos_finished:
         return "failed"
     if failures or membership.get("out") or any(outcome != "finished" for outcome in summary["processes"].values()):
         return "degraded"
+    if summary.get("observer_missed_rounds") or (summary.get("mode") != "cll" and any(
+            int(done) < summary.get("rounds", 0) for done in (summary.get("rounds_completed") or {}).values())):
+        return "degraded"
     return "complete"
+
+
+def observer_missed_rounds(config: RunConfig, coord_rows: list[dict], silo_rows: dict[int, list[dict]]) -> list[int]:
+    """Rounds the coordinator did not record: no row, or (DFL) a row that heard no silo's
+    report while some silo recorded the round, or an evaluation round it could not score."""
+    if config.mode == "cll":
+        return []
+    by_round = {int(r["round"]): r for r in coord_rows}
+    recorded = {int(r["round"]) for rows in silo_rows.values() for r in rows}
+    missed = []
+    for k in range(config.rounds):
+        row = by_round.get(k)
+        if row is None:
+            missed.append(k)
+        elif config.mode == "dfl" and ((not row.get("reported") and k in recorded)
+                                       or (_is_eval_round(config, k) and row.get("curve_rmse") is None
+                                           and row.get("rmse") is None)):
+            missed.append(k)
+    return missed
+
+
+def _is_eval_round(config: RunConfig, k: int) -> bool:
+    return k % config.eval_every == 0 or k == config.rounds - 1
 
 
 def process_outcomes(config: RunConfig, failures: dict[str, dict[str, Any]], membership: dict[str, Any],
@@ -114,8 +145,11 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
     coord_rows = run_dir.coordinator_rows()
     silo_rows = run_dir.silo_rows(config.silos)
     scored = curve_rows(coord_rows)
-    finals = [r for r in coord_rows if r.get("rmse") is not None]
+    # the result is the last round's whole-test-set score, never an earlier round's
+    finals = [r for r in coord_rows if r.get("rmse") is not None and r.get("round") == config.rounds - 1]
     last = finals[-1] if finals else {}
+    if not last and isinstance(meta.get("final"), dict):  # scored from the silos' final backbones
+        last = meta["final"]
     last_scored = scored[-1] if scored else {}
     cycle_times = [r.get("cycle_time_ms") for r in coord_rows]
     train_ms = [float(r["t_train"]) * 1e3 for rows in silo_rows.values() for r in rows if "t_train" in r]
@@ -154,6 +188,7 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         "backbone_hashes": meta.get("backbone_hashes", {}),
         "global_hash": meta.get("global_hash"),
         "rounds_completed": {str(i): len(rows) for i, rows in silo_rows.items()},
+        "observer_missed_rounds": observer_missed_rounds(config, coord_rows, silo_rows),
         "missed_rounds_by_silo": missed,
         "rejected_messages": rejected,
         "failed": {name: fact["why"] for name, fact in failures.items()},

@@ -137,6 +137,18 @@ class RunDir:
             raise ValueError(f"{self.resume_plan}: a resume plan of run {plan.get('run_id')!r}, not {run_id!r}")
         return int(plan["last_completed_round"])
 
+    def finished(self) -> bool:
+        """Whether the run has its final model: a finished run, which no later command changes."""
+        return self.global_backbone.exists()
+
+    def read_summary(self) -> dict[str, Any]:
+        import json
+
+        try:
+            return json.loads(self.summary.read_text())
+        except (FileNotFoundError, ValueError):
+            return {}
+
     def silo_rows(self, silos: int) -> dict[int, list[dict[str, Any]]]:
         return {i: read_jsonl(self.silo_records(i)) for i in range(silos) if self.silo_records(i).exists()}
 

@@ -23,8 +23,10 @@ EXIT_DIVERGED = 4          # its weights stopped being finite; it told the run a
 EXIT_ABSENT = 5            # came up after the join deadline: the roster names it absent
 EXIT_BAD_RESULT = 6        # the coordinator's final evaluation is not finite
 EXIT_TOO_FEW = 7           # the coordinator: fewer silos than [run] min_silos joined
+EXIT_NO_RESULT = 8         # the coordinator: the last round was neither observed nor left on disk
 EXIT_REASONS = {EXIT_STARTUP_FAILED: "failed to start", EXIT_DIVERGED: "diverged", EXIT_ABSENT: "absent",
-                EXIT_BAD_RESULT: "non-finite result", EXIT_TOO_FEW: "too few silos joined"}
+                EXIT_BAD_RESULT: "non-finite result", EXIT_TOO_FEW: "too few silos joined",
+                EXIT_NO_RESULT: "no final evaluation"}
 
 
 def exit_reason(code: int) -> str:

@@ -33,6 +33,7 @@ from fedcdl.learn.learner import LocalLearner, SplitLike
 
 Clock = Callable[[], float]
 log = logging.getLogger("fedcdl.silo")
+REPUBLISH_S = 2.0  # waiting for the coordinator's closed word: our last frames again this often
 
 
 class RunAborted(RuntimeError):
@@ -196,16 +197,29 @@ class SiloRole:
 
     def await_coordinator(self, last_round: int, timeout_s: float) -> bool:
         """Before closing the session: wait until the coordinator says it closed ``last_round``
-        (it then holds our last weights and metrics), while its token is held, at most
-        ``timeout_s``. False when it never said so (gone, never there, or too slow)."""
+        (it then holds our last weights and metrics), at most ``timeout_s``, whether or not its
+        token is held: a paused or restarted observer catches up from what we publish, so our
+        last frames stay available until it has them. They are sent again whenever its token
+        comes back, and every REPUBLISH_S once the word is late. False when it never said so."""
         token = keys.alive(self.config.run_id, "coordinator", "0")
-        end = time.monotonic() + timeout_s
+        start = time.monotonic()
+        end = start + timeout_s
+        next_resend = start + REPUBLISH_S
+        arrivals = self.bus.token_arrivals(token)
         with self._closed:
             while self._closed_round < last_round:
-                remaining = end - time.monotonic()
-                if remaining <= 0 or token not in self.bus.alive(keys.alive_all(self.config.run_id)):
+                now = time.monotonic()
+                if now >= end:
                     return False
-                self._closed.wait(min(0.05, remaining))
+                seen = self.bus.token_arrivals(token)
+                if seen != arrivals or now >= next_resend:
+                    arrivals, next_resend = seen, now + REPUBLISH_S
+                    self._closed.release()
+                    try:
+                        self.channel.republish(frames=2)
+                    finally:
+                        self._closed.acquire()
+                self._closed.wait(min(0.05, end - now))
         return True
 
     def _on_status(self, sender: str, state: str, round_k: int) -> None:

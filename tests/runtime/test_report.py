@@ -64,3 +64,27 @@ def test_plots_are_drawn_once_per_content_and_again_when_the_records_change(tmp_
     layout.coordinator_records.write_text("\n".join([json.dumps(first), *rows[1:]]) + "\n")
     report.finalize(layout)
     assert len(drawn) == 1
+
+
+def test_no_silo_finished_is_failed_and_an_observer_round_missing_is_degraded():
+    """Every silo failing (a full disk) is no degraded run but a failed one; a run whose
+    coordinator rows skip a round (a resumed observer) is degraded, never complete."""
+    failures = {f"silo-{i}": {"exit": 1, "why": "failed (exit 1)"} for i in range(3)}
+    outcomes = process_outcomes(_config(), failures, {}, {"0": 2, "1": 2, "2": 2}, True,
+                                last_round={"0": 1, "1": 1, "2": 1})
+    summary = {"mode": "dfl", "rounds": 8, "rmse": 0.2, "mae": 0.1, "processes": outcomes}
+    assert run_status(True, summary, failures, {}) == "failed"
+    clean = {"mode": "dfl", "rounds": 8, "rmse": 0.2, "mae": 0.1, "rounds_completed": {"0": 8, "1": 8},
+             "processes": {"coordinator": "finished", "silo-0": "finished", "silo-1": "finished"}}
+    assert run_status(True, clean, {}, {}) == "complete"
+    assert run_status(True, {**clean, "observer_missed_rounds": [3]}, {}, {}) == "degraded"
+
+
+def test_the_observer_misses_rounds_without_a_row_an_unscored_evaluation_or_no_report():
+    from fedcdl.runtime.report import observer_missed_rounds
+
+    config = _config().with_overrides(rounds=4, eval_every=2)
+    silo_rows = {0: [{"round": k} for k in range(4)]}
+    rows = [{"round": 0, "reported": [0], "curve_rmse": 0.3}, {"round": 1, "reported": []},
+            {"round": 2, "reported": [0]}]  # round 1 heard nobody, round 2 unscored, round 3 no row
+    assert observer_missed_rounds(config, rows, silo_rows) == [1, 2, 3]
