@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 from typing import Optional
@@ -101,28 +102,56 @@ def compose(
                                                    "with --run-local: a local cache to use instead"),
     image: Optional[str] = typer.Option(None, help="fedcdl image name [default: fedcdl:latest]"),
     router_image: Optional[str] = typer.Option(None, help="Zenoh router image [default: eclipse/zenoh:1.6.2]"),
+    router_kind: str = typer.Option("zenohd", help="router service: zenohd (its own image) or fedcdl "
+                                                   "(`fedcdl router` from the fedcdl image: nothing else to pull)"),
+    network: str = typer.Option("bridge", help="bridge: the project's own network (tcp/router:PORT); host: the "
+                                               "host's network, every endpoint on 127.0.0.1"),
+    router_port: int = typer.Option(7447, help="port the router listens on (on the host with --network host)"),
+    rest_port: int = typer.Option(8000, help="zenohd's REST port, read by its healthcheck"),
+    set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE (e.g. "
+                                                                 "train.weight_decay=0.0); repeatable"),
+    config: Optional[Path] = typer.Option(None, help="start from this config.toml: its values are kept, only the "
+                                                     "flags and --set given change them"),
     out: Optional[Path] = typer.Option(None, help="compose file to write [default: standard output]"),
     run_local: Optional[Path] = typer.Option(None, help="run this compose file's services as local processes [default: none]"),
     workdir: Optional[Path] = typer.Option(None, help="--run-local: folder for the volumes [default: a new temp dir]"),
     timeout: float = typer.Option(3600.0, help="--run-local: stop everything after this, s"),
 ) -> None:
-    """Write a docker-compose file for a topology, or (--run-local) run one without Docker."""
+    """Write a docker-compose file for a topology, or (--run-local) run one without Docker.
+
+    The run's settings are `fedcdl run`'s: the defaults or --config FILE, with the flags and
+    --set given applied; the file's init service carries each one that is not a default."""
     from fedcdl.launch import compose as compose_spec
 
     if run_local is not None:
-        if topology is not None or out is not None:
-            raise fail("--run-local FILE runs an existing file: --topology/--out generate one")
+        if topology is not None or out is not None or config is not None or set_:
+            raise fail("--run-local FILE runs an existing file: --topology/--config/--set/--out generate one")
         raise typer.Exit(_run_local(run_local, rounds, batch_size, image_size, data, deadline, workdir, timeout))
-    if topology is None:
-        raise fail("give --topology NETWORK (or --run-local FILE)")
     flags = {"overlay": overlay, "mode": mode, "algo": algo, "model": model, "rounds": rounds, "seed": seed,
              "local_steps": local_steps, "batch_size": batch_size, "deadline": deadline}
-    given = tuple(given_settings(flags).items())
     images = {k: v for k, v in (("image", image), ("router_image", router_image)) if v is not None}
     with one_line_errors():
-        spec = compose_spec.ComposeSpec(topology=topology, settings=given, image_size=image_size,
-                                        data=str(data.resolve()) if data is not None else None, **images)
-        text = compose_spec.render(spec)
+        if config is not None and not config.is_file():
+            raise fail(f"--config {config}: no such file")
+        given = given_settings(flags, set_)
+        base = None
+        if config is not None:
+            from fedcdl.runtime.settings import RunConfig
+
+            base = RunConfig.load(config)
+        topology = topology or given.pop("topology", None) or (base.topology if base is not None else None)
+        given.pop("topology", None)
+        if topology is None:
+            raise fail("give --topology NETWORK (or --config FILE that names one, or --run-local FILE)")
+        host_data = data.resolve() if data is not None else None
+        spec = compose_spec.ComposeSpec(topology=topology, settings=tuple(given.items()), image_size=image_size,
+                                        data=str(host_data) if host_data is not None else None,
+                                        config_file=str(config) if config is not None else None,
+                                        sets=tuple(set_ or ()), router_kind=router_kind, network=network,
+                                        router_port=router_port, rest_port=rest_port, **images)
+        if spec.data is None and spec.config.data:   # the file's (or --set) dataset: a host folder too
+            spec = dataclasses.replace(spec, data=str(Path(spec.config.data).resolve()))
+        text = compose_spec.render(spec, str(out) if out is not None else None)
         if out is None:
             typer.echo(text, nl=False)
             return
@@ -130,7 +159,7 @@ def compose(
 
         atomic_write_text(out, text)
     services = len(compose_spec.parse_yaml(text)["services"])
-    errors.print(f"wrote {out}: {services} services ({spec.run_id})")
+    errors.print(f"wrote {out}: {services} services ({spec.run_id}; compose project: -p {spec.project})")
 
 
 def _run_local(path: Path, rounds, batch_size, image_size, data, deadline, workdir, timeout) -> int:

@@ -4,16 +4,26 @@
 we use) and ``to_yaml`` writes it as a normal, readable, deterministic docker-compose.yml.
 The services are the processes a local launch starts, plus the two a container run needs:
 
-    router        the official Zenoh router image (zenohd), multicast scouting off
+    router        a Zenoh router: the official zenohd image, or ``fedcdl router`` from the
+                  fedcdl image (``router_kind="fedcdl"``: no second image to pull)
     init          ``fedcdl prepare``: config.toml + secret (+ synthetic data) into the volumes
     coordinator   ``fedcdl coordinator --run-dir /runs/<run>``
     silo-<i>      ``fedcdl silo --run-dir /runs/<run> --id <i>``, i = 0 .. N-1
 
-Every fedcdl service is a Zenoh client of ``tcp/router:7447`` and mounts the same two
-volumes: ``runs`` at /runs (the run directory, same layout as a local launch) and ``data``
-at /data (the dataset; a host folder, read-only, when ``--data`` is given). PyYAML is not
-a dependency: :func:`to_yaml` emits, and :func:`parse_yaml` reads back, the block-style
-subset below (mappings, sequences, scalars, one-line JSON-style flow sequences).
+Every fedcdl service is a Zenoh client of the router and mounts the same two volumes:
+``runs`` at /runs (the run directory, same layout as a local launch) and ``data`` at /data
+(the dataset; a host folder, read-only, when ``--data`` is given). On the compose network
+(``network="bridge"``) the router is ``tcp/router:7447``; with ``network="host"`` every
+service shares the host's network and the router listens on ``tcp/127.0.0.1:<router_port>``
+only, so nothing leaves the machine. The file has no top-level ``name:`` (Compose v1.29
+rejects it): the project name comes from ``-p``, and the header's commands pass it.
+
+The run's settings are the defaults, or a config file's, with the given ones applied, as
+`fedcdl run` takes them; the ``init`` command carries every one that differs from the
+defaults (flags for the common ones, ``--set KEY=VALUE`` for the rest), so the file needs
+nothing from the host it was written on. PyYAML is not a dependency: :func:`to_yaml`
+emits, and :func:`parse_yaml` reads back, the block-style subset below (mappings,
+sequences, scalars, one-line JSON-style flow sequences).
 """
 
 from __future__ import annotations
@@ -33,6 +43,8 @@ ROUTER_SERVICE = "router"
 ROUTER_PORT = 7447
 ROUTER_REST_PORT = 8000                # zenohd REST plugin: the router's healthcheck reads it
 ROUTER_ENDPOINT = f"tcp/{ROUTER_SERVICE}:{ROUTER_PORT}"
+ROUTER_KINDS = ("zenohd", "fedcdl")    # the official router image, or `fedcdl router` from the fedcdl image
+NETWORKS = ("bridge", "host")          # the compose project's network, or the host's (loopback endpoints)
 RUNS_MOUNT = "/runs"
 DATA_MOUNT = "/data"
 SHM_SIZE = "256m"                      # > the 64 MiB Zenoh shared-memory pool of each process
@@ -48,6 +60,9 @@ PREPARE_FLAGS = (("mode", "--mode"), ("algo", "--algo"), ("model", "--model"), (
 FLAG_OF = {"mode": "--mode", "algo": "--algo", "model": "--model", "topology": "--topology",
            "overlay": "--overlay", "rounds": "--rounds", "local_steps": "--local-steps", "seed": "--seed",
            "batch_size": "--batch-size", "deadline_s": "--deadline"}
+# Settings `fedcdl prepare` derives or sets itself for a container run: never carried as --set.
+NOT_CARRIED = frozenset({"run_id", "silos", "data", "topology", "bus.kind", "bus.zenoh_mode", "bus.routers",
+                         "bus.base_port"})
 
 
 @dataclass(frozen=True)
@@ -61,11 +76,23 @@ class ComposeSpec:
     data: str | None = None                      # host folder of a dataset cache; None: synthesize into the volume
     image: str = FEDCDL_IMAGE
     router_image: str = ROUTER_IMAGE
+    config_file: str | None = None               # the run's settings start from this config.toml (host path)
+    sets: tuple[str, ...] = ()                   # --set KEY=VALUE words as given (for the header only)
+    router_kind: str = "zenohd"
+    network: str = "bridge"
+    router_port: int = ROUTER_PORT               # where the router listens (in its container, or on the host)
+    rest_port: int = ROUTER_REST_PORT            # zenohd's REST port (its healthcheck)
+
+    @property
+    def base(self) -> RunConfig:
+        """The settings the given ones apply to: the config file's, or the defaults."""
+        return RunConfig.load(self.config_file) if self.config_file is not None else RunConfig()
 
     @property
     def config(self) -> RunConfig:
-        """The run's settings: the defaults with the given ones applied (validated)."""
-        return RunConfig().with_overrides(where="fedcdl compose", topology=self.topology, **dict(self.settings))
+        """The run's settings: the file's (or the defaults) with the given ones applied (validated)."""
+        where = f"{self.config_file} + flags" if self.config_file is not None else "fedcdl compose"
+        return self.base.with_overrides(where=where, topology=self.topology, **dict(self.settings))
 
     def validate(self) -> "ComposeSpec":
         config = self.config
@@ -74,7 +101,32 @@ class ComposeSpec:
                              "(cll is a single process: use `fedcdl run --mode cll`)")
         if self.image_size is not None and self.image_size < 16:
             raise ValueError("--image-size: must be >= 16")
+        if self.router_kind not in ROUTER_KINDS:
+            raise ValueError(f"--router-kind {self.router_kind!r}: one of {', '.join(ROUTER_KINDS)}")
+        if self.network not in NETWORKS:
+            raise ValueError(f"--network {self.network!r}: one of {', '.join(NETWORKS)}")
+        for name, port in (("--router-port", self.router_port), ("--rest-port", self.rest_port)):
+            if not 1 <= port <= 65535:
+                raise ValueError(f"{name} {port}: a TCP port, 1 .. 65535")
+        if self.router_kind == "zenohd" and self.rest_port == self.router_port:
+            raise ValueError(f"--rest-port {self.rest_port}: the router already listens there (--router-port)")
         return self
+
+    @property
+    def project(self) -> str:
+        """The compose project name (``-p``): lowercase letters, digits, '-' and '_'."""
+        return f"fedcdl-{topology_slug(self.topology)}".replace("_", "-")
+
+    @property
+    def router_endpoint(self) -> str:
+        """The endpoint every fedcdl service connects to."""
+        host = "127.0.0.1" if self.network == "host" else ROUTER_SERVICE
+        return f"tcp/{host}:{self.router_port}"
+
+    @property
+    def listen_endpoint(self) -> str:
+        host = "127.0.0.1" if self.network == "host" else "0.0.0.0"
+        return f"tcp/{host}:{self.router_port}"
 
     @property
     def run_id(self) -> str:
@@ -89,22 +141,63 @@ class ComposeSpec:
     def run_dir(self) -> str:
         return f"{RUNS_MOUNT}/{self.run_id}"
 
-    def command_line(self) -> str:
+    def command_line(self, out: str | None = None) -> str:
         """The `fedcdl compose` invocation that generates this file (written into its header)."""
         words = ["fedcdl", "compose", "--topology", self.topology]
+        if self.config_file is not None:
+            words += ["--config", self.config_file]
+        sets = dict(_parse_set(word) for word in self.sets)
         for name, value in self.settings:
-            words += [FLAG_OF.get(name, "--" + name.replace("_", "-")), _number(value)]
-        for name in ("image_size", "data", "image", "router_image"):
+            if name not in sets:
+                words += [FLAG_OF.get(name, "--" + name.replace("_", "-")), _number(value)]
+        for word in self.sets:
+            words += ["--set", _shell_word(word)]
+        for name in ("image_size", "data", "image", "router_image", "router_kind", "network", "router_port",
+                     "rest_port"):
             value = getattr(self, name)
             if value is not None and value != getattr(ComposeSpec(self.topology), name):
                 words += [f"--{name.replace('_', '-')}", str(value)]
+        if out is not None:
+            words += ["--out", out]
         return " ".join(words)
+
+    def carried_settings(self) -> list[tuple[str, Any]]:
+        """Every setting of the run that differs from the defaults and no `fedcdl prepare` flag
+        of the file's init command carries: (``section.key`` or run key, value), sorted."""
+        flagged = {name for name, _ in PREPARE_FLAGS} | {"deadline_s"}   # field names are unique across sections
+        default, config = _flat(RunConfig().to_dict()), _flat(self.config.to_dict())
+        return sorted((key, value) for key, value in config.items() if value != default.get(key)
+                      and key.rsplit(".", 1)[-1] not in flagged and key not in NOT_CARRIED)
 
 
 def _number(value: Any) -> str:
     if isinstance(value, float):
         return str(int(value)) if value.is_integer() else repr(value)
     return str(value)
+
+
+def _flat(sections: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """RunConfig.to_dict() as one mapping: run keys bare, the others ``section.key``."""
+    return {(key if section == "run" else f"{section}.{key}"): value
+            for section, values in sections.items() for key, value in values.items()}
+
+
+def toml_value(value: Any) -> str:
+    """``value`` as the TOML literal `--set KEY=VALUE` reads back to the same value."""
+    import tomli_w
+
+    return tomli_w.dumps({"v": list(value) if isinstance(value, tuple) else value}).split("=", 1)[1].strip()
+
+
+def _parse_set(word: str) -> tuple[str, str]:
+    key, _, value = word.partition("=")
+    return key.strip(), value
+
+
+def _shell_word(word: str) -> str:
+    import shlex
+
+    return shlex.quote(word)
 
 
 def silo_count(topology: str) -> int:
@@ -122,7 +215,9 @@ def prepare_command(spec: ComposeSpec) -> list[str]:
     for name, flag in PREPARE_FLAGS:
         command += [flag, _number(config.get(name))]
     command += ["--image-size", str(spec.image_size or DEFAULT_IMAGE_SIZE), "--deadline", _number(config.bus.deadline_s),
-                "--router", ROUTER_ENDPOINT, "--run-id", spec.run_id, "--out", spec.run_dir, "--overwrite"]
+                "--router", spec.router_endpoint, "--run-id", spec.run_id, "--out", spec.run_dir, "--overwrite"]
+    for key, value in spec.carried_settings():
+        command += ["--set", f"{key}={toml_value(value)}"]
     if spec.data is not None:
         command[1:1] = ["--data", DATA_MOUNT]
     return command
@@ -137,6 +232,8 @@ def _fedcdl_service(spec: ComposeSpec, command: list[str], healthy_file: str | N
                     after_init: bool) -> dict[str, Any]:
     """A service running the fedcdl image; ``after_init``: a Zenoh process of the run."""
     service: dict[str, Any] = {"image": spec.image, "pull_policy": "never", "command": command}
+    if spec.network == "host":
+        service["network_mode"] = "host"
     depends: dict[str, Any] = {ROUTER_SERVICE: {"condition": "service_healthy"}}
     if after_init:
         depends["init"] = {"condition": "service_completed_successfully"}
@@ -158,54 +255,79 @@ def compose_file(spec: ComposeSpec) -> dict[str, Any]:
     """The compose document of ``spec``: services in start order, then the named volumes."""
     spec.validate()
     silos = silo_count(spec.topology)
-    router = {
-        "image": spec.router_image,
-        "init": True,
-        "command": ["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--no-multicast-scouting",
-                    "--rest-http-port", str(ROUTER_REST_PORT)],
-        "healthcheck": {"test": ["CMD-SHELL",
-                                 f"wget -q -O /dev/null http://127.0.0.1:{ROUTER_REST_PORT}/@/local/router || exit 1"],
-                        "interval": "2s", "timeout": "2s", "retries": 30, "start_period": "2s"},
-        "restart": "unless-stopped",
-    }
+    services: dict[str, Any] = {ROUTER_SERVICE: router_service(spec)}
     init = _fedcdl_service(spec, prepare_command(spec), None, after_init=False)
     init = {"build": ".", **init}
     del init["pull_policy"]  # this service builds the image the others use
-    services: dict[str, Any] = {ROUTER_SERVICE: router, "init": init}
+    services["init"] = init
     services["coordinator"] = _fedcdl_service(
         spec, ["coordinator", "--run-dir", spec.run_dir], f"{spec.run_dir}/records/coordinator.jsonl", True)
     for i in range(silos):
         services[f"silo-{i}"] = _fedcdl_service(
             spec, ["silo", "--run-dir", spec.run_dir, "--id", str(i)],
             f"{spec.run_dir}/records/silo-{i}.jsonl", True)
-    document: dict[str, Any] = {"name": f"fedcdl-{topology_slug(spec.topology)}".replace("_", "-"),
-                                "services": services}
+    document: dict[str, Any] = {"services": services}
     document["volumes"] = {"runs": {}} if spec.data is not None else {"runs": {}, "data": {}}
     return document
 
 
-def header(spec: ComposeSpec) -> str:
+def router_service(spec: ComposeSpec) -> dict[str, Any]:
+    """zenohd from its image (REST plugin for the healthcheck), or `fedcdl router` from the
+    fedcdl image (healthy once its port accepts); multicast scouting off either way."""
+    service: dict[str, Any]
+    if spec.router_kind == "fedcdl":
+        probe = f"import socket; socket.create_connection(('127.0.0.1', {spec.router_port}), 2).close()"
+        service = {"image": spec.image, "pull_policy": "never", "init": True,
+                   "command": ["router", "--listen", spec.listen_endpoint],
+                   "healthcheck": {"test": ["CMD", "python3", "-c", probe],
+                                   "interval": "2s", "timeout": "3s", "retries": 30, "start_period": "2s"}}
+    else:
+        service = {"image": spec.router_image, "init": True,
+                   "command": ["--listen", spec.listen_endpoint, "--no-multicast-scouting",
+                               "--rest-http-port", str(spec.rest_port)],
+                   "healthcheck": {"test": ["CMD-SHELL", f"wget -q -O /dev/null "
+                                            f"http://127.0.0.1:{spec.rest_port}/@/local/router || exit 1"],
+                                   "interval": "2s", "timeout": "2s", "retries": 30, "start_period": "2s"}}
+    if spec.network == "host":
+        service["network_mode"] = "host"
+    service["restart"] = "unless-stopped"
+    return service
+
+
+DEFAULT_FILE = "docker-compose.yml"   # what Compose reads without -f
+
+
+def header(spec: ComposeSpec, out: str | None = None) -> str:
+    """The file's comment block: the file's name, the command that wrote it, what it runs and how."""
     silos, config = silo_count(spec.topology), spec.config
+    name = Path(out).name if out is not None else None
     what = f"{config.mode.upper()} {config.algo} on {spec.topology} ({silos} silos"
     what += f", {config.overlay} overlay)" if config.mode == "dfl" else ", star)"
+    where = ("the host's network, loopback only" if spec.network == "host" else "the project's network")
+    router = "`fedcdl router`" if spec.router_kind == "fedcdl" else "a Zenoh router (zenohd)"
+    compose = f"docker compose -p {spec.project}" + (f" -f {name}" if name not in (None, DEFAULT_FILE) else "")
+    target = name or "FILE"
     return "\n".join([
-        f"# Generated by `{spec.command_line()}`;",
-        "# regenerate it rather than editing it (a test compares the committed file with the generator).",
-        f"# {what}, {config.rounds} rounds: a Zenoh router, `init` (fedcdl prepare), the coordinator",
-        f"# and {silos} silo services, all Zenoh clients of {ROUTER_ENDPOINT}.",
+        f"# {target}: written by `{spec.command_line(name)}`.",
+        "# Edit it freely (`fedcdl compose --run-local` and Compose read any valid file), or change the",
+        "# command and run it again, which replaces the file and any edits.",
+        f"# {what}, {config.rounds} rounds: {router}, `init` (fedcdl prepare), the coordinator",
+        f"# and {silos} silo services, all Zenoh clients of {spec.router_endpoint} on {where}.",
         "#",
-        "#   docker compose build",
-        "#   docker compose up -d && docker compose wait coordinator",
-        f"#   docker compose cp coordinator:{spec.run_dir} ./runs/    # the run directory",
-        "#   docker compose down",
+        f"#   {compose} build",
+        f"#   {compose} up -d && {compose} wait coordinator",
+        f"#   {compose} cp coordinator:{spec.run_dir} ./runs/    # the run directory",
+        f"#   {compose} down -v",
         "#",
-        "# Without Docker: fedcdl compose --run-local docker-compose.yml",
+        "# Compose v1 (docker-compose 1.29): the same with `docker-compose`, then `docker wait` and",
+        "# `docker cp` on the coordinator's container (`docker-compose ps -q coordinator`).",
+        f"# Without Docker: fedcdl compose --run-local {target}",
     ])
 
 
-def render(spec: ComposeSpec) -> str:
-    """The whole file, byte for byte what `fedcdl compose` writes."""
-    return header(spec) + "\n" + to_yaml(compose_file(spec))
+def render(spec: ComposeSpec, out: str | None = None) -> str:
+    """The whole file, byte for byte what `fedcdl compose [--out out]` writes."""
+    return header(spec, out) + "\n" + to_yaml(compose_file(spec))
 
 
 # ------------------------------------------------------------------------------------ YAML
@@ -503,6 +625,8 @@ def validate_compose(document: dict[str, Any]) -> list[str]:
             problems.append(f"service {name!r}: healthcheck test must start with CMD or CMD-SHELL")
         if service.get("restart") not in (None, "no", "always", "on-failure", "unless-stopped"):
             problems.append(f"service {name!r}: bad restart policy {service.get('restart')!r}")
+        if service.get("network_mode") == "host" and (service.get("ports") or service.get("networks")):
+            problems.append(f"service {name!r}: network_mode host takes neither ports nor networks")
     # depends_on must not loop
     state: dict[str, int] = {}
 

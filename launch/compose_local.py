@@ -91,8 +91,13 @@ class LocalService:
 
 
 def is_router_service(service: dict[str, Any]) -> bool:
+    """zenohd (its image or entrypoint), or `fedcdl router` from the fedcdl image."""
     image = str(service.get("image", ""))
-    return image.split(":", 1)[0].endswith("eclipse/zenoh") or "zenohd" in str(service.get("entrypoint", ""))
+    if image.split(":", 1)[0].endswith("eclipse/zenoh") or "zenohd" in str(service.get("entrypoint", "")):
+        return True
+    entrypoint = _as_argv(service.get("entrypoint"))
+    command = _as_argv(service.get("command"))
+    return entrypoint in ([], ["fedcdl"]) and command[:1] == ["router"]
 
 
 def _as_argv(value: Any) -> list[str]:
@@ -121,14 +126,17 @@ class PathRewriter:
 
     def __init__(self, mounts: dict[str, Path], endpoints: dict[str, str]) -> None:
         self.endpoints = endpoints
+        # one pass, whole endpoints only (tcp/127.0.0.1:7447 is not a prefix of ...:74470)
+        self._endpoint = re.compile("(?:" + "|".join(re.escape(e) for e in sorted(endpoints, key=len, reverse=True))
+                                    + r")(?!\d)") if endpoints else None
         targets = sorted(mounts, key=len, reverse=True)
         self.mounts = mounts
         self._pattern = re.compile(r"(?<![\w./-])(" + "|".join(re.escape(t) for t in targets) + r")(?=$|[/\s'\":;,])") \
             if targets else None
 
     def __call__(self, text: str) -> str:
-        for container, local in self.endpoints.items():
-            text = text.replace(container, local)
+        if self._endpoint is not None:
+            text = self._endpoint.sub(lambda m: self.endpoints[m.group(0)], text)
         if self._pattern is not None:
             text = self._pattern.sub(lambda m: str(self.mounts[m.group(1)]), text)
         return text
@@ -170,9 +178,14 @@ def plan_local(document: dict[str, Any], compose_dir: Path, workdir: Path,
     endpoints: dict[str, str] = {}
     for name, port in ports.items():
         command = _as_argv(services[name].get("command"))
-        container_ports = {int(m.group(1)) for m in re.finditer(r"tcp/[^:\s]+:(\d+)", " ".join(command))}
-        for container_port in container_ports or {compose_spec.ROUTER_PORT}:
+        listens = [(m.group(1), int(m.group(2))) for flag, word in zip(command, command[1:])
+                   if flag in ("-l", "--listen") for m in [re.fullmatch(r"tcp/([^:\s]+):(\d+)", word)] if m]
+        for host, container_port in listens or [("0.0.0.0", compose_spec.ROUTER_PORT)]:
             endpoints[f"tcp/{name}:{container_port}"] = f"tcp/127.0.0.1:{port}"
+            if services[name].get("network_mode") == "host" or host in ("127.0.0.1", "localhost"):
+                # a host-network file's clients name the router by loopback address
+                endpoints[f"tcp/127.0.0.1:{container_port}"] = f"tcp/127.0.0.1:{port}"
+                endpoints[f"tcp/localhost:{container_port}"] = f"tcp/127.0.0.1:{port}"
     python = list(FEDCDL)
     plan = []
     for name, service in services.items():

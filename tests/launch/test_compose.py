@@ -106,7 +106,9 @@ def test_a_random_or_file_topology_gets_a_project_name_and_run_id_compose_accept
     assert new_run_id(RunConfig(topology="/srv/nets/Campus.gml", seed=3)).startswith("dfl-cdl-dronet-campus-s3-")
     spec = compose.ComposeSpec(topology="random:3", settings=(("overlay", "ring"),))
     document = compose.compose_file(spec)
-    assert document["name"] == "fedcdl-random-3" and spec.run_id == "dfl-cdl-dronet-random-3-ring-s0"
+    # no top-level name: (Compose v1.29 rejects it); the header's commands pass the project as -p
+    assert "name" not in document and spec.project == "fedcdl-random-3"
+    assert "-p fedcdl-random-3" in compose.header(spec) and spec.run_id == "dfl-cdl-dronet-random-3-ring-s0"
     assert sorted(n for n in document["services"] if n.startswith("silo-")) == ["silo-0", "silo-1", "silo-2"]
     assert compose.validate_compose(document) == []
 
@@ -126,7 +128,9 @@ def test_sfl_and_a_host_data_folder():
 
 def test_committed_file_is_what_the_generator_writes(tmp_path):
     committed = (REPO / "docker-compose.yml").read_bytes()
-    assert committed == compose.render(GAIA).encode()
+    assert committed == compose.render(GAIA, "docker-compose.yml").encode()
+    assert committed.startswith(b"# docker-compose.yml: written by `fedcdl compose --topology gaia --overlay ring "
+                                b"--out docker-compose.yml`")
     out = tmp_path / "docker-compose.yml"
     result = CliRunner().invoke(app, ["compose", "--topology", "gaia", "--overlay", "ring", "--out", str(out)])
     assert result.exit_code == 0, result.output
@@ -141,6 +145,81 @@ def test_yaml_reads_back_as_the_document(spec):
     import yaml  # a test dependency (pyproject's `test` extra): Docker Compose's own reading
 
     assert yaml.safe_load(text) == compose.compose_file(spec)
+
+
+def test_the_header_names_the_file_written_and_its_project(tmp_path):
+    out = tmp_path / "exodus.yml"
+    result = CliRunner().invoke(app, ["compose", "--topology", "exodus", "--overlay", "mst", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    text = out.read_text()
+    first = text.splitlines()[0]
+    assert first == "# exodus.yml: written by `fedcdl compose --topology exodus --overlay mst --out exodus.yml`."
+    assert "docker compose -p fedcdl-exodus -f exodus.yml up -d" in text
+    assert "fedcdl compose --run-local exodus.yml" in text and "docker-compose.yml" not in text
+    assert "-p fedcdl-exodus" in result.output
+
+
+def test_host_network_file_keeps_every_endpoint_on_loopback():
+    spec = compose.ComposeSpec(topology="random:3", settings=(("overlay", "ring"),), network="host",
+                               router_kind="fedcdl", router_port=17447)
+    document = compose.compose_file(spec)
+    services = document["services"]
+    assert compose.validate_compose(document) == []
+    assert all(service["network_mode"] == "host" for service in services.values())
+    router = services["router"]
+    # the project's own router: the fedcdl image, listening on loopback only
+    assert router["image"] == compose.FEDCDL_IMAGE and router["pull_policy"] == "never"
+    assert router["command"] == ["router", "--listen", "tcp/127.0.0.1:17447"]
+    assert router["healthcheck"]["test"][:2] == ["CMD", "python3"] and "17447" in router["healthcheck"]["test"][3]
+    assert option_value(services["init"]["command"], "--router") == "tcp/127.0.0.1:17447"
+    text = compose.render(spec)
+    assert "0.0.0.0" not in text and "tcp/router:" not in text
+    zenohd = compose.compose_file(compose.ComposeSpec(topology="random:3", network="host", router_port=17447,
+                                                      rest_port=17448))["services"]["router"]
+    assert zenohd["command"] == ["--listen", "tcp/127.0.0.1:17447", "--no-multicast-scouting",
+                                 "--rest-http-port", "17448"]
+    for bad in (dict(network="overlay"), dict(router_kind="mosquitto"), dict(router_port=0),
+                dict(router_port=8000, rest_port=8000)):
+        with pytest.raises(ValueError):
+            compose.compose_file(compose.ComposeSpec(topology="random:3", **bad))
+
+
+def test_config_and_set_reach_the_run_the_file_prepares(tmp_path):
+    """`compose --config FILE --set K=V` as `run` takes them: the init command carries every
+    setting that is not a default, so `fedcdl prepare` in the container writes the same run."""
+    base = RunConfig().with_overrides(topology="random:3", rounds=4, lr=0.003, weight_decay=0.0,
+                                      **{"bus.lease_ms": 1500, "bus.mac": "blake3"})
+    config_file = base.save(tmp_path / "mine.toml")
+    out = tmp_path / "mine.yml"
+    result = CliRunner().invoke(app, ["compose", "--config", str(config_file), "--set", "train.lr=0.002",
+                                      "--set", "eval_frames=64", "--batch-size", "8", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    text = out.read_text()
+    assert text.splitlines()[0] == (f"# mine.yml: written by `fedcdl compose --topology random:3 --config "
+                                    f"{config_file} --batch-size 8 --set train.lr=0.002 --set eval_frames=64 "
+                                    f"--out mine.yml`.")
+    init = compose.parse_yaml(text)["services"]["init"]["command"]
+    assert option_value(init, "--topology") == "random:3" and option_value(init, "--rounds") == "4"
+    sets = [word for flag, word in zip(init, init[1:]) if flag == "--set"]
+    assert sets == ["bus.lease_ms=1500", "bus.mac=\"blake3\"", "eval_frames=64", "train.lr=0.002",
+                    "train.weight_decay=0.0"]
+    # the container's `fedcdl prepare`, run here on the file's own arguments
+    run_dir = tmp_path / "prepared"
+    prepare = set_option(set_option(init, "--out", str(run_dir)), "--image-size", "16")
+    result = CliRunner().invoke(app, prepare + ["--data", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    prepared = RunConfig.load(run_dir / "config.toml")
+    wanted = base.with_overrides(lr=0.002, eval_frames=64, batch_size=8)
+    assert (prepared.rounds, prepared.train.lr, prepared.train.weight_decay, prepared.eval_frames) == (4, 0.002, 0.0, 64)
+    assert (prepared.bus.lease_ms, prepared.bus.mac, prepared.train.batch_size) == (1500, "blake3", 8)
+    same = {k: v for k, v in compose._flat(prepared.to_dict()).items() if k not in compose.NOT_CARRIED}
+    assert same == {k: v for k, v in compose._flat(wanted.to_dict()).items() if k not in compose.NOT_CARRIED}
+    # bad input: one line, exit 2, nothing written
+    for args in (["--config", str(tmp_path / "none.toml")], ["--topology", "gaia", "--set", "nokey"],
+                 ["--topology", "gaia", "--set", "train.nosuch=1"]):
+        bad = tmp_path / "bad.yml"
+        result = CliRunner().invoke(app, ["compose", *args, "--out", str(bad)])
+        assert result.exit_code == 2 and not bad.exists(), (args, result.output)
 
 
 def test_yaml_scalars_that_need_quotes_are_quoted():
@@ -217,7 +296,7 @@ def test_run_local_plan_rewrites_container_paths_and_the_router(tmp_path):
     router = plan["router"]
     assert router.argv[-3:] == ["router", "--listen", f"tcp/127.0.0.1:{router.router_port}"]
     init = plan["init"].argv
-    assert init[:3] == [sys.executable, "-m", "cli"] and init[3] == "prepare"
+    assert init[:3] == [sys.executable, "-m", "fedcdl"] and init[3] == "prepare"
     assert option_value(init, "--router") == f"tcp/127.0.0.1:{router.router_port}"
     assert option_value(init, "--out") == str(tmp_path / "runs" / "dfl-cdl-dronet-gaia-ring-s0")
     assert option_value(init, "--rounds") == "2" and option_value(init, "--data") == "/local/tiny"
@@ -226,6 +305,15 @@ def test_run_local_plan_rewrites_container_paths_and_the_router(tmp_path):
     assert silo.argv[3:] == ["silo", "--run-dir", str(tmp_path / "runs" / "dfl-cdl-dronet-gaia-ring-s0"), "--id", "3"]
     assert silo.health == ["test", "-f", str(tmp_path / "runs" / "dfl-cdl-dronet-gaia-ring-s0" / "records" / "silo-3.jsonl")]
     assert silo.depends == {"router": "service_healthy", "init": "service_completed_successfully"}
+
+
+def test_run_local_plan_of_a_host_network_file_moves_the_router_to_a_free_port(tmp_path):
+    spec = compose.ComposeSpec(topology="random:3", network="host", router_kind="fedcdl", router_port=7447)
+    plan = {s.name: s for s in plan_local(compose.compose_file(spec), REPO, tmp_path)}
+    router = plan["router"]
+    assert router.router_port is not None and router.router_port != 7447
+    assert router.argv[-3:] == ["router", "--listen", f"tcp/127.0.0.1:{router.router_port}"]
+    assert option_value(plan["init"].argv, "--router") == f"tcp/127.0.0.1:{router.router_port}"
 
 
 # ------------------------------------------------------------------------ a real run-local
@@ -246,12 +334,14 @@ def test_run_local_of_a_generated_file_matches_the_in_memory_run(triangle, tmp_p
     from fedcdl.runtime.rundir import RunDir
 
     _, data = triangle
-    spec = compose.ComposeSpec(topology="random:3", settings=(("overlay", "ring"),))
+    # the file the container test runs: host network, the project's own router, on loopback
+    spec = compose.ComposeSpec(topology="random:3", settings=(("overlay", "ring"),), network="host",
+                               router_kind="fedcdl")
     path = tmp_path / "docker-compose.yml"
     path.write_text(compose.render(spec))
     started = time.monotonic()
     workdir = tmp_path / "local"
-    command = [sys.executable, "-m", "cli", "compose", "--run-local", str(path),
+    command = [sys.executable, "-m", "fedcdl", "compose", "--run-local", str(path),
                "--rounds", "2", "--batch-size", "8", "--data", str(data), "--deadline", "30",
                "--workdir", str(workdir), "--timeout", "150"]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
