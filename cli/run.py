@@ -138,13 +138,13 @@ def run(
 def execute_and_report(settings, out: Path | None, force: bool = False, log: str = "none") -> int:
     """Run ``settings`` with a progress bar and print the results table; the exit status.
     ``log``: a tracker (runtime/tracking.py) written from the run directory once the run ends."""
-    from fedcdl.launch.runner import claim_run_dir, execute
+    from fedcdl.launch.runner import execute, new_run_dir
 
-    layout = claim_run_dir(out or Path("runs") / settings.run_id, force, say=console.print)
     where = "" if settings.mode == "cll" or settings.bus.kind == "memory" else \
         f" over Zenoh ({settings.silos + 1} processes)"
     label = f"{settings.mode.upper()} {settings.algo} {settings.topology}{where}"
-    with RoundProgress(settings.rounds, label) as progress:
+    with new_run_dir(out or Path("runs") / settings.run_id, force, say=console.print) as layout, \
+            RoundProgress(settings.rounds, label) as progress:
         code, summary = execute(settings, layout, progress, say=console.print)
     if summary:
         print_summary(summary, layout.root)

@@ -222,7 +222,8 @@ class Children:
 
         threading.Thread(target=read, name="forkserver-reader", daemon=True).start()
         if not started.wait(timeout_s) or len(forked) != expected:
-            raise RuntimeError(f"the fork server started {len(forked)} of {expected} processes (log {log_path})")
+            raise RuntimeError(f"the fork server started {len(forked)} of {expected} processes"
+                               f"{start_failure(log_path)} (log {log_path})")
 
     def pids(self) -> dict[str, int]:
         return {name: proc.pid for name, proc in self.procs.items()}
@@ -417,6 +418,13 @@ class Watchdog:
 def _failure_facts(failed: dict[str, int], hung: set[str]) -> dict[str, dict[str, Any]]:
     """records/failures.json: who exited non-zero, with the exit status and what it means."""
     return {name: {"exit": rc, "why": "hung" if name in hung else exit_reason(rc)} for name, rc in sorted(failed.items())}
+
+
+def start_failure(log_path: Path) -> str:
+    """Why a start failed, as the log's last line says it (a traceback ends in its error), for
+    the console: ``": ValueError: ..."``, or "" when the log says nothing."""
+    tail = _log_tail(log_path, lines=1)
+    return f": {tail[0].strip()}" if tail else ""
 
 
 def _log_tail(path: Path, lines: int = 6) -> list[str]:
