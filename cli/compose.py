@@ -48,7 +48,7 @@ def prepare(
     data: Optional[Path] = typer.Option(None, help="dataset cache [default: the built-in synthetic set, "
                                                    "generated into $FEDCDL_CACHE]"),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE; repeatable [default: none]"),
-    config: Optional[Path] = typer.Option(None, help="start from this config.toml; flags given change it"),
+    config: Optional[Path] = typer.Option(None, help="start from this config.toml; flags given change it [default: the defaults]"),
     out: Path = typer.Option(..., "--out", help="the run directory to write"),
     router: list[str] = typer.Option(..., "--router", help="router endpoint the processes connect to, "
                                                            "e.g. tcp/router:7447 (repeatable)"),
@@ -109,9 +109,9 @@ def compose(
     router_port: int = typer.Option(7447, help="port the router listens on (on the host with --network host)"),
     rest_port: int = typer.Option(8000, help="zenohd's REST port, read by its healthcheck"),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="any setting, KEY=VALUE (e.g. "
-                                                                 "train.weight_decay=0.0); repeatable"),
+                                                                 "train.weight_decay=0.0); repeatable [default: none]"),
     config: Optional[Path] = typer.Option(None, help="start from this config.toml: its values are kept, only the "
-                                                     "flags and --set given change them"),
+                                                     "flags and --set given change them [default: the defaults]"),
     out: Optional[Path] = typer.Option(None, help="compose file to write [default: standard output]"),
     run_local: Optional[Path] = typer.Option(None, help="run this compose file's services as local processes [default: none]"),
     workdir: Optional[Path] = typer.Option(None, help="--run-local: folder for the volumes [default: a new temp dir]"),
