@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Literal, Optional
 
@@ -49,23 +49,54 @@ def one_line_errors(code: int = 2) -> Iterator[None]:
 SETTING_OF_FLAG = {
     "mode": "mode", "algo": "algo", "model": "model", "topology": "topology", "overlay": "overlay",
     "rounds": "rounds", "local_steps": "local_steps", "seed": "seed", "bus": "bus.kind", "data": "data",
-    "batch_size": "batch_size", "lr": "lr", "beta": "beta", "beta_schedule": "beta_schedule", "mu": "fedprox_mu",
+    "batch_size": "batch_size", "lr": "lr",
     "eval_every": "eval_every", "eval_frames": "eval_frames", "deadline": "deadline_s", "codec": "codec",
     "zenoh_mode": "zenoh_mode", "router": "routers", "emulate_wan": "emulate_wan",
     "matcha_budget": "matcha_budget", "checkpoint_every": "checkpoint_every",
     "precision": "precision", "memory_format": "memory_format", "input_norm": "input_norm",
     "conv_init": "conv_init", "head_init": "head_init", "conv_padding": "conv_padding", "label_step": "label_step",
 }
-# CDL's readings and MOON (flag name = setting name)
-SETTING_OF_FLAG.update({name: name for name in (
-    "cdl_on", "cdl_divergence", "cdl_temperature", "cdl_projection_dim", "cdl_weight", "cdl_lambda", "cdl_sub",
-    "cdl_sub_init", "cdl_target_mode", "moon_mu", "moon_tau")})
 
 
 def default_of(key: str) -> Any:
     from fedcdl.runtime.settings import RunConfig
 
-    return RunConfig().get(SETTING_OF_FLAG.get(key, key))
+    key = SETTING_OF_FLAG.get(key, key)
+    if key.startswith("method."):
+        from fedcdl.learn.method import default_of as method_default
+
+        return method_default(key)
+    return RunConfig().get(key)
+
+
+def with_method_flags(command: Callable[..., Any], panel: str | None = None) -> Callable[..., Any]:
+    """``command`` with every registered method's flags (learn/method.py: a settings field with a
+    ``flag``) as options in ``panel``; their given values reach it as ``methods``, settings key
+    -> value. A method added to the registry (or a plug-in) brings its flags here."""
+    import functools
+    import inspect
+    from typing import Optional
+
+    from fedcdl.learn.method import method_flags
+
+    flags = {f.flag.replace("-", "_"): f for f in method_flags()}
+    signature = inspect.signature(command)
+    params = [p for p in signature.parameters.values() if p.name != "methods"]
+    for name, flag in flags.items():
+        option = typer.Option(None, f"--{flag.flag}", help=setting_help(flag.key, flag.help), rich_help_panel=panel)
+        kind = Literal[flag.choices] if flag.choices else flag.kind
+        params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option,
+                                        annotation=Optional[kind]))
+
+    @functools.wraps(command)
+    def wrapper(**given: Any) -> Any:
+        methods = {flags[name].key: given.pop(name) for name in flags if given.get(name) is not None}
+        for name in flags:
+            given.pop(name, None)
+        return command(**given, methods=methods)
+
+    wrapper.__signature__ = signature.replace(parameters=params)  # type: ignore[attr-defined]
+    return wrapper
 
 
 def shown(value: Any) -> str:
@@ -125,7 +156,9 @@ def registry_names(name: str) -> tuple[tuple[str, ...], dict[str, str]]:
         return OVERLAYS, OVERLAY_ALIASES
     from fedcdl.learn import catalog
 
-    names = {"algo": tuple(catalog.OBJECTIVES), "model": catalog.MODELS, "codec": catalog.UPDATE_CODECS}
+    from fedcdl.learn.method import methods
+
+    names = {"algo": tuple(methods()), "model": catalog.MODELS, "codec": catalog.UPDATE_CODECS}
     return names[name], {}
 
 

@@ -20,6 +20,7 @@ from typing import Optional
 import typer
 
 from fedcdl.cli.common import console, errors, fail, given_settings, one_line_errors, print_summary, run_settings, setting_help
+from fedcdl.learn.method import names_line
 
 
 def clear_run_outputs(root: Path) -> None:
@@ -36,7 +37,7 @@ def clear_run_outputs(root: Path) -> None:
 
 def prepare(
     mode: Optional[str] = typer.Option(None, help=setting_help("mode", "sfl | dfl")),
-    algo: Optional[str] = typer.Option(None, help=setting_help("algo", "plain | fedprox | cdl")),
+    algo: Optional[str] = typer.Option(None, help=setting_help("algo", f"method: {names_line()}")),
     model: Optional[str] = typer.Option(None, help=setting_help("model", "backbone")),
     topology: Optional[str] = typer.Option(None, help=setting_help("topology", "underlay network")),
     overlay: Optional[str] = typer.Option(None, help=setting_help("overlay", "DFL overlay")),
@@ -85,7 +86,7 @@ def compose(
     topology: Optional[str] = typer.Option(None, help="underlay network: gaia, amazon_us (nws), exodus, ... [default: none: required unless --run-local]"),
     overlay: Optional[str] = typer.Option(None, help=setting_help("overlay", "DFL overlay")),
     mode: Optional[str] = typer.Option(None, help=setting_help("mode", "sfl | dfl")),
-    algo: Optional[str] = typer.Option(None, help=setting_help("algo", "plain | fedprox | cdl")),
+    algo: Optional[str] = typer.Option(None, help=setting_help("algo", f"method: {names_line()}")),
     model: Optional[str] = typer.Option(None, help=setting_help("model", "backbone")),
     rounds: Optional[int] = typer.Option(None, min=1, help=setting_help("rounds", "rounds; with --run-local: "
                                                                                   "override the file's")),

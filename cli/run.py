@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 
 from fedcdl.cli.common import (RoundProgress, console, given_settings, one_line_errors, print_summary, registry_option,
-                               run_settings, setting_choices, setting_option, with_default)
+                               run_settings, setting_choices, setting_option, with_default, with_method_flags)
 
 # the choices of the flags that have a fixed set of names: the registries' and the settings'
 Mode = setting_choices("mode")
@@ -16,13 +16,6 @@ InputNorm = setting_choices("input_norm")
 ConvInit = setting_choices("conv_init")
 HeadInit = setting_choices("head_init")
 ConvPadding = setting_choices("conv_padding")
-BetaSchedule = setting_choices("beta_schedule")
-CdlOn = setting_choices("cdl_on")
-CdlDivergence = setting_choices("cdl_divergence")
-CdlWeight = setting_choices("cdl_weight")
-CdlSub = setting_choices("cdl_sub")
-CdlSubInit = setting_choices("cdl_sub_init")
-CdlTargetMode = setting_choices("cdl_target_mode")
 Bus = setting_choices("bus")
 ZenohMode = setting_choices("zenoh_mode")
 Precision = setting_choices("precision")
@@ -78,32 +71,9 @@ def run(
     label_step: Optional[float] = setting_option("label_step", "round training labels to multiples of this; 0: off",
                                                  TRAINING),
     # method (docs/METHODS.md)
-    algo: Optional[str] = registry_option("algo", "local objective: scaffold runs in sfl, tracking in dfl", METHOD),
-    beta: Optional[float] = setting_option("beta", "CDL weight beta in [0, 1]", METHOD),
-    beta_schedule: Optional[BetaSchedule] = setting_option("beta_schedule", "CDL: beta over the rounds", METHOD),
-    mu: Optional[float] = setting_option("mu", "FedProx proximal mu", METHOD),
+    algo: Optional[str] = registry_option("algo", "method (docs/METHODS.md; each one's own flags follow)", METHOD),
     codec: Optional[str] = registry_option("codec", "SFL updates: raw | stc (STAR)", METHOD),
     matcha_budget: Optional[float] = setting_option("matcha_budget", "MATCHA budget", METHOD),
-    cdl_on: Optional[CdlOn] = setting_option(
-        "cdl_on", "CDL: where H applies: output | features (before the head) | projection (fixed random)", METHOD),
-    cdl_divergence: Optional[CdlDivergence] = setting_option(
-        "cdl_divergence", "CDL: H is bernoulli (KL of sigmoids) | gaussian (/2 sigma^2) | softmax (features)",
-        METHOD),
-    cdl_temperature: Optional[float] = setting_option(
-        "cdl_temperature", "CDL softmax: temperature T (the term is T^2-scaled)", METHOD),
-    cdl_projection_dim: Optional[int] = setting_option("cdl_projection_dim", "CDL projection: its width", METHOD,
-                                                       min=1),
-    cdl_weight: Optional[CdlWeight] = setting_option("cdl_weight", "CDL: the backbone term's weight: beta (Eq. 3) | one "
-                                               "(Eq. 10)", METHOD),
-    cdl_lambda: Optional[float] = setting_option("cdl_lambda", "CDL: overall weight of both CDL terms", METHOD),
-    cdl_sub: Optional[CdlSub] = setting_option(
-        "cdl_sub", "CDL sub-network: distilled (Eq. 11) | expert (L_lr + L_cd-) | snapshot (pre-mix copy)", METHOD),
-    cdl_sub_init: Optional[CdlSubInit] = setting_option(
-        "cdl_sub_init", "CDL sub-network start: after_round0 (backbone after round 0) | init (untrained)", METHOD),
-    cdl_target_mode: Optional[CdlTargetMode] = setting_option(
-        "cdl_target_mode", "CDL: the detached target in train | eval mode (no dropout)", METHOD),
-    moon_mu: Optional[float] = setting_option("moon_mu", "MOON: weight mu of l_con", METHOD),
-    moon_tau: Optional[float] = setting_option("moon_tau", "MOON: temperature tau", METHOD),
     # bus
     bus: Optional[Bus] = setting_option("bus", "zenoh: one OS process per silo | memory: one process, in lockstep",
                                         BUS),
@@ -121,19 +91,23 @@ def run(
         "precision", "fp32 | bf16: forward pass in bf16 autocast (weights, loss, Adam, wire stay fp32)", PERFORMANCE),
     memory_format: Optional[MemoryFormat] = setting_option(
         "memory_format", "layout of conv models and batches", PERFORMANCE),
+    methods: Optional[dict] = None,
 ) -> None:
     """Train one configuration and write its run directory."""
     flags = {k: v for k, v in locals().items()
-             if k not in ("set_", "config", "image_size", "out", "force", "resume", "log")}
+             if k not in ("set_", "config", "image_size", "out", "force", "resume", "log", "methods")}
     with one_line_errors():
         from fedcdl.runtime.tracking import require
 
         require(log)  # before anything is generated or created
         if resume is not None:
             raise typer.Exit(_resume(resume, log))
-        settings = run_settings(config, given_settings(flags, set_), image_size=image_size)
+        settings = run_settings(config, {**(methods or {}), **given_settings(flags, set_)}, image_size=image_size)
         raise typer.Exit(execute_and_report(settings, out, force, log))
 
+
+
+run = with_method_flags(run, METHOD)  # each method's own flags, from its settings (learn/method.py)
 
 def execute_and_report(settings, out: Path | None, force: bool = False, log: str = "none") -> int:
     """Run ``settings`` with a progress bar and print the results table; the exit status.

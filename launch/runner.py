@@ -116,7 +116,11 @@ def check_ports(config: RunConfig) -> None:
 
 def execute(config: RunConfig, run_dir: RunDir, progress: Progress | None = None,
             say: Say = print) -> tuple[int, dict[str, Any]]:
-    """Run ``config`` into ``run_dir`` (created) over the bus it names; (exit status, summary)."""
+    """Run ``config`` into ``run_dir`` (created) over the bus it names; (exit status, summary).
+    The saved config.toml spells out every setting of the run's method, defaults included."""
+    from fedcdl.learn.method import completed
+
+    config = completed(config)
     run_dir.create()
     config.save(run_dir.config)
     if config.mode == "cll":

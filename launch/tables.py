@@ -333,7 +333,10 @@ def stale_reason(run_dir: Path, wanted: RunConfig) -> str | None:
         saved = RunConfig.load(run_dir / "config.toml")
     except (OSError, ConfigError, ValueError) as err:
         return f"config.toml unreadable: {err}"
-    a, b = dataclasses.asdict(saved), dataclasses.asdict(wanted)
+    from fedcdl.learn.method import completed
+
+    own = [completed(c) for c in (saved, wanted)]  # the run's method, defaults spelled out; others' tables moot
+    a, b = (dataclasses.asdict(c.replace(method={c.algo: c.method.get(c.algo, {})})) for c in own)
     for side in (a, b):
         side.pop("bus", None)
         side.pop("run_id", None)
@@ -371,7 +374,7 @@ def paper_params_of(table: Table, row: Row) -> int | None:
         return None
     from fedcdl.learn.models import PAPER_PARAMS
 
-    from fedcdl.learn.objectives import objective_class
+    from fedcdl.learn.method import objective_class
 
     config = table.base(row)
     base = PAPER_PARAMS.get(config.model)

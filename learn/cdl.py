@@ -11,8 +11,8 @@ In round 0 both CDL terms are off; the sub-network then becomes a copy of the ba
 (``[train] cdl_sub_init``). The paper leaves f, the layer H applies to and beta's place
 open, so the other honest readings are options of the same loss (docs/METHODS.md):
 where H applies (:data:`CDL_ON`), what H is (:func:`divergence`), the weight on the
-backbone's term (:func:`cdl_weights`) and what the sub-network is (``cdl_sub``, in
-learn/objectives.py). :func:`cdl_terms` assembles any of them; :func:`cdl_losses` is the
+backbone's term (:func:`cdl_weights`) and what the sub-network is (``sub``, in
+learn/methods/cdl.py). :func:`cdl_terms` assembles any of them; :func:`cdl_losses` is the
 default reading on steering outputs.
 """
 
@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import torch
+from fedcdl.learn.method import torch  # imported on first use: the method registry reads this file without torch
 
 _EPS = 1e-6
 CDL_ON = ("output", "features", "projection")

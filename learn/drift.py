@@ -1,8 +1,8 @@
 """Methods against client drift that exchange extra state: SCAFFOLD (SFL) and gradient tracking (DFL).
 
 The arithmetic only, on named float32 numpy arrays or torch tensors; no transport, no roles.
-The local objectives that use it are :class:`learn.objectives.Scaffold` and
-:class:`learn.objectives.GradientTracking`; docs/METHODS.md writes out the equations.
+The local objectives that use it are learn/methods/scaffold.py and learn/methods/tracking.py,
+on :class:`DriftCorrected` (their shared local step); docs/METHODS.md writes out the equations.
 
 - SCAFFOLD (Karimireddy et al., "SCAFFOLD: Stochastic Controlled Averaging for Federated
   Learning", ICML 2020, Algorithm 1): each local step follows g - c_i + c; after K steps a
@@ -21,10 +21,13 @@ no control variate or tracker: they are not gradients; they travel and are avera
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
 from fedcdl.learn.aggregate import Robustness, clipped, coordinatewise, weighted_sum
+from fedcdl.learn.method import torch
+from fedcdl.learn.methods.plain import Plain
 
 State = Mapping[str, np.ndarray]
 CONTROL = "control"   # SCAFFOLD: delta c_i upstream, c downstream
@@ -96,3 +99,59 @@ class ScaffoldServer:
             raise ValueError("checkpoint: SCAFFOLD's server control variate does not match this run's model")
         self.control = {name: np.array(arrays[name], dtype=np.float32, copy=True) for name in self.control}
 
+
+class DriftCorrected(Plain):
+    """Local steps on g + correction (correction frozen over the round), and the round's local
+    gradient estimate: the mean raw gradient of the K steps. With ``[train] optimizer = "sgd"``
+    it is the paper's (x - y) / (K lr) - correction, which equals that mean for plain SGD; with
+    Adam the weights moved by Adam's normalised steps, so the mean of the raw gradients is taken
+    directly (what (x - y) / (K lr) - correction would be under SGD)."""
+
+    def __init__(self, learner):
+        super().__init__(learner)
+        self.names = [name for name, _ in learner.backbone.named_parameters()]
+        self.zero = [torch.zeros_like(p, memory_format=torch.contiguous_format) for p in learner.backbone.parameters()]
+        self.correction = [z.clone() for z in self.zero]
+        self.start: list[torch.Tensor] = []
+        self.gradient_sum = [z.clone() for z in self.zero]
+        self.steps = 0  # local steps of this round so far (K)
+
+    def begin_round(self, learner, round_k):
+        self.correction = self.round_correction()
+        self.start = [p.detach().clone() for p in learner.backbone.parameters()]
+        self.gradient_sum = [z.clone() for z in self.zero]
+        self.steps = 0
+
+    def round_correction(self) -> list:
+        raise NotImplementedError
+
+    def correct_gradients(self, learner):
+        self.steps += 1
+        with torch.no_grad():
+            for p, correction, total in zip(learner.backbone.parameters(), self.correction, self.gradient_sum,
+                                            strict=True):
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                total.add_(p.grad)
+                p.grad.add_(correction)
+
+    def local_gradient_estimate(self, learner, steps: int) -> list:
+        if self.train_cfg.optimizer == "sgd":
+            return [local_gradient_estimate(x, p.detach(), c, steps, self.train_cfg.lr)
+                    for x, p, c in zip(self.start, learner.backbone.parameters(), self.correction, strict=True)]
+        return [total / steps for total in self.gradient_sum]
+
+    def _named(self, prefix: str, tensors: list[torch.Tensor]) -> dict[str, np.ndarray]:
+        return {f"{prefix}/{name}": np.array(t.detach().cpu().numpy(), dtype=np.float32, order="C", copy=True)
+                for name, t in zip(self.names, tensors, strict=True)}
+
+    def _tensors(self, prefix: str, arrays: Mapping[str, Any]) -> list:
+        return [torch.as_tensor(np.array(arrays[f"{prefix}/{name}"], dtype=np.float32, copy=True)).reshape(z.shape)
+                for name, z in zip(self.names, self.zero, strict=True)]
+
+
+def saved_state(tensors: Mapping[str, Any], name: str, algo: str) -> Any:
+    try:
+        return tensors[name]
+    except KeyError:
+        raise ValueError(f"checkpoint lacks the {algo} objective's state {name!r}") from None

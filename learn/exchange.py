@@ -1,6 +1,6 @@
 """Extra exchanged state in messages: what the roles do with an objective's extra tensors.
 
-An objective may exchange tensors beside the backbone (:attr:`learn.objectives.Objective.extra_state`:
+An objective may exchange tensors beside the backbone (:attr:`learn.method.Objective.extra_state`:
 SCAFFOLD's control variates, gradient tracking's tracker). They ride in the same signed
 message as the model, under their own names, so they are signed, checked for shape and
 finiteness, and counted in the message's bytes like every other tensor; a message that lacks
@@ -16,7 +16,7 @@ import numpy as np
 from torch import nn
 
 from fedcdl.learn.aggregate import Robustness
-from fedcdl.learn.objectives import objective_class
+from fedcdl.learn.method import objective_class
 
 State = Mapping[str, np.ndarray]
 Specs = dict[str, tuple[str, tuple[int, ...]]]

@@ -1,7 +1,7 @@
 """Local training of one silo: the model(s), the objective, the optimiser, the data sampler.
 
 A :class:`LocalLearner` knows nothing of processes or transports. It trains ``u`` local
-steps per round with the objective its run names (learn/objectives.py) and exposes the
+steps per round with the objective its run names (learn/methods/) and exposes the
 backbone as named numpy arrays (parameters and BN running statistics) for exchange and
 aggregation.
 
@@ -25,7 +25,7 @@ from torch import nn
 from fedcdl.runtime.settings import RunConfig, TrainConfig
 from fedcdl.learn import optim, precision
 from fedcdl.learn.models import Recipe, build_model
-from fedcdl.learn.objectives import Objective, objective_class
+from fedcdl.learn.method import Objective, objective_class, settings_of
 
 
 class SplitLike(Protocol):
@@ -173,7 +173,7 @@ class LocalLearner:
         self.sub_network = copy.deepcopy(self.backbone) if objective.siamese else None
         self.backbone_opt = self._optimiser(self.backbone)
         self.sub_opt = self._optimiser(self.sub_network) \
-            if self.sub_network is not None and objective.trains_sub_network(self.train_cfg) else None
+            if self.sub_network is not None and objective.trains_sub_network(settings_of(config, self.algo)) else None
         self.sampler = BatchSampler(self.samples, self.train_cfg.batch_size, (config.seed, silo_id, 17))
         gen = torch.Generator().manual_seed(int(np.random.SeedSequence([config.seed, silo_id, 29]).generate_state(1)[0]))
         self._rng_state = gen.get_state()

@@ -237,16 +237,10 @@ def plot_inputs_digest(coord_rows: list[dict], silo_rows: dict[int, list[dict]],
     drawn = {k: v for k, v in summary.items() if k not in ("processes", "status")}
     text = json.dumps([coord_rows, {str(k): v for k, v in silo_rows.items()}, drawn], sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
-# The [train] keys of each objective that has some, by name prefix ("cdl" also reads beta*).
-OBJECTIVE_KEY_PREFIXES = {"cdl": ("cdl_", "beta"), "fedprox": ("fedprox_",), "moon": ("moon_",)}
-
-
 def objective_settings(config: RunConfig) -> dict[str, Any]:
-    """The [train] settings of the run's objective (CDL's reading, MOON's mu and tau, ...), so
-    a summary says which reading it measured without its config.toml."""
-    prefixes = OBJECTIVE_KEY_PREFIXES.get(config.algo, (f"{config.algo}_",))
-    train = dataclasses.asdict(config.train)
-    return {name: value for name, value in train.items() if name.startswith(prefixes)}
+    """The run's ``[method.<algo>]`` settings (CDL's reading, MOON's mu and tau, ...; a launched
+    run's config spells out every one), so a summary says which reading it measured."""
+    return dict(config.method.get(config.algo, {}))
 
 
 def curve_rows(coord_rows: list[dict]) -> list[dict]:

@@ -5,7 +5,9 @@ writes it, ``fedcdl silo`` and ``fedcdl coordinator`` load it. The dataclass def
 are the only defaults of a run: command-line flags, experiment tables and compose files
 start from them (or from a config file) and change only what they were given, through
 :meth:`RunConfig.with_overrides`. Which algorithm, model and codec names exist is the
-catalog's business (``learn.catalog.check_methods``), not this file's.
+catalog's business (``learn.catalog.check_methods``), not this file's; so are a method's own
+settings: ``[method.<name>]`` tables are carried here as given and validated by the method's
+settings dataclass (learn/method.py).
 """
 
 from __future__ import annotations
@@ -42,11 +44,6 @@ class TrainConfig:
     weight_decay: float = 1e-5
     local_steps: int = 1
     regression_loss: str = "mse"
-    beta: float = 0.5
-    beta_schedule: str = "constant"
-    beta_final: float = 0.0
-    beta_rate: float = 0.97
-    fedprox_mu: float = 0.01
     codec: str = "raw"
     stc_sparsity: float = 0.0025
     aggregator: str = "mean"          # mean | median | trimmed_mean | clip (learn/aggregate.py): DFL mixing and SFL
@@ -61,29 +58,13 @@ class TrainConfig:
     head_init: str = "zero"           # zero: the untrained model predicts 0 | default: nn.Linear's own, the reference's (docs/REFERENCE.md section 6)
     conv_padding: str = "symmetric"   # symmetric | same: TensorFlow 'same' (odd pixel at the bottom/right)
     label_step: float = 0.0           # round training labels to multiples of this (aioz-ai/CDL: 0.01); 0: off
-    # CDL's readings (learn/cdl.py, docs/METHODS.md): the defaults are today's reading, except
-    # cdl_sub_init, where the default is the paper's "shares the same weights ... during the
-    # first communication round".
-    cdl_on: str = "output"            # where H applies: output (steering) | features | projection
-    cdl_divergence: str = "bernoulli"  # H: bernoulli (KL of sigmoids) | gaussian | softmax (features only)
-    cdl_temperature: float = 1.0      # softmax: T; the term is T^2 KL(softmax(t/T) || softmax(x/T))
-    cdl_projection_dim: int = 64      # projection: width of the fixed random projection of the features
-    cdl_weight: str = "beta"          # backbone term's weight: beta (Eq. 3) | one (Eq. 10); times cdl_lambda
-    cdl_lambda: float = 1.0           # overall weight of both CDL terms
-    cdl_sub: str = "distilled"        # distilled (Eq. 11) | expert (L_lr + L_cd-) | snapshot (pre-mix copy)
-    cdl_sub_init: str = "after_round0"  # after_round0: copy of the backbone after round 0 | init: untrained copy
-    cdl_target_mode: str = "train"    # the detached target's mode: train | eval (no dropout, BN running stats)
-    # MOON (Li et al., CVPR 2021): L_lr + moon_mu * l_con on the features before the head
-    moon_mu: float = 1.0              # the paper's mu for CIFAR-100 and Tiny-ImageNet (5 for CIFAR-10)
-    moon_tau: float = 0.5             # the paper's temperature
     # Methods against client drift (SCAFFOLD, gradient tracking: docs/METHODS.md)
     optimizer: str = "adam"           # adam (the paper's) | sgd: plain SGD, no momentum (SCAFFOLD's, DSGT's own)
 
     def validate(self) -> None:
         _positive(self, "batch_size", "local_steps", "lr")
-        _non_negative(self, "weight_decay", "fedprox_mu")
+        _non_negative(self, "weight_decay")
         _choice(self, "regression_loss", ("mse", "mae"))
-        _choice(self, "beta_schedule", ("constant", "linear", "exp"))
         _choice(self, "precision", PRECISIONS)
         _choice(self, "memory_format", MEMORY_FORMATS)
         _choice(self, "input_norm", ("unit", "reference"))
@@ -92,36 +73,25 @@ class TrainConfig:
         _choice(self, "conv_padding", ("symmetric", "same"))
         _non_negative(self, "label_step")
         _choice(self, "optimizer", OPTIMIZERS)
-        for name in ("beta", "beta_final"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ConfigError(f"[train] {name}: must lie in [0, 1], got {getattr(self, name)!r}")
-        if not 0.0 < self.beta_rate <= 1.0:
-            raise ConfigError(f"[train] beta_rate: must lie in (0, 1], got {self.beta_rate!r}")
         if not 0.0 <= self.trim_fraction < 0.5:
             raise ConfigError(f"[train] trim_fraction: must lie in [0, 0.5), got {self.trim_fraction!r}")
         _bounded(self, "clip_factor", 0.0, 1e6, low_open=True)
         _bounded(self, "clip_radius", 0.0, 1e12)
         if not 0.0 < self.stc_sparsity <= 1.0:
             raise ConfigError(f"[train] stc_sparsity: must lie in (0, 1], got {self.stc_sparsity!r}")
-        self._validate_readings()
 
-    def _validate_readings(self) -> None:
-        """CDL's readings and MOON's keys (kept apart from the rest to ease merges)."""
-        _choice(self, "cdl_on", ("output", "features", "projection"))
-        _choice(self, "cdl_divergence", ("bernoulli", "gaussian", "softmax"))
-        _choice(self, "cdl_weight", ("beta", "one"))
-        _choice(self, "cdl_sub", ("distilled", "expert", "snapshot"))
-        _choice(self, "cdl_sub_init", ("after_round0", "init"))
-        _choice(self, "cdl_target_mode", ("train", "eval"))
-        _bounded(self, "cdl_temperature", 0.0, 1e3, low_open=True)
-        _bounded(self, "cdl_lambda", 0.0, 1e6)
-        if not 1 <= self.cdl_projection_dim <= 65_536:
-            raise ConfigError(f"[train] cdl_projection_dim: must lie in [1, 65536], got {self.cdl_projection_dim!r}")
-        if self.cdl_divergence == "softmax" and self.cdl_on == "output":
-            raise ConfigError("[train] cdl_divergence: 'softmax' needs a vector; the steering output is one "
-                              "number (its softmax is always 1): set cdl_on to 'features' or 'projection'")
-        _bounded(self, "moon_mu", 0.0, 1e6)
-        _bounded(self, "moon_tau", 0.0, 1e3, low_open=True)
+
+# The keys older files wrote under [train] for a method's settings, and where they live now. A
+# new method never adds here: its settings are its [method.<name>] table from the start.
+LEGACY_METHOD_KEYS = {
+    "beta": ("cdl", "beta"), "beta_schedule": ("cdl", "beta_schedule"), "beta_final": ("cdl", "beta_final"),
+    "beta_rate": ("cdl", "beta_rate"), "cdl_on": ("cdl", "on"), "cdl_divergence": ("cdl", "divergence"),
+    "cdl_temperature": ("cdl", "temperature"), "cdl_projection_dim": ("cdl", "projection_dim"),
+    "cdl_weight": ("cdl", "weight"), "cdl_lambda": ("cdl", "lam"), "cdl_sub": ("cdl", "sub"),
+    "cdl_sub_init": ("cdl", "sub_init"), "cdl_target_mode": ("cdl", "target_mode"),
+    "fedprox_mu": ("fedprox", "mu"), "moon_mu": ("moon", "mu"), "moon_tau": ("moon", "tau"),
+}
+TOML_SCALARS = (str, int, float, bool)
 
 
 @dataclass(frozen=True)
@@ -195,6 +165,7 @@ class RunConfig:
     max_concurrent_compute: int = 0   # silos training at once on this machine (lock files in the run dir); 0: no cap
     train: TrainConfig = field(default_factory=TrainConfig)
     bus: BusConfig = field(default_factory=BusConfig)
+    method: dict[str, dict[str, Any]] = field(default_factory=dict)  # [method.<name>] tables, as given
 
     def validate(self) -> "RunConfig":
         _choice(self, "mode", MODES, section="run")
@@ -209,6 +180,7 @@ class RunConfig:
             raise ConfigError(f"[run] run_id: use letters, digits, '_', '.', '-', got {self.run_id!r}")
         self.train.validate()
         self.bus.validate()
+        _check_method_tables(self.method, "")
         return self
 
     def needed_silos(self) -> int:
@@ -220,8 +192,11 @@ class RunConfig:
         return dataclasses.replace(self, **changes)
 
     def get(self, key: str) -> Any:
-        """One setting by field name (``lr``) or ``section.field``."""
+        """One setting by field name (``lr``) or ``section.field``; a method's key
+        (``method.cdl.on``) as given, None where the run left it to the method's default."""
         section, name = _locate(key, "RunConfig.get")
+        if section.startswith("method."):
+            return self.method.get(section[len("method."):], {}).get(name)
         return getattr(self if section == "run" else getattr(self, section), name)
 
     def with_overrides(self, where: str = "override", **given: Any) -> "RunConfig":
@@ -232,8 +207,13 @@ class RunConfig:
         file's are. This is how flags, table rows and compose services apply what they were
         given on top of a file or the defaults, and nothing else."""
         sections: dict[str, dict[str, Any]] = {"run": {}, "train": {}, "bus": {}}
+        tables = {name: dict(values) for name, values in self.method.items()}
         for key, value in given.items():
             section, name = _locate(key, where)
+            if section.startswith("method."):
+                _check_method_value(section, name, value, where)
+                tables.setdefault(section[len("method."):], {})[name] = value
+                continue
             sections[section][name] = tuple(value) if name == "routers" else value
         for section, values in sections.items():
             target = self if section == "run" else getattr(self, section)
@@ -241,7 +221,8 @@ class RunConfig:
                 _check_type(type(target), section, name, value, where)
         train = dataclasses.replace(self.train, **_floats(TrainConfig, sections["train"]))
         bus = dataclasses.replace(self.bus, **_floats(BusConfig, sections["bus"]))
-        changed = dataclasses.replace(self, **_floats(RunConfig, sections["run"]), train=train, bus=bus)
+        changed = dataclasses.replace(self, **_floats(RunConfig, sections["run"]), train=train, bus=bus,
+                                      method=tables)
         try:
             return changed.validate()
         except ConfigError as err:
@@ -249,21 +230,25 @@ class RunConfig:
 
     # -- TOML ---------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        run = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("train", "bus")}
+        run = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _TABLES}
         bus = dataclasses.asdict(self.bus)
         bus["routers"] = list(self.bus.routers)
-        return {"run": run, "train": dataclasses.asdict(self.train), "bus": bus}
+        out: dict[str, Any] = {"run": run, "train": dataclasses.asdict(self.train), "bus": bus}
+        if self.method:
+            out["method"] = {name: dict(values) for name, values in sorted(self.method.items())}
+        return out
 
     def save(self, path: str | os.PathLike) -> Path:
         return atomic_write_text(path, tomli_w.dumps(self.to_dict()))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "config") -> "RunConfig":
-        unknown = set(data) - {"run", "train", "bus"}
+        unknown = set(data) - {"run", "train", "bus", "method"}
         if unknown:
             raise ConfigError(f"{where}: unknown section(s) {sorted(unknown)}")
-        run = _build(cls, data.get("run", {}), "run", where, skip=("train", "bus"))
-        train = _build(TrainConfig, data.get("train", {}), "train", where)
+        run = _build(cls, data.get("run", {}), "run", where, skip=_TABLES)
+        train_data, tables = _split_legacy(data.get("train", {}), data.get("method", {}), where)
+        train = _build(TrainConfig, train_data, "train", where)
         bus_data = dict(data.get("bus", {}))
         if "routers" in bus_data:
             if not isinstance(bus_data["routers"], list):
@@ -271,7 +256,7 @@ class RunConfig:
             bus_data["routers"] = tuple(bus_data["routers"])
         bus = _build(BusConfig, bus_data, "bus", where)
         try:
-            return dataclasses.replace(run, train=train, bus=bus).validate()
+            return dataclasses.replace(run, train=train, bus=bus, method=tables).validate()
         except ConfigError as err:
             raise ConfigError(f"{where} {err}") from None
 
@@ -318,8 +303,45 @@ def _build(cls: type, values: dict[str, Any], section: str, where: str, skip: tu
     return cls(**_floats(cls, values))
 
 
+_TABLES = ("train", "bus", "method")  # RunConfig's fields that are sections, not [run] keys
+
+
+def _split_legacy(train: Any, tables: Any, where: str) -> tuple[Any, dict[str, dict[str, Any]]]:
+    """([train] less the keys older files wrote there for a method, the [method.*] tables with them)."""
+    if not isinstance(tables, dict) or not all(isinstance(v, dict) for v in tables.values()):
+        raise ConfigError(f"{where} [method]: expected tables [method.<name>]")
+    tables = {name: dict(values) for name, values in tables.items()}
+    if not isinstance(train, dict):
+        return train, tables
+    kept = {}
+    for key, value in train.items():
+        if key not in LEGACY_METHOD_KEYS:
+            kept[key] = value
+            continue
+        name, new = LEGACY_METHOD_KEYS[key]
+        if new in tables.get(name, {}):
+            raise ConfigError(f"{where} [train] {key}: also given as [method.{name}] {new}; keep one")
+        tables.setdefault(name, {})[new] = value
+    _check_method_tables(tables, where)
+    return kept, tables
+
+
+def _check_method_value(section: str, key: str, value: Any, where: str) -> None:
+    if not isinstance(value, TOML_SCALARS):
+        raise ConfigError(f"{where} [{section}] {key}: expected a number, string or boolean, got {value!r}")
+
+
+def _check_method_tables(tables: Any, where: str) -> None:
+    """The shape only (names and scalar values): each method's dataclass checks the rest."""
+    for name, values in tables.items():
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ConfigError(f"{where} [method.{name}]: not a method name")
+        for key, value in values.items():
+            _check_method_value(f"method.{name}", key, value, where)
+
+
 def _section_fields() -> dict[str, tuple[str, ...]]:
-    return {"run": tuple(f.name for f in fields(RunConfig) if f.name not in ("train", "bus")),
+    return {"run": tuple(f.name for f in fields(RunConfig) if f.name not in _TABLES),
             "train": tuple(f.name for f in fields(TrainConfig)),
             "bus": tuple(f.name for f in fields(BusConfig))}
 
@@ -327,6 +349,13 @@ def _section_fields() -> dict[str, tuple[str, ...]]:
 def _locate(key: str, where: str) -> tuple[str, str]:
     """(section, field) of a flat or dotted settings key."""
     sections = _section_fields()
+    if key in LEGACY_METHOD_KEYS:
+        name, new = LEGACY_METHOD_KEYS[key]
+        return f"method.{name}", new
+    if key.startswith("method.") and key.count(".") == 2:
+        _, name, new = key.split(".")
+        if name.isidentifier() and new.isidentifier():
+            return f"method.{name}", new
     if "." in key:
         section, name = key.split(".", 1)
         if section in sections and name in sections[section]:

@@ -199,7 +199,7 @@ def test_a_dfl_tracking_round_mixes_the_trackers_by_the_same_row_and_hands_the_m
     by the very row that mixed the backbones, and that mix is what the objective gets back."""
     from fedcdl.silo import dfl as silo_dfl
     from fedcdl.learn import drift
-    from fedcdl.learn.objectives import GradientTracking
+    from fedcdl.learn.methods.tracking import GradientTracking
 
     mixes: dict[tuple[int, int], dict] = {}
     counts: dict[int, int] = {}

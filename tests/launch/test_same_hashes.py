@@ -30,6 +30,7 @@ import pytest
 
 from conftest import ToyDataset
 from fedcdl.launch.engine import run_cll, run_memory
+from fedcdl.learn.method import settings_of
 from fedcdl.runtime.rundir import RunDir
 from fedcdl.runtime.settings import RunConfig
 
@@ -73,7 +74,7 @@ def case_config(name: str, recording: str) -> RunConfig:
     config = RunConfig().with_overrides(run_id=name, topology="gaia", silos=11, rounds=3, seed=7, batch_size=8,
                                         **settings, **CASES[name])
     if recording == AFTER_ROUND0:
-        assert config.train.cdl_sub_init == "after_round0"
+        assert settings_of(config).sub_init == "after_round0"
     return config
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fedcdl.learn.method import settings_of
 from fedcdl.launch.engine import run_memory
 from fedcdl.runtime.rundir import RunDir
 from fedcdl.launch.tables import (SCALES, TableError, load_table, parse_seeds, plan, row_config, run_table,
@@ -50,7 +51,7 @@ def test_every_row_maps_to_a_valid_run_config_at_every_scale(path, tmp_path):
                 if key not in ("data_preset", "image_size", "per_silo", "test_size"):
                     assert config.get({"bus": "bus.kind"}.get(key, key)) == value, (row.name, scale, key)
             if config.algo == "fedprox":
-                assert config.train.fedprox_mu > 0
+                assert settings_of(config).mu > 0
             if config.train.codec == "stc":
                 assert config.mode == "sfl"
             # a config survives its own TOML round trip (what a Zenoh run's processes read)
@@ -72,7 +73,7 @@ def test_table2_has_the_papers_rows_and_buses():
     assert dfl == {("plain", "dronet", "matcha"), ("plain", "dronet", "mbst"), ("plain", "fadnet", "ring"),
                    ("cdl", "dronet", "ring")}
     assert runs["sfl-fedavg"].bus.kind == "zenoh" and runs["dfl-cdl"].bus.kind == "zenoh"
-    assert runs["sfl-fedprox"].train.fedprox_mu == pytest.approx(0.01)
+    assert settings_of(runs["sfl-fedprox"]).mu == pytest.approx(0.01)
     smoke = {name: table.scale(row, "smoke") for name, row in rows.items()}
     assert all(s["data_preset"] == "tiny" and s["image_size"] <= 96 for s in smoke.values())
 

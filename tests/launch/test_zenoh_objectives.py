@@ -54,26 +54,25 @@ def _both_buses(triangle, tmp_path, mode, algo, *extra):
 
 def test_a_non_default_cdl_reading_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
     summary = _both_buses(triangle, tmp_path, "dfl", "cdl", *CDL_READING)
-    want = {"cdl_on": "features", "cdl_divergence": "gaussian", "cdl_sub": "snapshot", "cdl_weight": "one",
-            "cdl_lambda": 2.0, "cdl_target_mode": "eval", "cdl_sub_init": "after_round0", "beta": 0.5}
+    want = {"on": "features", "divergence": "gaussian", "sub": "snapshot", "weight": "one",
+            "lam": 2.0, "target_mode": "eval", "sub_init": "after_round0", "beta": 0.5}
     assert want.items() <= summary["objective_settings"].items()
     config = RunConfig.load(tmp_path / "zenoh" / "config.toml")
-    assert (config.train.cdl_on, config.train.cdl_sub, config.train.cdl_lambda) == ("features", "snapshot", 2.0)
+    assert {k: config.method["cdl"][k] for k in ("on", "sub", "lam")} == {"on": "features", "sub": "snapshot", "lam": 2.0}
 
 
 def test_the_other_cdl_readings_over_zenoh_match_the_in_memory_run(triangle, tmp_path):
     summary = _both_buses(triangle, tmp_path, "dfl", "cdl", *CDL_OTHER_READING)
-    want = {"cdl_on": "projection", "cdl_projection_dim": 16, "cdl_divergence": "softmax",
-            "cdl_temperature": 2.0, "cdl_sub": "expert", "cdl_sub_init": "init"}
+    want = {"on": "projection", "projection_dim": 16, "divergence": "softmax",
+            "temperature": 2.0, "sub": "expert", "sub_init": "init"}
     assert want.items() <= summary["objective_settings"].items()
     config = RunConfig.load(tmp_path / "zenoh" / "config.toml")
-    assert (config.train.cdl_on, config.train.cdl_divergence, config.train.cdl_sub,
-            config.train.cdl_sub_init) == ("projection", "softmax", "expert", "init")
+    assert want.items() <= config.method["cdl"].items()
 
 
 @pytest.mark.parametrize("mode", ["dfl", "sfl"])
 def test_moon_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, mode):
     summary = _both_buses(triangle, tmp_path, mode, "moon", "--moon-mu", "5", "--moon-tau", "0.5")
-    assert summary["objective_settings"] == {"moon_mu": 5.0, "moon_tau": 0.5}
+    assert summary["objective_settings"] == {"mu": 5.0, "tau": 0.5}
     if mode == "sfl":
         assert len(set(summary["backbone_hashes"].values())) == 1

@@ -5,7 +5,7 @@ import torch
 from fedcdl.learn.aggregate import consensus_weights, fedavg, mix, state_hash, weighted_sum, average
 from fedcdl.runtime.settings import RunConfig, TrainConfig
 from fedcdl.learn.learner import LocalLearner
-from fedcdl.learn.objectives import proximal_term
+from fedcdl.learn.methods.fedprox import proximal_term
 
 
 def _state(value):
@@ -62,7 +62,8 @@ def test_fedprox_pulls_towards_the_round_start(toy):
     data = toy(32, 32)
     far = []
     for mu in (0.0, 100.0):
-        cfg = RunConfig(algo="fedprox", train=TrainConfig(batch_size=8, local_steps=5, fedprox_mu=mu, lr=1e-2)).validate()
+        cfg = RunConfig(algo="fedprox", train=TrainConfig(batch_size=8, local_steps=5, lr=1e-2),
+                        method={"fedprox": {"mu": mu}}).validate()
         learner = LocalLearner(cfg, data, image_size=32)
         start = [p.detach().clone() for p in learner.backbone.parameters()]
         learner.train_round(0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import textwrap
@@ -11,6 +12,7 @@ import pytest
 
 from fedcdl.runtime.settings import ConfigError, RunConfig
 from fedcdl.learn import catalog
+from fedcdl.learn.method import methods, with_table
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -18,16 +20,21 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_the_catalog_names_what_the_registries_implement():
     from fedcdl.learn.compression import UPDATE_CODECS
     from fedcdl.learn.models import MODELS
-    from fedcdl.learn.objectives import OBJECTIVES
 
-    assert set(catalog.OBJECTIVES) == set(OBJECTIVES)
     assert set(catalog.MODELS) == set(MODELS)
     assert set(catalog.UPDATE_CODECS) == set(UPDATE_CODECS)
     assert set(catalog.MODELS_WITH_FEATURES) == {name for name, cls in MODELS.items()
                                                  if hasattr(cls, "forward_with_representation")}
-    for name, method in catalog.OBJECTIVES.items():
-        assert method.extra_state == OBJECTIVES[name].extra_state, name  # what the objective sends
-        assert (OBJECTIVES[name].server_rule is not None) <= (method.modes == ("sfl",)), name
+    for name, method in methods().items():
+        assert method.objective.name == name
+        assert (method.objective.server_rule is not None) <= (method.modes == ("sfl",)), name
+
+
+def test_docs_methods_table_is_generated_from_the_registry():
+    text = (ROOT / "docs" / "METHODS.md").read_text(encoding="utf-8")
+    assert with_table(text) == text, "regenerate it: python -m fedcdl.learn.method docs/METHODS.md"
+    for name in methods():
+        assert f"| `{name}` |" in text
 
 
 def test_a_launch_checks_its_methods_without_importing_torch(tmp_path):
@@ -50,7 +57,11 @@ def test_a_launch_checks_its_methods_without_importing_torch(tmp_path):
     ({"run": {"algo": "nope"}}, "algo: 'nope' is not one of"),
     ({"run": {"model": "resnet50"}}, "model: 'resnet50' is not one of"),
     ({"run": {"algo": "moon", "model": "mobilenet_v2"}}, "algo = 'moon' needs the features before the head"),
-    ({"run": {"algo": "cdl", "model": "vgg16"}, "train": {"cdl_on": "projection"}}, "cdl_on = 'projection'"),
+    ({"run": {"algo": "cdl", "model": "vgg16"}, "train": {"cdl_on": "projection"}}, "[method.cdl] on = 'projection'"),
+    ({"run": {"algo": "cdl", "model": "vgg16"}, "method": {"cdl": {"on": "projection"}}}, "[method.cdl] on = 'projection'"),
+    ({"method": {"nope": {"x": 1}}}, "[method.nope]: no such method"),
+    ({"method": {"cdl": {"x": 1}}}, "[method.cdl] x: unknown key"),
+    ({"method": {"cdl": {"beta": "high"}}}, "[method.cdl] beta: expected float"),
     ({"run": {"algo": "scaffold", "mode": "dfl"}}, "'scaffold' runs in mode sfl, not dfl"),
     ({"run": {"algo": "tracking", "mode": "sfl"}}, "'tracking' runs in mode dfl, not sfl"),
     ({"run": {"algo": "scaffold", "mode": "sfl"}, "train": {"codec": "stc"}}, "would ternarise scaffold's control"),
@@ -58,10 +69,10 @@ def test_a_launch_checks_its_methods_without_importing_torch(tmp_path):
     ({"run": {"mode": "sfl"}, "train": {"codec": "stc", "aggregator": "median"}}, "needs whole updates"),
 ])
 def test_each_refusal_names_the_setting(settings, message):
-    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(ConfigError, match=re.escape(message)):
         catalog.check_methods(RunConfig.from_dict(settings))
 
 
 def test_what_every_method_needs_holds_for_a_run_that_has_it():
-    for name, method in catalog.OBJECTIVES.items():
+    for name, method in methods().items():
         catalog.check_methods(RunConfig(algo=name, mode=method.modes[-1], model="dronet"))

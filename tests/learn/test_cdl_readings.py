@@ -1,4 +1,4 @@
-"""CDL's readings (``[train] cdl_*``): each one's arithmetic pinned on hand-made tensors, and
+"""CDL's readings (``[method.cdl]``, formerly ``[train] cdl_*``): each one's arithmetic pinned on hand-made tensors, and
 the learner's sub-network handling (snapshot, expert, after_round0, eval targets, resume)."""
 
 from __future__ import annotations
@@ -65,15 +65,15 @@ def test_bernoulli_reading_is_the_kl_of_the_sigmoids():
 
 
 def test_softmax_on_the_steering_output_is_refused_in_one_line():
-    with pytest.raises(ConfigError, match=r"cdl_divergence: 'softmax' needs a vector.*cdl_on"):
-        RunConfig().with_overrides(cdl_divergence="softmax")
-    with pytest.raises(ConfigError, match="cdl_on"):
-        RunConfig().with_overrides(cdl_on="layer3")
+    with pytest.raises(ConfigError, match=r"\[method.cdl\] divergence: 'softmax' needs a vector.*set on to"):
+        check_methods(RunConfig().with_overrides(cdl_divergence="softmax"))
+    with pytest.raises(ConfigError, match=r"\[method.cdl\] on: 'layer3' is not one of"):
+        check_methods(RunConfig().with_overrides(cdl_on="layer3"))
 
 
 def test_a_model_without_features_is_refused_in_one_line():
     config = RunConfig(algo="cdl", model="vgg16").with_overrides(cdl_on="features")
-    with pytest.raises(ConfigError, match=r"cdl_on = 'features' needs the features before the head; "
+    with pytest.raises(ConfigError, match=r"\[method.cdl\] on = 'features' needs the features before the head; "
                                           r"model 'vgg16'.*dronet, fadnet"):
         check_methods(config)
     check_methods(RunConfig(algo="cdl", model="vgg16"))  # the output reading works for every model

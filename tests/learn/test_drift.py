@@ -15,7 +15,8 @@ from fedcdl.proto import keys, wire
 from fedcdl.runtime.settings import RunConfig, TrainConfig
 from fedcdl.learn import drift, exchange
 from fedcdl.learn.aggregate import Robustness, mix
-from fedcdl.learn.objectives import GradientTracking, Scaffold
+from fedcdl.learn.methods.scaffold import Scaffold
+from fedcdl.learn.methods.tracking import GradientTracking
 
 
 class ScalarLearner:
@@ -23,7 +24,7 @@ class ScalarLearner:
 
     def __init__(self, w: float, optimizer: str = "sgd", lr: float = 0.1) -> None:
         self.train_cfg = TrainConfig(optimizer=optimizer, lr=lr, weight_decay=0.0)
-        self.config = SimpleNamespace(rounds=10)
+        self.config = SimpleNamespace(rounds=10, method={})
         self.backbone = nn.Linear(1, 1, bias=False)
         with torch.no_grad():
             self.backbone.weight.fill_(w)
@@ -146,7 +147,7 @@ def _quadratic_dfl(algo: str, optima: list[float], rounds: int, steps: int, lr: 
                    consensus: np.ndarray) -> np.ndarray:
     """DFL on f_i(w) = (w - b_i)^2, each round as a DFL silo does it: u local steps, publish
     the weights (and the objective's extra tensors), mix both with row i of A."""
-    from fedcdl.learn.objectives import Plain
+    from fedcdl.learn.methods.plain import Plain
 
     cls = GradientTracking if algo == "tracking" else Plain
     learners = [ScalarLearner(0.0, lr=lr) for _ in optima]

@@ -10,7 +10,8 @@ import torch
 
 from fedcdl.runtime.checkpoint import load_latest, save_checkpoint
 from fedcdl.runtime.settings import ConfigError, RunConfig
-from fedcdl.learn.objectives import OBJECTIVES, moon_contrastive
+from fedcdl.learn.method import methods, settings_of
+from fedcdl.learn.methods.moon import moon_contrastive
 from fedcdl.learn.catalog import check_methods
 
 from learner_support import same_state as _same, small_learner, state_copy as _state
@@ -36,11 +37,11 @@ def test_contrastive_term_is_minus_log_of_the_positive_share():
 
 
 def test_moon_is_registered_with_the_papers_defaults_and_refuses_models_without_features():
-    assert "moon" in OBJECTIVES
-    train = RunConfig().train
-    assert (train.moon_mu, train.moon_tau) == (1.0, 0.5)
-    with pytest.raises(ConfigError, match="moon_tau"):
-        RunConfig().with_overrides(moon_tau=0.0)
+    assert "moon" in methods()
+    settings = settings_of(RunConfig(algo="moon"))
+    assert (settings.mu, settings.tau) == (1.0, 0.5)
+    with pytest.raises(ConfigError, match=r"\[method.moon\] tau: must lie in \(0.0"):
+        check_methods(RunConfig(algo="moon").with_overrides(moon_tau=0.0))
     with pytest.raises(ConfigError, match=r"algo = 'moon' needs the features before the head; model 'vgg16'"):
         check_methods(RunConfig(algo="moon", model="vgg16"))
 
