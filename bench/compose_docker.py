@@ -288,6 +288,9 @@ def docker_run(args: argparse.Namespace, compose: list[str], data: Path, workdir
                   str(args.seed), "--deadline", str(args.deadline), "--data", str(data), "--image", args.image,
                   "--network", "host", "--router-kind", "fedcdl", "--router-port", str(port), "--out", str(file)], 120)
     project = Project(compose, f"fedcdl-docker-{os.getpid()}", file)
+    # the bridge-network file users run is validated by Compose itself, not run, here
+    run(compose + ["-p", "fedcdl-gaia", "-f", str(REPO / "docker-compose.yml"), "config", "-q"], 120)
+    project("config", "-q", timeout_s=120)
     run_id = re.search(r'"--run-id", "([^"]+)"', file.read_text()).group(1)
     run_dir = f"/runs/{run_id}"
     started = time.monotonic()

@@ -308,7 +308,8 @@ def header(spec: ComposeSpec, out: str | None = None) -> str:
     compose = f"docker compose -p {spec.project}" + (f" -f {name}" if name not in (None, DEFAULT_FILE) else "")
     target = name or "FILE"
     return "\n".join([
-        f"# {target}: written by `{spec.command_line(name)}`.",
+        f"# {name}: written by `{spec.command_line(name)}`." if name is not None
+        else f"# Written by `{spec.command_line()}` (to standard output).",
         "# Edit it freely (`fedcdl compose --run-local` and Compose read any valid file), or change the",
         "# command and run it again, which replaces the file and any edits.",
         f"# {what}, {config.rounds} rounds: {router}, `init` (fedcdl prepare), the coordinator",

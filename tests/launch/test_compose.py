@@ -157,6 +157,9 @@ def test_the_header_names_the_file_written_and_its_project(tmp_path):
     assert "docker compose -p fedcdl-exodus -f exodus.yml up -d" in text
     assert "fedcdl compose --run-local exodus.yml" in text and "docker-compose.yml" not in text
     assert "-p fedcdl-exodus" in result.output
+    printed = CliRunner().invoke(app, ["compose", "--topology", "random:3"])
+    assert printed.exit_code == 0 and printed.output.startswith(
+        "# Written by `fedcdl compose --topology random:3` (to standard output).\n")
 
 
 def test_host_network_file_keeps_every_endpoint_on_loopback():
