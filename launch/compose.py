@@ -214,8 +214,9 @@ def prepare_command(spec: ComposeSpec) -> list[str]:
     command = ["prepare"]
     for name, flag in PREPARE_FLAGS:
         command += [flag, _number(config.get(name))]
-    command += ["--image-size", str(spec.image_size or DEFAULT_IMAGE_SIZE), "--deadline", _number(config.bus.deadline_s),
-                "--router", spec.router_endpoint, "--run-id", spec.run_id, "--out", spec.run_dir, "--overwrite"]
+    if spec.data is None:  # the size of the synthetic set init makes; a given dataset has its own
+        command += ["--image-size", str(spec.image_size or DEFAULT_IMAGE_SIZE)]
+    command += ["--deadline", _number(config.bus.deadline_s), "--router", spec.router_endpoint, "--run-id", spec.run_id, "--out", spec.run_dir, "--overwrite"]
     for key, value in spec.carried_settings():
         command += ["--set", f"{key}={toml_value(value)}"]
     if spec.data is not None:

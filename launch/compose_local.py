@@ -40,6 +40,8 @@ class RunOverrides:
 
     def apply(self, argv: list[str]) -> list[str]:
         argv = list(argv)
+        if self.data is not None and self.image_size is None:
+            argv = drop_option(argv, "--image-size")  # the given dataset's frames have their own size
         for option, value in (("--rounds", self.rounds), ("--batch-size", self.batch_size),
                               ("--image-size", self.image_size), ("--data", self.data),
                               ("--deadline", self.deadline_s)):
@@ -65,6 +67,19 @@ def set_option(argv: list[str], option: str, value: str) -> list[str]:
             out.append(word)
         i += 1
     return out if done else out + [option, value]
+
+
+def drop_option(argv: list[str], option: str) -> list[str]:
+    """``argv`` without ``option`` and its value (``--opt v`` or ``--opt=v``)."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] == option:
+            i += 2
+            continue
+        if not argv[i].startswith(option + "="):
+            out.append(argv[i])
+        i += 1
+    return out
 
 
 def option_value(argv: list[str], option: str) -> str | None:

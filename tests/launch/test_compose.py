@@ -24,7 +24,7 @@ from typer.testing import CliRunner
 
 from fedcdl.launch import compose
 from fedcdl.cli.app import app
-from fedcdl.launch.compose_local import RunOverrides, option_value, plan_local, set_option
+from fedcdl.launch.compose_local import RunOverrides, drop_option, option_value, plan_local, set_option
 from fedcdl.runtime.settings import RunConfig
 
 REPO = Path(__file__).resolve().parents[2]
@@ -118,6 +118,7 @@ def test_sfl_and_a_host_data_folder():
     document = compose.compose_file(spec)
     init = document["services"]["init"]
     assert option_value(init["command"], "--data") == "/data" and option_value(init["command"], "--mode") == "sfl"
+    assert "--image-size" not in init["command"]  # the dataset's frames have their own size
     assert init["volumes"] == ["runs:/runs", "/srv/fedcdl/gaia:/data:ro"]
     assert document["volumes"] == {"runs": {}}
     assert document["services"]["coordinator"]["command"] == ["coordinator", "--run-dir", "/runs/sfl-cdl-dronet-gaia-s0"]
@@ -187,7 +188,7 @@ def test_host_network_file_keeps_every_endpoint_on_loopback():
             compose.compose_file(compose.ComposeSpec(topology="random:3", **bad))
 
 
-def test_config_and_set_reach_the_run_the_file_prepares(tmp_path):
+def test_config_and_set_reach_the_run_the_file_prepares(triangle, tmp_path):
     """`compose --config FILE --set K=V` as `run` takes them: the init command carries every
     setting that is not a default, so `fedcdl prepare` in the container writes the same run."""
     base = RunConfig().with_overrides(topology="random:3", rounds=4, lr=0.003, weight_decay=0.0,
@@ -208,8 +209,8 @@ def test_config_and_set_reach_the_run_the_file_prepares(tmp_path):
                     "train.weight_decay=0.0"]
     # the container's `fedcdl prepare`, run here on the file's own arguments
     run_dir = tmp_path / "prepared"
-    prepare = set_option(set_option(init, "--out", str(run_dir)), "--image-size", "16")
-    result = CliRunner().invoke(app, prepare + ["--data", str(tmp_path)])
+    prepare = drop_option(set_option(init, "--out", str(run_dir)), "--image-size")
+    result = CliRunner().invoke(app, prepare + ["--data", str(triangle[1])])
     assert result.exit_code == 0, result.output
     prepared = RunConfig.load(run_dir / "config.toml")
     wanted = base.with_overrides(lr=0.002, eval_frames=64, batch_size=8)
@@ -268,6 +269,7 @@ def test_set_option_replaces_or_appends():
     assert set_option(["prepare", "--rounds", "10"], "--rounds", "2") == ["prepare", "--rounds", "2"]
     assert set_option(["prepare", "--rounds=10"], "--rounds", "2") == ["prepare", "--rounds=2"]
     assert set_option(["prepare"], "--data", "/x") == ["prepare", "--data", "/x"]
+    assert drop_option(["prepare", "--image-size", "200", "--x", "--image-size=64"], "--image-size") == ["prepare", "--x"]
 
 
 # ------------------------------------------------------------------------ prepare, planning
@@ -303,6 +305,7 @@ def test_run_local_plan_rewrites_container_paths_and_the_router(tmp_path):
     assert option_value(init, "--router") == f"tcp/127.0.0.1:{router.router_port}"
     assert option_value(init, "--out") == str(tmp_path / "runs" / "dfl-cdl-dronet-gaia-ring-s0")
     assert option_value(init, "--rounds") == "2" and option_value(init, "--data") == "/local/tiny"
+    assert "--image-size" not in init  # the file's synthetic-set size does not apply to the given data
     assert plan["init"].env["FEDCDL_CACHE"] == str(tmp_path / "data")
     silo = plan["silo-3"]
     assert silo.argv[3:] == ["silo", "--run-dir", str(tmp_path / "runs" / "dfl-cdl-dronet-gaia-ring-s0"), "--id", "3"]
