@@ -86,17 +86,15 @@ def broken_links(path: Path) -> list[str]:
 
 
 def missing_citations(path: Path) -> list[str]:
-    """Every X.md a file names must be a file of the repository, read from the file's folder
-    or from the repository's root."""
+    """Every X.md a file names must be a file of the repository, read from the file's folder,
+    from the repository's root or from docs/ (a bare ``"METHODS.md"`` in a path expression)."""
     problems = []
     for number, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
         for match in MD_CITATION.finditer(line):
             cited = match.group(1)
-            if any(base.joinpath(cited).resolve().is_file() for base in (path.parent, REPO)):
-                resolved = next(base.joinpath(cited).resolve() for base in (path.parent, REPO)
-                                if base.joinpath(cited).resolve().is_file())
-                if REPO in resolved.parents:
-                    continue
+            found = [base.joinpath(cited).resolve() for base in (path.parent, REPO, REPO / "docs")]
+            if any(p.is_file() and REPO in p.parents for p in found):
+                continue
             problems.append(f"{_rel(path)}:{number}: cites {cited}, which the repository does not hold")
     return problems
 
