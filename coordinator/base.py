@@ -51,6 +51,8 @@ class CoordinatorRecord:
     per_silo_rmse: list[float] | None = None      # global model on each silo's own held-out frames
     per_silo_rmse_std: float | None = None
     per_silo_rmse_range: float | None = None       # max - min over silos
+    fleet_own_test_rmse: list[float] | None = None  # last round: global model on each silo's own test frames
+    fleet_own_test_mae: list[float] | None = None
     global_hash: str = ""
     rejected: dict[str, int] = field(default_factory=dict)
     bytes_rx: int = 0
@@ -64,8 +66,8 @@ def score_per_silo(model: Any, val_splits: list[Any], record: CoordinatorRecord)
     """RMSE of ``model`` (already loaded) on each silo's held-out frames, and its spread.
 
     The paper's claim that CDL is less biased towards any one silo is a claim about this
-    spread: std and max - min over silos of the per-silo RMSE. Empty splits score NaN and
-    are left out of the spread.
+    spread: sample std (n - 1, the spread convention of every report) and max - min over
+    silos of the per-silo RMSE. Empty splits score NaN and are left out of the spread.
     """
     if not val_splits:
         return
@@ -79,7 +81,7 @@ def score_per_silo(model: Any, val_splits: list[Any], record: CoordinatorRecord)
     finite = [v for v in per_silo if np.isfinite(v)]
     record.per_silo_rmse = per_silo
     if finite:
-        record.per_silo_rmse_std = float(np.std(finite))
+        record.per_silo_rmse_std = float(np.std(finite, ddof=1)) if len(finite) > 1 else 0.0
         record.per_silo_rmse_range = float(max(finite) - min(finite))
 
 
@@ -92,16 +94,33 @@ def curve_subset(test_split: Any, eval_frames: int) -> Any:
     return ArraySplit(np.asarray(test_split.images[index]), np.asarray(test_split.labels[index]))
 
 
-class Evaluator:
-    """Scores states on the curve subset and, when asked, the whole test set and each silo's frames."""
+def score_own_tests(model: Any, own_test_splits: list[Any], record: CoordinatorRecord) -> None:
+    """The fleet model (already loaded) on each silo's own test frames (NaN: a silo without)."""
+    rmse, mae = [], []
+    for split in own_test_splits:
+        if split is None or len(split.labels) == 0:
+            rmse.append(float("nan"))
+            mae.append(float("nan"))
+            continue
+        result = scores(predict(model, split.images), split.labels)
+        rmse.append(result.rmse)
+        mae.append(result.mae)
+    record.fleet_own_test_rmse, record.fleet_own_test_mae = rmse, mae
 
-    def __init__(self, config: RunConfig, image_size: int, test_split: Any, val_splits: list[Any]) -> None:
+
+class Evaluator:
+    """Scores states on the curve subset and, when asked, the whole test set and each silo's
+    frames; on the last round also each silo's own test frames."""
+
+    def __init__(self, config: RunConfig, image_size: int, test_split: Any, val_splits: list[Any],
+                 own_test_splits: list[Any] | None = None) -> None:
         self.config = config
         self.model = prepare_model(init_model(config.model, image_size, config.seed, model_recipe(config.train)),  # precision hook:
                                    config.train.memory_format)                   # evaluation layout
         self.test_split = test_split
         self.subset = curve_subset(test_split, config.eval_frames)
         self.val_splits = val_splits
+        self.own_test_splits = own_test_splits or []
 
     def is_eval_round(self, round_k: int) -> bool:
         return round_k % self.config.eval_every == 0 or round_k == self.config.rounds - 1
@@ -116,6 +135,8 @@ class Evaluator:
             full = evaluate_state(self.model, state, self.test_split)
             record.rmse, record.mae = full.rmse, full.mae
         score_per_silo(self.model, self.val_splits, record)
+        if record.round >= self.config.rounds - 1 and any(s is not None for s in self.own_test_splits):
+            score_own_tests(self.model, self.own_test_splits, record)
         record.t_eval = clock() - start
 
 
@@ -127,7 +148,8 @@ class Coordinator:
     def __init__(self, config: RunConfig, bus: Bus, image_size: int, secret: bytes, test_split: Any,
                  on_record: Callable[[CoordinatorRecord], None] | None = None,
                  clock: Callable[[], float] = time.perf_counter, overlay: Any = None,
-                 val_splits: list[Any] | None = None, checkpoints: Any = None) -> None:
+                 val_splits: list[Any] | None = None, checkpoints: Any = None,
+                 own_test_splits: list[Any] | None = None) -> None:
         self.config = config
         self.checkpoints = checkpoints  # folder of the role's checkpoints (SFL server); None: none
         self.overlay = overlay
@@ -136,7 +158,7 @@ class Coordinator:
         self.on_record = on_record
         self.clock = clock
         self.num_silos = config.silos
-        self.evaluator = Evaluator(config, image_size, test_split, val_splits or [])
+        self.evaluator = Evaluator(config, image_size, test_split, val_splits or [], own_test_splits)
         self.model = self.evaluator.model
         self.global_state = state_arrays(self.model)
         self.final_state: dict[str, np.ndarray] | None = None  # the last round's aggregate: the run's model
@@ -298,6 +320,14 @@ def val_splits_of(dataset: Any, silos: int) -> list[Any]:
     if not hasattr(dataset, "val"):
         return []
     return [dataset.val(i) for i in range(min(silos, getattr(dataset, "num_silos", silos)))]
+
+
+def own_test_splits_of(dataset: Any, silos: int) -> list[Any]:
+    """Each silo's own test frames (None for a silo or dataset without them)."""
+    own = getattr(dataset, "own_test", None)
+    if own is None:
+        return []
+    return [own(i) for i in range(min(silos, getattr(dataset, "num_silos", silos)))]
 
 
 def baselines(dataset: Any) -> dict[str, dict[str, float]]:

@@ -20,10 +20,10 @@ class CentralLearner:
     def __init__(self, config: RunConfig, dataset: Any, val_splits: list[Any],
                  on_record: Callable[[CoordinatorRecord], None] | None = None,
                  on_step_row: Callable[[dict], None] | None = None,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter, own_test_splits: list[Any] | None = None) -> None:
         self.config = config
         self.learner = LocalLearner(config, dataset.union_train(), dataset.image_size, silo_id=0)
-        self.evaluator = Evaluator(config, dataset.image_size, dataset.test(), val_splits)
+        self.evaluator = Evaluator(config, dataset.image_size, dataset.test(), val_splits, own_test_splits)
         self.steps = config.train.local_steps * max(1, int(getattr(dataset, "num_silos", config.silos)))
         self.on_record = on_record
         self.on_step_row = on_step_row
@@ -54,6 +54,18 @@ class CentralLearner:
 
     def after_round(self, round_k: int) -> None:
         pass
+
+    def save_own_test_scores(self, run_dir: Any, own_test_splits: list[Any]) -> None:
+        """The per-silo view of centralized learning: its one model (and sub-network) is every
+        silo's own model, scored on each silo's own test frames (records/own-test-<i>.json)."""
+        from fedcdl.runtime.storage import atomic_write_json
+        from fedcdl.silo.evaluate import own_test_scores
+
+        models = self.learner.objective.own_models(self.learner)
+        for silo, split in enumerate(own_test_splits):
+            if split is not None and len(split.labels):
+                atomic_write_json(run_dir.own_test_scores(silo), {"silo": silo, "frames": int(len(split.labels)),
+                                                                  "models": own_test_scores(models, split)})
 
     def finish(self, rounds: int) -> None:
         pass

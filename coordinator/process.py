@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from fedcdl.coordinator.base import val_splits_of, write_run_facts
+from fedcdl.coordinator.base import own_test_splits_of, val_splits_of, write_run_facts
 from fedcdl.proto import keys
 from fedcdl.proto.bus import Bus
 from fedcdl.proto.control import closed_key, send_closed
@@ -81,6 +81,7 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
                                                                       config.algo))
         coordinator = coordinator_role(config.mode)(config, bus, dataset.image_size, secret, dataset.test(),
                                                      overlay=overlay, val_splits=val_splits_of(dataset, config.silos),
+                                                     own_test_splits=own_test_splits_of(dataset, config.silos),
                                                      checkpoints=layout.checkpoints("coordinator"))
         start_round = 0
         if resume and config.mode == "sfl":

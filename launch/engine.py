@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from fedcdl.coordinator.base import CoordinatorRecord, val_splits_of, write_run_facts
+from fedcdl.coordinator.base import CoordinatorRecord, own_test_splits_of, val_splits_of, write_run_facts
 from fedcdl.coordinator.central import CentralLearner
 from fedcdl.coordinator.roles import coordinator_role
 from fedcdl.proto.memory_bus import MemoryHub
@@ -52,14 +52,17 @@ def build_roles(config: RunConfig, dataset: Any, silo_record: Callable[[int, Any
     model = init_model(config.model, image_size, config.seed)
     overlay = build_run_overlay(config, exchanged_float_count(model, config.algo))
     silos = []
+    own_tests = own_test_splits_of(dataset, config.silos)
     for i in range(config.silos):
         on_record = None if silo_record is None else (lambda rec, i=i: silo_record(i, rec))
         silo = silo_role(config.mode)(config, i, dataset.train(i), image_size, secret, overlay, on_record=on_record)
+        silo.own_test = own_tests[i] if i < len(own_tests) else None
         silo.connect(hub.endpoint())
         silos.append(silo)
     coordinator = coordinator_role(config.mode)(
         config, hub.endpoint(), image_size, secret, dataset.test(), on_record=coordinator_record,
-        overlay=overlay if config.mode == "sfl" else None, val_splits=val_splits_of(dataset, config.silos))
+        overlay=overlay if config.mode == "sfl" else None, val_splits=val_splits_of(dataset, config.silos),
+        own_test_splits=own_tests)
     coordinator.join()
     for silo in silos:
         silo.join()
@@ -88,6 +91,7 @@ def run_memory(config: RunConfig, run_dir: RunDir, progress: Progress | None = N
         for silo in silos:
             silo.save_backbone(run_dir.backbone(silo.silo_id))
             hashes[str(silo.silo_id)] = silo.final_hash()
+            silo.save_own_test_scores(run_dir.own_test_scores(silo.silo_id))
         write_run_facts(run_dir, config, coordinator.model, dataset, time.perf_counter() - started, hashes,
                         coordinator.final_state)
     finally:
@@ -107,11 +111,13 @@ def run_cll(config: RunConfig, run_dir: RunDir, progress: Progress | None = None
     started = time.perf_counter()
     dataset = dataset if dataset is not None else open_run_data(config)
     val_splits = val_splits_of(dataset, getattr(dataset, "num_silos", config.silos))
+    own_tests = own_test_splits_of(dataset, getattr(dataset, "num_silos", config.silos))
     with JsonlWriter(run_dir.coordinator_records, truncate=True) as coord_writer, \
             JsonlWriter(run_dir.silo_records(0), truncate=True) as silo_writer:
         central = CentralLearner(config, dataset, val_splits, on_record=lambda rec: coord_writer.write(rec.as_row()),
-                                 on_step_row=silo_writer.write)
+                                 on_step_row=silo_writer.write, own_test_splits=own_tests)
         drive([], central, config.rounds, progress=progress)
+    central.save_own_test_scores(run_dir, own_tests)
     state = central.global_state
     write_run_facts(run_dir, config, central.learner.backbone, dataset, time.perf_counter() - started,
                     {"0": state_hash(state)}, state)

@@ -50,6 +50,11 @@ def evaluate(model: nn.Module, split, batch_size: int = 256) -> Scores:
     return scores(predict(model, split.images, batch_size), split.labels)
 
 
+def own_test_scores(models: Mapping[str, nn.Module], split) -> dict[str, dict[str, float]]:
+    """Each of a silo's final models (name -> module) on the silo's own test frames."""
+    return {name: evaluate(model, split).as_dict() for name, model in models.items() if model is not None}
+
+
 def random_baseline(train_labels: np.ndarray, test_labels: np.ndarray, seed: int = 0) -> Scores:
     """DroNet's Random baseline: uniform in the training label range."""
     rng = np.random.default_rng(seed)

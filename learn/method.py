@@ -127,6 +127,12 @@ class Objective:
         """State beyond the learner's (tensors, JSON meta) needed to continue bit-identically."""
         return {}, {}
 
+    def own_models(self, learner: Any) -> dict[str, Any]:
+        """The models this silo ends with, scored on its own test frames (the per-silo view):
+        ``model``, the backbone it would deploy, and any other the method keeps (CDL's
+        ``sub_network``). A personalised method returns its personal model as ``model``."""
+        return {"model": learner.backbone}
+
     def restore_state(self, learner: Any, tensors: Mapping[str, Any], meta: Mapping) -> None:
         """Inverse of :meth:`checkpoint_state`."""
 

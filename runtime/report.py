@@ -206,6 +206,8 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         "objective_settings": objective_settings(config),
     }
     last_round = {str(i): max((int(r["round"]) for r in rows), default=-1) for i, rows in silo_rows.items()}
+    own_last = next((r for r in reversed(coord_rows) if r.get("fleet_own_test_rmse") is not None), {})
+    summary["views"] = evaluation_views(summary, own_last, read_own_test_scores(run_dir, config.silos))
     summary["processes"] = process_outcomes(config, failures, membership, summary["rounds_completed"],
                                             finished_normally, last_round)
     summary["status"] = run_status(finished_normally, summary, failures, membership)
@@ -217,6 +219,68 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
             written = write_plots(run_dir, coord_rows, silo_rows, summary)
             atomic_write_json(run_dir.plots / PLOT_STAMP, {"digest": digest, "plots": [p.name for p in written]})
     return summary
+
+
+VIEW_NAMES = {
+    "fleet_pooled": "fleet model on pooled test",      # the global model on the shared test set
+    "fleet_own": "fleet model on own test",            # the global model on each silo's own test frames
+    "own_own": "own model on own test",                # each silo's own final model on its own test frames
+    "sub_own": "own sub-network on own test",          # CDL: each silo's sub-network on its own test frames
+}
+"""The evaluation views every summary carries (``summary["views"][key]["name"]`` is the name)."""
+
+
+def read_own_test_scores(run_dir: RunDir, silos: int) -> dict[int, dict[str, Any]]:
+    """records/own-test-<i>.json of every silo that wrote one (a silo that left early has none)."""
+    found = {}
+    for silo in range(silos):
+        try:
+            found[silo] = json.loads(run_dir.own_test_scores(silo).read_text())
+        except (FileNotFoundError, ValueError):
+            continue
+    return found
+
+
+def _finite(value: Any) -> float | None:
+    return float(value) if isinstance(value, (int, float)) and np.isfinite(value) else None
+
+
+def silo_view(name: str, rmse: list[float | None], mae: list[float | None]) -> dict[str, Any]:
+    """One per-silo view: each silo's RMSE / MAE (None: not scored), their mean over silos, the
+    worst silo, and the spread (sample std over silos, n - 1: the one spread convention)."""
+    rmse = [_finite(v) for v in rmse]
+    mae = [_finite(v) for v in mae]
+    scored = [v for v in rmse if v is not None]
+    maes = [v for v in mae if v is not None]
+    return {"name": name, "per_silo_rmse": rmse, "per_silo_mae": mae, "silos": len(scored),
+            "rmse": float(np.mean(scored)) if scored else None,
+            "mae": float(np.mean(maes)) if maes else None,
+            "worst_rmse": max(scored) if scored else None,
+            "worst_silo": rmse.index(max(scored)) if scored else None,
+            "spread_rmse": float(np.std(scored, ddof=1)) if len(scored) > 1 else (0.0 if scored else None)}
+
+
+def evaluation_views(summary: dict[str, Any], fleet_own: dict[str, Any],
+                     own: dict[int, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The summary's evaluation views (VIEW_NAMES), side by side: the fleet model on the pooled
+    test set, the fleet model on each silo's own test frames (the coordinator's last
+    evaluation), and each silo's own final model (CDL: and its sub-network) on its own test
+    frames (what the silos scored themselves, records/own-test-<i>.json). Views without
+    scores are left out."""
+    views: dict[str, dict[str, Any]] = {"fleet_pooled": {
+        "name": VIEW_NAMES["fleet_pooled"], "rmse": summary.get("rmse"), "mae": summary.get("mae"),
+        "frames": summary.get("test_frames")}}
+    silos = int(summary.get("silos") or 0)
+    if fleet_own.get("fleet_own_test_rmse") is not None:
+        views["fleet_own"] = silo_view(VIEW_NAMES["fleet_own"], fleet_own["fleet_own_test_rmse"],
+                                       fleet_own.get("fleet_own_test_mae") or [])
+    for key, model in (("own_own", "model"), ("sub_own", "sub_network")):
+        per = {i: facts.get("models", {}).get(model) for i, facts in own.items()}
+        if any(v for v in per.values()):
+            views[key] = silo_view(VIEW_NAMES[key], [(per.get(i) or {}).get("rmse") for i in range(silos)],
+                                   [(per.get(i) or {}).get("mae") for i in range(silos)])
+            views[key]["frames"] = {str(i): facts.get("frames") for i, facts in sorted(own.items())}
+    return views
 
 
 PLOT_STAMP = "inputs.sha256"  # plots/: the digest of what the PNGs beside it were drawn from, and their names

@@ -5,6 +5,7 @@
     pids.json              role / silo id -> PID (Zenoh runs)
     records/silo-<i>.jsonl one row per round per silo (timings, bytes, heard / missed)
     records/coordinator.jsonl  cycle times and evaluations per round
+    records/own-test-<i>.json  silo i's own final models scored on its own test frames
     records/run.json       run facts (parameter count, baselines, final hashes, wall time)
     backbones/silo-<i>.safetensors, backbones/global.safetensors   final weights
     checkpoints/<role>/    periodic checkpoints
@@ -51,6 +52,10 @@ class RunDir:
 
     def silo_records(self, silo_id: int) -> Path:
         return self.records / f"silo-{silo_id}.jsonl"
+
+    def own_test_scores(self, silo_id: int) -> Path:
+        """records/own-test-<i>.json: silo i's own final model(s) on its own test frames."""
+        return self.records / f"own-test-{silo_id}.json"
 
     @property
     def coordinator_records(self) -> Path:

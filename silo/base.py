@@ -95,6 +95,7 @@ class SiloRole:
         self.clock = clock
         self.checkpoints = checkpoints  # folder of this silo's checkpoints; None: never checkpoint
         self.learner = LocalLearner(config, train_split, image_size, silo_id)
+        self.own_test: SplitLike | None = None  # this silo's own test frames (the per-silo view); None: none
         self.extra_specs = exchange.extra_specs(config.algo, self.learner.backbone)  # beside the backbone
         self.robustness = robustness_of(config)
         self.compute_slots: Any = None  # runtime.slots.ComputeSlots when the run caps concurrent compute
@@ -309,6 +310,26 @@ class SiloRole:
     # -- final weights ---------------------------------------------------------------------------
     def final_hash(self) -> str:
         return state_hash(self.learner.backbone_arrays())
+
+    def score_own_test(self) -> dict[str, Any] | None:
+        """This silo's own final model(s) on its own test frames; None when it has none.
+
+        Called once, after the last round: scoring runs in eval mode without gradients and
+        touches no weight, BN statistic, optimiser or RNG state, so it changes no training."""
+        if self.own_test is None or len(self.own_test.labels) == 0:
+            return None
+        from fedcdl.silo.evaluate import own_test_scores
+
+        models = self.learner.objective.own_models(self.learner)
+        return {"silo": self.silo_id, "frames": int(len(self.own_test.labels)),
+                "models": own_test_scores(models, self.own_test)}
+
+    def save_own_test_scores(self, path: str | Path) -> Path | None:
+        """Write :meth:`score_own_test` to ``path`` (records/own-test-<i>.json); None: nothing to score."""
+        from fedcdl.runtime.storage import atomic_write_json
+
+        scores = self.score_own_test()
+        return None if scores is None else atomic_write_json(path, scores)
 
     def save_backbone(self, path: str | Path) -> Path:
         from fedcdl.runtime.storage import save_arrays

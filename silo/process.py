@@ -2,7 +2,8 @@
 
 Reads the run's config.toml and secret, builds its role (DFL or SFL silo), opens one
 Zenoh session (closed in ``finally``), joins, waits until the peers it publishes to are
-up, lets the round driver run every round, saves its final backbone and leaves. Exit
+up, lets the round driver run every round, saves its final backbone, scores its own final
+model(s) on its own test frames (records/own-test-<i>.json) and leaves. Exit
 status 0 only if every round completed; EXIT_STARTUP_FAILED if it never joined.
 """
 
@@ -80,6 +81,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
     phase("overlay")
     role = silo_role(config.mode)(config, silo_id, dataset.train(silo_id), dataset.image_size, secret, overlay,
                                   checkpoints=layout.checkpoints(f"silo-{silo_id}"))
+    role.own_test = dataset.own_test(silo_id)  # scored once after the last round (the per-silo view)
     if config.max_concurrent_compute:
         from fedcdl.runtime.slots import ComputeSlots
 
@@ -119,6 +121,7 @@ def _run(role, bus, layout: RunDir, start_round: int, resume: bool) -> int:
         role.on_record = lambda record: writer.write(record.as_row())
         drive([role], None, config.rounds, start_round)
         role.save_backbone(layout.backbone(silo_id))
+        role.save_own_test_scores(layout.own_test_scores(silo_id))
         log.info("silo %d finished %d rounds, backbone %s", silo_id, config.rounds, role.final_hash()[:12])
         unfinished = role.leave(config.rounds - 1)
         if unfinished:

@@ -35,10 +35,15 @@ from fedcdl.topologies.spanning import (christofides_tour, cube_hamiltonian_path
 from fedcdl.topologies.underlay import Underlay, load_underlay
 
 OVERLAYS: tuple[str, ...] = ("star", "ring", "mst", "mbst", "matcha", "matcha_plus", "complete")
-"""Overlay names accepted by `build_overlay`."""
+"""The communication overlays (the paper's cycle-time table has one column each)."""
+
+ISOLATED = "isolated"
+"""The overlay without edges (every silo alone: the local-only floor); `build_overlay` accepts
+it beside OVERLAYS."""
 
 OVERLAY_ALIASES: dict[str, str] = {"delta_mbst": "mbst", "delta-mbst": "mbst", "matcha+": "matcha_plus",
-                                   "matcha-plus": "matcha_plus", "server": "star", "centralized": "star"}
+                                   "matcha-plus": "matcha_plus", "server": "star", "centralized": "star",
+                                   "local": "isolated", "none": "isolated"}
 
 MATCHA_SIMULATED_ROUNDS = 1000
 """Rounds sampled to estimate MATCHA's mean cycle time (as Marfoq et al.)."""
@@ -53,8 +58,8 @@ def resolve_overlay_name(overlay: str) -> str:
     """The canonical overlay name, or ValueError listing the valid ones."""
     key = overlay.strip().lower()
     key = OVERLAY_ALIASES.get(key, key)
-    if key not in OVERLAYS:
-        raise ValueError(f"unknown overlay {overlay!r}: choose one of {', '.join(OVERLAYS)}")
+    if key not in OVERLAYS and key != ISOLATED:
+        raise ValueError(f"unknown overlay {overlay!r}: choose one of {', '.join(OVERLAYS + (ISOLATED,))}")
     return key
 
 
@@ -413,6 +418,14 @@ def _complete(underlay: Underlay, pairs: _Pairs) -> Overlay:
     return _tree_overlay(underlay, pairs, "complete", undirected)
 
 
+def _isolated(underlay: Underlay, pairs: _Pairs) -> Overlay:
+    """No edges: every silo keeps its own model (A = I), the local-only floor of the tables;
+    a round is its compute alone."""
+    matrix = _checked(np.eye(pairs.n), [], f"{underlay.name}/isolated")
+    return Overlay(underlay=underlay, name="isolated", edges=[], delay=pairs.delay,
+                   cycle_time_ms=float(pairs.delay.compute_ms), static_matrix=matrix)
+
+
 def _matcha(underlay: Underlay, pairs: _Pairs, name: str, seed: int, budget: float) -> Overlay:
     """MATCHA on the underlay's links (matcha) or on the connectivity graph (matcha_plus).
 
@@ -482,6 +495,8 @@ def _build_cached(underlay: Underlay, overlay: str, delay: DelayModel, seed: int
         return _mbst(underlay, pairs)
     if overlay == "complete":
         return _complete(underlay, pairs)
+    if overlay == "isolated":
+        return _isolated(underlay, pairs)
     return _matcha(underlay, pairs, overlay, seed, budget)
 
 

@@ -9,6 +9,9 @@ Layout of a cache folder (written once, atomically, by `CacheBuilder`):
     val_labels.npy
     test_images.u8       uint8 (n_test, 1, S, S), the shared test set (mixes all profiles)
     test_labels.npy
+    own_test_images.u8   optional uint8 (n, 1, S, S), each silo's own test frames, by silo: drawn
+    own_test_labels.npy  from the silo's own distribution, never trained or tuned on (the
+                         per-silo view: a silo's own model on its own test frames)
     <split>_factors.npy  optional float32 (n, F): per-frame facts of a synthetic cache (which
                          vehicle, true steering, ...), columns named by manifest["factors"]
 
@@ -33,8 +36,9 @@ import numpy as np
 from fedcdl.runtime.storage import atomic_write_bytes, atomic_write_json
 
 CACHE_FORMAT = "fedcdl-data/1"
-SPLITS = ("train", "val", "test")
-PER_SILO_SPLITS = ("train", "val")
+SPLITS = ("train", "val", "test", "own_test")
+PER_SILO_SPLITS = ("train", "val", "own_test")
+OPTIONAL_SPLITS = ("own_test",)  # caches written before it have none: Dataset.own_test() is then None
 
 NETWORK_SILOS: dict[str, int] = {
     "gaia": 11,
@@ -107,7 +111,7 @@ class Dataset:
         self._images: dict[str, np.ndarray] = {}
         self._labels: dict[str, np.ndarray] = {}
         self._factors: dict[str, np.ndarray] = {}
-        for split in SPLITS:
+        for split in present_splits(manifest):
             n = int(manifest["counts"][split + "_total"])
             shape = (n, 1, self.image_size, self.image_size)
             path = root / f"{split}_images.u8"
@@ -131,6 +135,13 @@ class Dataset:
     def val(self, silo: int) -> Split:
         """Silo `silo`'s own held-out frames (same profile/source as its train frames)."""
         return self._silo_split("val", silo)
+
+    def own_test(self, silo: int) -> Split | None:
+        """Silo `silo`'s own test frames (its own distribution, held out of train and val);
+        None for a cache that has none."""
+        if "own_test" not in self._labels:
+            return None
+        return self._silo_split("own_test", silo)
 
     def test(self) -> Split:
         """The shared test split; it mixes every silo's profile (or every source)."""
@@ -193,6 +204,12 @@ def _load_factors(path: Path, n: int, columns: int) -> np.ndarray:
     return table
 
 
+def present_splits(manifest: dict[str, Any]) -> tuple[str, ...]:
+    """The splits a manifest holds: every required one, and the optional ones it lists."""
+    counts = manifest.get("counts", {})
+    return tuple(s for s in SPLITS if s not in OPTIONAL_SPLITS or f"{s}_total" in counts)
+
+
 def sha256_file(path: Path, chunk_bytes: int = 8 << 20) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
@@ -226,7 +243,8 @@ def open_dataset(path: str | os.PathLike, *, verify: bool = False) -> Dataset:
     size = int(manifest["image_size"])
     num_silos = int(manifest["num_silos"])
     counts, offsets = manifest["counts"], manifest["offsets"]
-    for split in PER_SILO_SPLITS:
+    splits = present_splits(manifest)
+    for split in (s for s in PER_SILO_SPLITS if s in splits):
         if len(counts[split]) != num_silos or len(offsets[split]) != num_silos:
             raise DataError(f"{manifest_path}: {split} counts/offsets do not list {num_silos} silos")
         expected = np.concatenate([[0], np.cumsum(counts[split])[:-1]]).tolist() if num_silos else []
@@ -234,7 +252,7 @@ def open_dataset(path: str | os.PathLike, *, verify: bool = False) -> Dataset:
             raise DataError(f"{manifest_path}: {split} offsets are not the running sum of counts")
         if sum(counts[split]) != counts[split + "_total"]:
             raise DataError(f"{manifest_path}: {split} counts do not add up to {split}_total")
-    for split in SPLITS:
+    for split in splits:
         n = int(counts[split + "_total"])
         image_path = root / f"{split}_images.u8"
         if not image_path.is_file():
@@ -340,6 +358,8 @@ class CacheBuilder:
         offsets: dict[str, Any] = {}
         for split in SPLITS:
             image_path = self.directory / f"{split}_images.u8"
+            if split in OPTIONAL_SPLITS and split not in self._allocated and split not in self._handles:
+                continue  # never given: the cache has no such split
             if split in self._allocated:
                 images = self._allocated[split]
                 if isinstance(images, np.memmap):

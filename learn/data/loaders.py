@@ -14,7 +14,10 @@
 
 Raw sources are split into a test set (a seeded fraction of every source, so it mixes
 them all), then partitioned into silos by source, by steering quantile (Dirichlet over
-steering bins) or IID, and each silo holds out its own validation fraction.
+steering bins) or IID. Each silo then holds out, from its own frames, first a seeded
+`own_test_fraction` as its own test frames (the per-silo view: never trained or tuned on;
+0 gives no own test split, the caches of before), then a seeded `val_fraction` of the rest
+as its validation frames; the shared test set is kept beside them.
 Bad input raises DataError naming the file and index; with skip_bad the frame is skipped
 and counted instead (structural problems — unknown keys, mismatched lengths, a silo count
 that does not match the network — always raise).
@@ -359,7 +362,8 @@ def _hold_out(indices: np.ndarray, fraction: float, rng: np.random.Generator) ->
 
 def import_dataset(fmt: str, root: str | os.PathLike, out: str | os.PathLike, *, network: str = "gaia",
                    silos: int | None = None, partition_method: str | None = None, skip_bad: bool = False,
-                   val_fraction: float = 0.1, test_fraction: float = 0.1, alpha: float = 0.5, seed: int = 0,
+                   val_fraction: float = 0.1, test_fraction: float = 0.1, own_test_fraction: float = 0.1,
+                   alpha: float = 0.5, seed: int = 0,
                    dataset: str | None = None, overwrite: bool = False,
                    progress: Callable[[int, int], None] | None = None) -> tuple[Path, ImportReport]:
     """Convert a source into a cache at `out`; returns (path, report of skipped frames)."""
@@ -371,8 +375,8 @@ def import_dataset(fmt: str, root: str | os.PathLike, out: str | os.PathLike, *,
     num_silos = silos_for_network(network)
     if silos is not None and silos != num_silos:
         raise DataError(f"--silos {silos} does not match network {network} ({num_silos} silos)")
-    if not 0 <= val_fraction < 1 or not 0 <= test_fraction < 1:
-        raise DataError("val and test fractions must be in [0, 1)")
+    if not 0 <= val_fraction < 1 or not 0 <= test_fraction < 1 or not 0 <= own_test_fraction < 1:
+        raise DataError("val, test and own test fractions must be in [0, 1)")
     method = partition_method or "source"
     report = ImportReport()
     if fmt == "aioz":
@@ -395,13 +399,16 @@ def import_dataset(fmt: str, root: str | os.PathLike, out: str | os.PathLike, *,
     sources = np.array([records[i].source for i in rest])
     parts = partition(labels, sources, num_silos, method, seed, alpha)
     rng = np.random.default_rng([seed, 23])
-    silo_train, silo_val = [], []
+    own_rng = np.random.default_rng([seed, 24])
+    silo_train, silo_val, silo_own = [], [], []
     for part in parts:
-        kept, held = _hold_out(rest[part], val_fraction, rng)
+        pool, own = _hold_out(rest[part], own_test_fraction, own_rng)
+        kept, held = _hold_out(pool, val_fraction, rng)
         silo_train.append([records[i] for i in kept])
         silo_val.append([records[i] for i in held])
+        silo_own.append([records[i] for i in own])
 
-    total = sum(map(len, silo_train)) + sum(map(len, silo_val)) + len(test_records)
+    total = sum(map(len, silo_train)) + sum(map(len, silo_val)) + sum(map(len, silo_own)) + len(test_records)
     done = 0
 
     def frames(batch: list[Record]) -> tuple[np.ndarray, np.ndarray]:
@@ -428,6 +435,8 @@ def import_dataset(fmt: str, root: str | os.PathLike, out: str | os.PathLike, *,
             for silo in range(num_silos):
                 builder.add("train", silo, *frames(silo_train[silo]))
                 builder.add("val", silo, *frames(silo_val[silo]))
+                if own_test_fraction > 0:
+                    builder.add("own_test", silo, *frames(silo_own[silo]))
             builder.add("test", None, *frames(test_records))
             manifest = builder.finish(dict(
                 source=f"{fmt}:{root}",
@@ -435,6 +444,7 @@ def import_dataset(fmt: str, root: str | os.PathLike, out: str | os.PathLike, *,
                 iid=method == "iid",
                 parameters=dict(format=fmt, root=str(root), network=network, dataset=dataset,
                                 partition=method, alpha=alpha, val_fraction=val_fraction,
+                                own_test_fraction=own_test_fraction,
                                 test_fraction=test_fraction if fmt != "aioz" else None, skip_bad=skip_bad),
                 sources=report.sources,
                 skipped_count=len(report.skipped),

@@ -24,6 +24,12 @@ mounts, traffic sides, conditions and road classes), the same for every H; their
 are the true steering (a calibration error is a per-vehicle bias, not the truth), their
 images each vehicle's own camera and world.
 
+Own test frames: every silo also gets `own_test_per_silo` frames (default test_size // silos)
+of its own distribution, dealt like its validation frames (at H = 1 its own vehicle's, below
+that the same mixture as its train frames) and labelled with the true steering like the
+shared test set. They are never trained or tuned on: the per-silo view scores each silo's
+own final model on them.
+
 Every frame comes from a seeded stream keyed by (seed, split, vehicle), so the same seed
 gives byte-identical arrays, and a vehicle's frames do not depend on how many
 validation or test frames are asked for, nor on H.
@@ -42,7 +48,7 @@ from fedcdl.learn.data.cache import CacheBuilder, DataError
 from fedcdl.learn.data.scenes import AXES, FACTORS, SceneRenderer, make_profiles, render_frames
 from fedcdl.runtime.storage import atomic_directory
 
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3  # 3: each silo's own test frames (train, val and shared test frames unchanged)
 BATCH_FRAMES = 16  # frames rendered per vectorised batch (fits the working set in L2)
 
 HETEROGENEITY_DEFAULT = 0.7
@@ -62,7 +68,7 @@ SYNTH_PRESETS: dict[str, dict] = {
     "gaia": dict(silos=11, per_silo=3500, image_size=200, test_size=5500, val_fraction=0.1),
 }
 
-_TRAIN, _VAL, _TEST, _DEAL = 10, 11, 12, 13  # stream keys
+_TRAIN, _VAL, _TEST, _DEAL, _OWN_TEST = 10, 11, 12, 13, 14  # stream keys
 
 
 def largest_remainder(amounts: np.ndarray, total: int) -> np.ndarray:
@@ -135,7 +141,7 @@ def resolve_heterogeneity(heterogeneity: float | None, iid: bool) -> float:
 def synthesize(out_dir: str | os.PathLike, silos: int = 11, per_silo: int = 3500, seed: int = 0,
                iid: bool = False, image_size: int = 200, test_size: int = 5500, val_fraction: float = 0.1,
                *, heterogeneity: float | None = None, axes: tuple[str, ...] | list[str] = AXES,
-               preset: str | None = None, overwrite: bool = False,
+               preset: str | None = None, overwrite: bool = False, own_test_per_silo: int | None = None,
                progress: Callable[[int, int], None] | None = None) -> Path:
     """Render a cache of `silos` silos, silos x per_silo train frames in all, at heterogeneity
     H (None: HETEROGENEITY_DEFAULT; iid=True: 0) with the scenes.AXES in `axes` on; returns
@@ -154,6 +160,9 @@ def synthesize(out_dir: str | os.PathLike, silos: int = 11, per_silo: int = 3500
         raise DataError(f"synthesize: unknown heterogeneity axes {unknown}; known: {', '.join(AXES)}")
     axes = tuple(axis for axis in AXES if axis in axes)
     n_val = int(round(val_fraction * per_silo))
+    n_own = test_size // silos if own_test_per_silo is None else int(own_test_per_silo)
+    if n_own < 0:
+        raise DataError(f"synthesize: own_test_per_silo must be >= 0, got {own_test_per_silo}")
     profiles = make_profiles(silos, seed, axes)
     vehicle_train = vehicle_frame_counts([p.frame_share for p in profiles], silos * per_silo)
     silo_train = silo_frame_counts(vehicle_train, h)
@@ -161,19 +170,21 @@ def synthesize(out_dir: str | os.PathLike, silos: int = 11, per_silo: int = 3500
     deal_rng = np.random.default_rng([seed, _DEAL])
     train_row = deal(vehicle_train, silo_train, h, deal_rng)
     val_row = deal(vehicle_val, vehicle_val, h, deal_rng)
+    vehicle_own = np.full(silos, n_own, np.int64)
+    own_row = deal(vehicle_own, vehicle_own, h, deal_rng)  # after train and val: their deal is unchanged
     test_vehicle = np.arange(test_size) % silos
-    total_frames = int(vehicle_train.sum() + vehicle_val.sum()) + test_size
+    total_frames = int(vehicle_train.sum() + vehicle_val.sum() + vehicle_own.sum()) + test_size
     done = 0
     out_dir = Path(out_dir)
     with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         builder = CacheBuilder(tmp, image_size, silos)
         arrays = {"train": builder.allocate("train", silo_train.tolist()),
                   "val": builder.allocate("val", vehicle_val.tolist()),
-                  "test": builder.allocate("test", test_size)}
+                  "test": builder.allocate("test", test_size),
+                  "own_test": builder.allocate("own_test", vehicle_own.tolist())}
         factors = builder.allocate_factors(FACTORS)
-        rows = {"train": train_row, "val": val_row}
         firsts = {split: np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-                  for split, counts in (("train", vehicle_train), ("val", vehicle_val))}
+                  for split, counts in (("train", vehicle_train), ("val", vehicle_val), ("own_test", vehicle_own))}
 
         for profile in profiles:
             renderer = SceneRenderer(profile, seed, image_size)
@@ -181,7 +192,8 @@ def synthesize(out_dir: str | os.PathLike, silos: int = 11, per_silo: int = 3500
             test_rows = np.nonzero(test_vehicle == vehicle)[0]
             plan = (("train", _TRAIN, train_row[firsts["train"][vehicle]:][:vehicle_train[vehicle]]),
                     ("val", _VAL, val_row[firsts["val"][vehicle]:][:n_val]),
-                    ("test", _TEST, test_rows))
+                    ("test", _TEST, test_rows),
+                    ("own_test", _OWN_TEST, own_row[firsts["own_test"][vehicle]:][:n_own]))
             for split, key, where in plan:
                 images_out, labels_out = arrays[split]
                 factors_out = factors[split]
@@ -189,7 +201,7 @@ def synthesize(out_dir: str | os.PathLike, silos: int = 11, per_silo: int = 3500
                 for start in range(0, len(where), BATCH_FRAMES):
                     images, labels, facts = render_frames(profile, renderer, rng,
                                                           min(BATCH_FRAMES, len(where) - start))
-                    if split == "test":
+                    if split in ("test", "own_test"):
                         labels = facts[:, FACTORS.index("steering_true")]
                     target = where[start:start + len(labels)]
                     order = np.argsort(target)  # ascending writes into the memmap
@@ -201,10 +213,12 @@ def synthesize(out_dir: str | os.PathLike, silos: int = 11, per_silo: int = 3500
                         progress(done, total_frames)
 
         sources = {}
-        for split, row, counts in (("train", train_row, silo_train), ("val", val_row, vehicle_val)):
+        for split, row, counts in (("train", train_row, silo_train), ("val", val_row, vehicle_val),
+                                   ("own_test", own_row, vehicle_own)):
             bounds = np.concatenate([[0], np.cumsum(counts)])
             silo_of_row = np.searchsorted(bounds, row, side="right") - 1
-            vehicle_of_frame = np.repeat(np.arange(silos), vehicle_train if split == "train" else vehicle_val)
+            vehicle_of_frame = np.repeat(np.arange(silos), {"train": vehicle_train, "val": vehicle_val,
+                                                            "own_test": vehicle_own}[split])
             matrix = np.zeros((silos, silos), np.int64)
             np.add.at(matrix, (silo_of_row, vehicle_of_frame), 1)
             sources[split] = matrix.tolist()
@@ -214,7 +228,8 @@ def synthesize(out_dir: str | os.PathLike, silos: int = 11, per_silo: int = 3500
             iid=h == 0.0,
             heterogeneity=h,
             parameters=dict(silos=silos, per_silo=per_silo, image_size=image_size, test_size=test_size,
-                            val_fraction=val_fraction, preset=preset, heterogeneity=h, axes=list(axes),
+                            val_fraction=val_fraction, own_test_per_silo=n_own, preset=preset,
+                            heterogeneity=h, axes=list(axes),
                             generator_version=GENERATOR_VERSION),
             profiles=[profile.to_dict() for profile in profiles],
             vehicle_frames=vehicle_train.tolist(),

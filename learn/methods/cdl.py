@@ -139,6 +139,9 @@ class Cdl(Objective):
                 learner.sub_opt.state.clear()
         self.sub_seeded = True
 
+    def own_models(self, learner):
+        return {"model": learner.backbone, "sub_network": learner.sub_network}
+
     def checkpoint_state(self, learner):
         return {}, {"sigma2": self.sigma2, "sub_seeded": self.sub_seeded}
 

@@ -100,7 +100,7 @@ def test_the_per_silo_view_is_recorded(tmp_path, toy_dataset, monkeypatch):
     run_dir, summary = _run(tmp_path, "v", _config("raw", rounds=2), ds)
     assert len(summary["per_silo_rmse"]) == 11 and all(np.isfinite(summary["per_silo_rmse"]))
     values = np.asarray(summary["per_silo_rmse"])
-    assert summary["per_silo_rmse_std"] == pytest.approx(values.std())
+    assert summary["per_silo_rmse_std"] == pytest.approx(values.std(ddof=1))
     assert summary["per_silo_rmse_range"] == pytest.approx(values.max() - values.min())
     rows = run_dir.coordinator_rows()
     assert all(r["per_silo_rmse"] is not None for r in rows if r["rmse"] is not None)

@@ -47,6 +47,13 @@ def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
     assert z["backbone_hashes"] == m["backbone_hashes"]
     assert z["rmse"] == m["rmse"]
     assert z["missed_rounds_by_silo"] == {}
+    # the per-silo views over processes: each silo process scored its own final models on its own
+    # test frames, the coordinator the fleet model on them; the same numbers as in one process
+    assert {"fleet_pooled", "fleet_own", "own_own", "sub_own"} <= set(z["views"])
+    for view in ("fleet_own", "own_own", "sub_own"):
+        assert z["views"][view]["silos"] == 3
+        assert z["views"][view]["per_silo_rmse"] == m["views"][view]["per_silo_rmse"], view
+    assert z["views"]["own_own"]["per_silo_rmse"] != z["views"]["fleet_own"]["per_silo_rmse"]
     # every silo process wrote a record per round, with real bytes on the wire from its ring predecessor
     for i in range(3):
         rows = records(tmp_path / "zenoh", f"silo-{i}")

@@ -151,7 +151,7 @@ def test_raw_udacity_partitions(tmp_path, with_header):
                                 val_fraction=0.2, test_fraction=0.2)
         ds = open_dataset(out)
         counts = ds.manifest["counts"]
-        assert counts["train_total"] + counts["val_total"] + counts["test_total"] == total
+        assert counts["train_total"] + counts["val_total"] + counts["test_total"] + counts["own_test_total"] == total
         assert ds.manifest["parameters"]["partition"] == method
         assert ds.test().images.shape[1:] == (1, 200, 200)
 
@@ -178,6 +178,19 @@ def test_dronet_folders(tmp_path):
     ds = open_dataset(import_dataset("dronet", root, tmp_path / "cache", val_fraction=0.25, test_fraction=0.25)[0])
     assert ds.num_silos == GAIA and ds.manifest["counts"]["test_total"] == GAIA
     assert all(len(ds.train(i)) == 2 and len(ds.val(i)) == 1 for i in range(GAIA))
+    # each silo's own test frames: a seeded share of its own frames, held out before val
+    again = open_dataset(import_dataset("dronet", root, tmp_path / "own", val_fraction=0.5, test_fraction=0.25,
+                                        own_test_fraction=0.34)[0])
+    assert all(len(again.own_test(i)) == 1 and len(again.val(i)) == 1 and len(again.train(i)) == 1
+               for i in range(GAIA))
+    for i in range(GAIA):  # own test frames come from the silo's own frames, never from its train or val
+        own = again.own_test(i).images[0]
+        assert not any(np.array_equal(own, frame) for frame in np.concatenate([again.train(i).images,
+                                                                              again.val(i).images]))
+        assert any(np.array_equal(own, frame) for frame in np.concatenate([ds.train(i).images, ds.val(i).images]))
+    none = open_dataset(import_dataset("dronet", root, tmp_path / "none", val_fraction=0.25, test_fraction=0.25,
+                                       own_test_fraction=0)[0])
+    assert none.own_test(0) is None and np.array_equal(none.train(3).images, ds.train(3).images)
     (root / "HMB_3" / "sync_steering.txt").write_text("steering\n0.1\n")
     with pytest.raises(DataError, match="HMB_3.*mismatched lengths"):
         import_dataset("dronet", root, tmp_path / "cache2")

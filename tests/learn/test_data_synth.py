@@ -177,3 +177,27 @@ def test_bad_synth_arguments(tmp_path):
     with pytest.raises(DataError):
         synthesize(tmp_path / "x", silos=2, per_silo=10, val_fraction=1.5)
     assert not (tmp_path / "x").exists()
+
+
+def test_every_silo_has_own_test_frames_of_its_own_distribution(tmp_path):
+    """Own test frames: test_size // silos per silo, from the silo's own vehicle at H = 1 (the
+    same mixture as its train frames below), true-steering labels; asking for them changes
+    no train, val or shared test frame."""
+    from fedcdl.silo.data.scenes import FACTORS
+
+    kwargs = dict(silos=4, per_silo=12, image_size=32, test_size=16, val_fraction=0.25, seed=5)
+    alone = open_dataset(synthesize(tmp_path / "h1", heterogeneity=1.0, **kwargs), verify=True)
+    none = open_dataset(synthesize(tmp_path / "none", heterogeneity=1.0, own_test_per_silo=0, **kwargs))
+    assert "vehicle" in FACTORS and "steering_true" in FACTORS
+    for silo in range(4):
+        own = alone.own_test(silo)
+        assert len(own) == 4 and own.images.shape[1:] == (1, 32, 32)
+        facts = alone.factors("own_test", silo)
+        assert np.all(facts["vehicle"] == silo)
+        assert np.array_equal(own.labels, facts["steering_true"])
+        assert np.array_equal(alone.train(silo).images, none.train(silo).images)
+        assert np.array_equal(alone.val(silo).images, none.val(silo).images)
+    assert np.array_equal(alone.test().images, none.test().images)
+    assert none.own_test(0) is not None and len(none.own_test(0)) == 0
+    mixed = open_dataset(synthesize(tmp_path / "h0", heterogeneity=0.0, **kwargs))
+    assert len(set(mixed.factors("own_test", 0)["vehicle"].tolist())) > 1  # H = 0: a fair sample of the fleet
