@@ -43,9 +43,10 @@ from typing import Any
 import numpy as np
 
 from fedcdl.launch.data import DATA_SEED, synthetic_dataset
-from fedcdl.runtime.plots import save_png
+from fedcdl.runtime.plots import save_figure
 from fedcdl.runtime.rundir import RunDir
 from fedcdl.runtime.settings import ConfigError, RunConfig, read_toml
+from fedcdl.runtime.stats import finite, mean_sd, paired
 
 log = logging.getLogger(__name__)
 
@@ -53,8 +54,9 @@ SCALES = ("smoke", "small", "paper")
 DATA_VARIANTS = ("noniid", "iid")
 BASELINES = ("random", "constant")
 DATA_KEYS = {"data_preset": str, "image_size": int, "per_silo": int, "test_size": int}
-ROW_KEYS = {"name", "method", "scheme", "data", "heterogeneity", "baseline", "paper_params", "reported"}
-TABLE_KEYS = {"name", "title", "note"}
+ROW_KEYS = {"name", "method", "scheme", "data", "heterogeneity", "baseline", "paper_params", "reported", "compare"}
+TABLE_KEYS = {"name", "title", "note", "margin", "compare"}
+MARGIN_DEFAULT = 0.005  # RMSE: the equivalence margin of a file that states none
 SETTING_ALIASES = {"mu": "fedprox_mu", "bus": "bus.kind"}
 
 
@@ -104,6 +106,7 @@ class Row:
     reported: dict[str, Any] = field(default_factory=dict)  # the paper's numbers: rmse/mae per dataset, cycle_ms
     settings: dict[str, Any] = field(default_factory=dict)  # the row's run settings
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)  # per scale: data keys and settings
+    compare: str | None = None  # the row this one is compared with (None: the table's; "": none)
 
     @property
     def is_baseline(self) -> bool:
@@ -119,6 +122,15 @@ class Table:
     scales: dict[str, dict[str, Any]]
     note: str = ""
     settings: dict[str, Any] = field(default_factory=dict)  # run settings every row shares
+    margin: float = MARGIN_DEFAULT  # equivalence margin of the verdicts (RMSE and MAE units)
+    compare: str = ""               # the rows' default baseline row ("": none)
+
+    def baseline_of(self, row: Row) -> Row | None:
+        """The row ``row`` is compared with: its own ``compare``, else the table's; never itself."""
+        name = self.compare if row.compare is None else row.compare
+        if not name or name == row.name or row.is_baseline:
+            return None
+        return next(r for r in self.rows if r.name == name)
 
     def scale(self, row: Row, scale: str) -> dict[str, Any]:
         """The scale's keys (data set and run settings) with the row's for that scale applied."""
@@ -180,8 +192,17 @@ def load_table(path: str | Path) -> Table:
     names = [r.name for r in rows]
     if len(set(names)) != len(names):
         raise TableError(f"{path}: row names must be unique")
+    runs = {r.name for r in rows if not r.is_baseline}
+    margin = head.get("margin", MARGIN_DEFAULT)
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 <= margin < 1:
+        raise TableError(f"{path} [table] margin: expected a number in [0, 1), got {margin!r}")
+    for where, target in [("[table] compare", head.get("compare", ""))] + \
+            [(f"row {r.name} compare", r.compare) for r in rows if r.compare]:
+        if target and target not in runs:
+            raise TableError(f"{path} {where}: {target!r} is not a row with runs (rows: {sorted(runs)})")
     return Table(name=name, title=head.get("title", name), path=path, rows=tuple(rows), scales=scales,
-                 note=head.get("note", ""), settings=table_settings)
+                 note=head.get("note", ""), settings=table_settings, margin=float(margin),
+                 compare=head.get("compare", ""))
 
 
 # --------------------------------------------------------------------------- row -> RunConfig
@@ -348,12 +369,7 @@ def stale_reason(run_dir: Path, wanted: RunConfig) -> str | None:
 
 # --------------------------------------------------------------------------- the written table
 
-def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
-    """Mean and sample std (n - 1) of the finite values; one value has spread 0."""
-    clean = [float(v) for v in values if v is not None and math.isfinite(float(v))]
-    if not clean:
-        return None, None
-    return float(np.mean(clean)), float(np.std(clean, ddof=1)) if len(clean) > 1 else 0.0
+_mean_std = mean_sd  # the one spread convention (runtime/stats.py)
 
 
 def _pm(mean: float | None, std: float | None, n: int, digits: int = 4) -> str:
@@ -389,112 +405,221 @@ def summaries_of(table: Table, scale: str, seeds: list[int], out: Path) -> dict[
     return found
 
 
+VIEWS = (("fleet_pooled", "Fleet model on pooled test"), ("own_own", "Own model on own test"),
+         ("fleet_own", "Fleet model on own test"), ("sub_own", "Own sub-network on own test"))
+"""The evaluation views a table reports, by summary key (runtime/report.py's VIEW_NAMES)."""
+
+VIEW_NOTES = {
+    "fleet_pooled": "The fleet's model (SFL: the server's global model; DFL: the average of the silos' models; "
+                    "CLL: the one model) on the pooled test set, whole.",
+    "own_own": "Each silo's own final model (DFL: its mixed model; SFL: the global model it ends on; CLL: the one "
+               "model; the local-only floor: the model it trained alone) on its own test frames: the mean over "
+               "silos, the worst silo, and the spread over silos (sample std), each averaged over seeds.",
+    "fleet_own": "The fleet's model on each silo's own test frames: the mean over silos, the worst silo, the "
+                 "spread over silos.",
+    "sub_own": "CDL only: each silo's sub-network on its own test frames.",
+}
+
+
+def view_value(summary: dict[str, Any], view: str, key: str = "rmse") -> float | None:
+    """One number of one evaluation view of a run: ``rmse``, ``mae``, ``worst_rmse``, ``spread_rmse``."""
+    if view == "fleet_pooled" and key in ("rmse", "mae"):
+        return summary.get(key)
+    return ((summary.get("views") or {}).get(view) or {}).get(key)
+
+
+def _by_seed(summaries: list[dict], view: str, key: str) -> dict[int, float | None]:
+    return {int(s.get("seed", k)): view_value(s, view, key) for k, s in enumerate(summaries)}
+
+
 def table_rows(table: Table, scale: str, seeds: list[int], out: Path) -> list[dict[str, Any]]:
-    """One dict per row: the numbers the .md and .csv show (mean ± std over the seeds found)."""
+    """One dict per row: the numbers the .md and .csv show (mean ± sample std over the seeds
+    found; per view, the paired difference against the row's baseline and its verdict)."""
     found = summaries_of(table, scale, seeds, out)
     any_summary = {variant: next((s for row in table.rows for s in found.get(row.name, [])
                                   if row.data == variant), None) for variant in DATA_VARIANTS}
     rows = []
     for row in table.rows:
+        base_row = table.baseline_of(row)
         entry: dict[str, Any] = {"name": row.name, "method": row.method, "scheme": row.scheme,
                                  "params_ours": None, "params_paper": paper_params_of(table, row), "seeds": 0,
                                  "rmse_mean": None, "rmse_std": None, "mae_mean": None, "mae_std": None,
                                  "per_silo_rmse_std": None, "per_silo_rmse_range": None,
                                  "cycle_ms_measured": None, "cycle_ms_simulated": None, "bus": "-",
                                  "bytes_per_round": None, "wall_s": None,
+                                 "baseline_row": base_row.name if base_row is not None else "",
+                                 "baseline_method": f"{base_row.method} ({base_row.scheme})" if base_row else "",
                                  "paper_rmse": (row.reported.get("rmse") or [None])[0],
                                  "paper_mae": (row.reported.get("mae") or [None])[0],
-                                 "paper_cycle_ms": row.reported.get("cycle_ms")}
+                                 "paper_cycle_ms": row.reported.get("cycle_ms"), "commits": []}
+        for view, _ in VIEWS:
+            for key in ("rmse_mean", "rmse_std", "mae_mean", "worst_mean", "spread_mean", "diff_mean", "diff_sd",
+                        "diff_n", "diff_low", "diff_high"):
+                entry[f"{view}_{key}"] = None
+            entry[f"{view}_verdict"] = ""
+            entry[f"{view}_seeds"] = 0
         if row.is_baseline:
             source = any_summary.get(row.data) or any_summary["noniid"]
             scores = (source or {}).get("baselines", {}).get(row.baseline)
             if scores:
                 entry.update(rmse_mean=scores["rmse"], rmse_std=0.0, mae_mean=scores["mae"], mae_std=0.0,
-                             seeds=len(seeds), bus="-")
+                             seeds=len(seeds), bus="-", fleet_pooled_rmse_mean=scores["rmse"],
+                             fleet_pooled_rmse_std=0.0, fleet_pooled_mae_mean=scores["mae"])
             rows.append(entry)
             continue
         summaries = found.get(row.name, [])
         entry["seeds"] = len(summaries)
         if summaries:
+            entry["commits"] = sorted({s.get("code_commit") or "unrecorded" for s in summaries})
             entry["params_ours"] = summaries[0].get("params")
-            entry["rmse_mean"], entry["rmse_std"] = _mean_std([s.get("rmse") for s in summaries])
-            entry["mae_mean"], entry["mae_std"] = _mean_std([s.get("mae") for s in summaries])
-            entry["per_silo_rmse_std"], _ = _mean_std([s.get("per_silo_rmse_std") for s in summaries])
-            entry["per_silo_rmse_range"], _ = _mean_std([s.get("per_silo_rmse_range") for s in summaries])
-            entry["cycle_ms_measured"], _ = _mean_std([(s.get("cycle_time_ms_measured") or {}).get("mean")
-                                                       for s in summaries])
-            entry["cycle_ms_simulated"], _ = _mean_std([s.get("cycle_time_ms_simulated") for s in summaries])
-            entry["bytes_per_round"], _ = _mean_std([(s.get("bytes_per_round") or {}).get("silo_tx")
+            entry["rmse_mean"], entry["rmse_std"] = mean_sd([s.get("rmse") for s in summaries])
+            entry["mae_mean"], entry["mae_std"] = mean_sd([s.get("mae") for s in summaries])
+            entry["per_silo_rmse_std"], _ = mean_sd([s.get("per_silo_rmse_std") for s in summaries])
+            entry["per_silo_rmse_range"], _ = mean_sd([s.get("per_silo_rmse_range") for s in summaries])
+            entry["cycle_ms_measured"], _ = mean_sd([(s.get("cycle_time_ms_measured") or {}).get("mean")
                                                      for s in summaries])
-            entry["wall_s"], _ = _mean_std([s.get("wall_s") for s in summaries])
+            entry["cycle_ms_simulated"], _ = mean_sd([s.get("cycle_time_ms_simulated") for s in summaries])
+            entry["bytes_per_round"], _ = mean_sd([(s.get("bytes_per_round") or {}).get("silo_tx")
+                                                   for s in summaries])
+            entry["wall_s"], _ = mean_sd([s.get("wall_s") for s in summaries])
             cll = table.base(row).mode == "cll"
             entry["bus"] = summaries[0].get("bus", "-") if not cll else "-"
             if cll:  # no communication: a CLL "cycle" is one training step (the paper shows none)
                 entry["cycle_ms_measured"] = None
+            baseline_summaries = found.get(base_row.name, []) if base_row is not None else []
+            for view, _ in VIEWS:
+                values = [view_value(s, view) for s in summaries]
+                entry[f"{view}_seeds"] = len(finite(values))
+                entry[f"{view}_rmse_mean"], entry[f"{view}_rmse_std"] = mean_sd(values)
+                entry[f"{view}_mae_mean"], _ = mean_sd([view_value(s, view, "mae") for s in summaries])
+                if view != "fleet_pooled":
+                    entry[f"{view}_worst_mean"], _ = mean_sd([view_value(s, view, "worst_rmse") for s in summaries])
+                    entry[f"{view}_spread_mean"], _ = mean_sd([view_value(s, view, "spread_rmse")
+                                                               for s in summaries])
+                if base_row is not None and entry[f"{view}_seeds"]:
+                    diff = paired(_by_seed(summaries, view, "rmse"), _by_seed(baseline_summaries, view, "rmse"),
+                                  table.margin)
+                    entry.update({f"{view}_{k}": v for k, v in diff.as_dict().items()})
         rows.append(entry)
     return rows
 
 
 CSV_COLUMNS = ["method", "scheme", "params_ours", "params_paper", "seeds", "rmse_mean", "rmse_std", "mae_mean",
                "mae_std", "per_silo_rmse_std", "per_silo_rmse_range", "cycle_ms_measured", "bus",
-               "cycle_ms_simulated", "bytes_per_round", "wall_s", "paper_rmse", "paper_mae", "paper_cycle_ms"]
+               "cycle_ms_simulated", "bytes_per_round", "wall_s", "paper_rmse", "paper_mae", "paper_cycle_ms",
+               "baseline_row"] + \
+    [f"{view}_{key}" for view, _ in VIEWS for key in ("seeds", "rmse_mean", "rmse_std", "mae_mean", "worst_mean",
+                                                      "spread_mean", "diff_mean", "diff_sd", "diff_n", "diff_low",
+                                                      "diff_high", "verdict")]
 
 
-def write_table(table: Table, scale: str, seeds: list[int], out: Path) -> dict[str, Path]:
-    """Write ``<out>/<table>-<scale>.md``, ``.csv`` and the convergence / per-silo PNGs."""
+def _diff(e: dict[str, Any], view: str) -> str:
+    """The paired difference against the baseline: mean [95 % interval] (n seeds)."""
+    if e[f"{view}_diff_mean"] is None:
+        return "-"
+    if e[f"{view}_diff_low"] is None:
+        return f"{e[f'{view}_diff_mean']:+.4f} (1 seed)"
+    return f"{e[f'{view}_diff_mean']:+.4f} [{e[f'{view}_diff_low']:+.4f}, {e[f'{view}_diff_high']:+.4f}]"
+
+
+def statistics_note(table: Table, seeds: list[int]) -> str:
+    """What every number of a table means: one paragraph, the same in the .md and docs/RESULTS.md."""
+    return (f"Seeds {', '.join(map(str, seeds))}. Every number is a mean over seeds ± the sample std (n - 1); "
+            "the spread over silos is their sample std (n - 1) too. Δ: the row minus its baseline row, paired "
+            "seed by seed (same seed: same data and initial model), with its 95 % t-interval; the verdict is "
+            f"against the equivalence margin ±{table.margin:g} RMSE: equivalent (the interval inside the margin), "
+            "else better / worse (the interval below / above 0), else inconclusive (also with one paired seed).")
+
+
+def markdown_sections(table: Table, scale: str, seeds: list[int], rows: list[dict[str, Any]],
+                      level: str = "##") -> list[str]:
+    """The table's sections, one per evaluation view that has numbers (markdown lines)."""
+    n_of = lambda e: 1 if e["params_ours"] is None else e["seeds"]  # noqa: E731  (a baseline: no spread)
+
+    def label(e: dict[str, Any]) -> str:
+        note = "" if e["seeds"] in (0, len(seeds)) or e["params_ours"] is None else f" [{e['seeds']} seeds]"
+        return e["method"] + note
+
+    def base(e: dict[str, Any]) -> str:
+        return e["baseline_row"] or "-"
+
+    lines = [f"{level} {VIEWS[0][1]}", "", VIEW_NOTES["fleet_pooled"], "",
+             "| method | scheme | seeds | RMSE | MAE | baseline row | Δ RMSE [95 % CI] | verdict | params (ours) | "
+             "params (paper) | cycle ms measured (bus) | cycle ms simulated | bytes/round (silo tx) | paper RMSE | "
+             "paper MAE | paper cycle ms |",
+             "|---|---|---:|---:|---:|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for e in rows:
+        measured = "-" if e["cycle_ms_measured"] is None else f"{e['cycle_ms_measured']:,.1f} ({e['bus']})"
+        lines.append("| " + " | ".join([
+            label(e), e["scheme"], str(e["seeds"]) if e["params_ours"] is not None else "-",
+            _pm(e["rmse_mean"], e["rmse_std"], n_of(e)), _pm(e["mae_mean"], e["mae_std"], n_of(e)), base(e),
+            _diff(e, "fleet_pooled"), e["fleet_pooled_verdict"] or "-",
+            "-" if e["params_ours"] is None else f"{e['params_ours']:,}",
+            "-" if e["params_paper"] is None else f"{e['params_paper']:,}",
+            measured, _num(e["cycle_ms_simulated"]), _num(e["bytes_per_round"], 0),
+            _num(e["paper_rmse"], 3), _num(e["paper_mae"], 3), _num(e["paper_cycle_ms"]),
+        ]) + " |")
+    for view, title in VIEWS[1:]:
+        shown = [e for e in rows if e[f"{view}_rmse_mean"] is not None]
+        if not shown:
+            continue
+        lines += ["", f"{level} {title}", "", VIEW_NOTES[view], "",
+                  "| method | scheme | seeds | RMSE, mean over silos | worst silo | spread over silos | MAE | "
+                  "baseline row | Δ RMSE [95 % CI] | verdict |",
+                  "|---|---|---:|---:|---:|---:|---:|---|---:|---|"]
+        for e in shown:
+            lines.append("| " + " | ".join([
+                label(e), e["scheme"], str(e[f"{view}_seeds"]),
+                _pm(e[f"{view}_rmse_mean"], e[f"{view}_rmse_std"], e[f"{view}_seeds"]),
+                _num(e[f"{view}_worst_mean"], 4), _num(e[f"{view}_spread_mean"], 4), _num(e[f"{view}_mae_mean"], 4),
+                base(e), _diff(e, view), e[f"{view}_verdict"] or "-"]) + " |")
+    missing = [e["method"] + (f" ({e['scheme']})" if e["scheme"] != "-" else "") for e in rows
+               if e["rmse_mean"] is None]
+    if missing:
+        lines += ["", f"Not run yet: {', '.join(missing)}."]
+    return lines
+
+
+def write_table(table: Table, scale: str, seeds: list[int], out: Path, plot_format: str = "png") -> dict[str, Path]:
+    """Write ``<out>/<table>-<scale>.md``, ``.csv`` and the convergence / per-silo / dial plots;
+    every byte from the summaries alone (``--report-only`` rebuilds them identically)."""
     from fedcdl.runtime.storage import atomic_write_text
 
     rows = table_rows(table, scale, seeds, out)
     stem = out / f"{table.name}-{scale}"
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=["name", *CSV_COLUMNS], extrasaction="ignore")
+    writer = csv.DictWriter(buffer, fieldnames=["name", *CSV_COLUMNS], extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
     for entry in rows:
         writer.writerow({k: ("" if v is None else v) for k, v in entry.items()})
     paths = {"csv": atomic_write_text(stem.with_suffix(".csv"), buffer.getvalue())}
-    lines = [f"# {table.title} — scale `{scale}`", "",
-             f"Seeds {', '.join(map(str, seeds))}; mean ± sample std (n - 1) over seeds. RMSE/MAE of the global model on the "
-             "test set; per-silo spread = std (max-min) over silos of the global model's RMSE on each silo's "
-             "held-out frames. Measured cycle time: memory-bus runs step every silo in one process, one after "
-             "the other (so it is the sum of the silos' work), Zenoh runs are one process per silo. Simulated: the "
-             "delay model of docs/DESIGN.md on the run's topology with the measured compute time. Paper columns: "
-             "CDL paper Table II, Udacity+ (Gaia).", ""]
+    lines = [f"# {table.title} — scale `{scale}`", "", statistics_note(table, seeds), "",
+             "Measured cycle time: memory-bus runs step every silo in one process, one after the other (so it is "
+             "the sum of the silos' work), Zenoh runs are one process per silo. Simulated: the delay model of "
+             "docs/DESIGN.md on the run's topology with the measured compute time. Paper columns: CDL paper "
+             "Table II, Udacity+ (Gaia).", ""]
     if table.note:
         lines += [table.note, ""]
-    lines += ["| method | scheme | params (ours) | params (paper) | RMSE | MAE | per-silo RMSE std (max-min) | "
-              "cycle ms measured (bus) | cycle ms simulated | bytes/round (silo tx) | paper RMSE | paper MAE | "
-              "paper cycle ms |",
-              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for e in rows:
-        spread = "-" if e["per_silo_rmse_std"] is None else \
-            f"{e['per_silo_rmse_std']:.4f} ({e['per_silo_rmse_range']:.4f})"
-        measured = "-" if e["cycle_ms_measured"] is None else f"{e['cycle_ms_measured']:,.1f} ({e['bus']})"
-        n = 1 if e["params_ours"] is None else e["seeds"]
-        seeds_note = "" if e["seeds"] in (0, len(seeds)) or e["params_ours"] is None else f" [{e['seeds']} seeds]"
-        lines.append("| " + " | ".join([
-            e["method"] + seeds_note, e["scheme"],
-            "-" if e["params_ours"] is None else f"{e['params_ours']:,}",
-            "-" if e["params_paper"] is None else f"{e['params_paper']:,}",
-            _pm(e["rmse_mean"], e["rmse_std"], n), _pm(e["mae_mean"], e["mae_std"], n), spread, measured,
-            _num(e["cycle_ms_simulated"]), _num(e["bytes_per_round"], 0),
-            _num(e["paper_rmse"], 3), _num(e["paper_mae"], 3), _num(e["paper_cycle_ms"]),
-        ]) + " |")
-    missing = [e["method"] for e in rows if e["rmse_mean"] is None]
-    if missing:
-        lines += ["", f"Not run yet: {', '.join(missing)}."]
+    lines += markdown_sections(table, scale, seeds, rows)
     paths["md"] = atomic_write_text(stem.with_suffix(".md"), "\n".join(lines) + "\n")
-    paths.update(write_table_plots(table, scale, seeds, out))
+    paths.update(write_table_plots(table, scale, seeds, out, plot_format))
     return paths
 
 
-def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> dict[str, Path]:
+def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path,
+                      plot_format: str = "png") -> dict[str, Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from fedcdl.runtime.plots import integer_axis, legend_outside
+
     found = summaries_of(table, scale, seeds, out)
     paths: dict[str, Path] = {}
+    constant = next((e for e in table_rows(table, scale, seeds, out) if e["name"] == "constant"
+                     or (e["method"] == "Constant" and e["rmse_mean"] is not None)), None)
+    constant_rmse = None if constant is None else constant["rmse_mean"]
     series = convergence_series(table, found)
     if series:
         every_value = [v for line in series for v in line["mean"]] + \
@@ -525,35 +650,59 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
                 if line["final"] is not None:
                     ax.plot([line["steps"][-1]], [line["final"]], marker="*", markersize=10, linestyle="none",
                             color=colour)
-            ax.set_ylim(max(0.0, low * 0.9), max(high * 1.25, low * 1.1))
+            if constant_rmse is not None:
+                ax.axhline(constant_rmse, color="grey", linestyle=":", label="Constant baseline")
+            ax.set_ylim(max(0.0, low * 0.9), max(high * 1.25, low * 1.1, (constant_rmse or 0) * 1.05))
             ax.set_xlabel("SGD steps, all silos together (rounds x u x silos)", fontsize=8)
+            integer_axis(ax.xaxis)
             if scheme:
                 ax.set_title(f"{scheme} (solid: H = 0, dashed: H > 0)", fontsize=9)
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=6 if scheme else 7, ncol=1 if scheme else 2)
-        paths["convergence"] = finish_grid(plt, fig, axes, "RMSE on a fixed test subset (* whole test set, final)",
-                                           f"{table.title} — {scale}: convergence (mean over seeds, band = min..max)",
-                                           out / f"{table.name}-{scale}-convergence.png")
-    labels, data = [], []
+            legend_outside(ax, fontsize=6)
+        paths["convergence"] = finish_grid(plt, fig, axes, "fleet model RMSE, fixed pooled test subset "
+                                           "(* whole set, final)",
+                                           f"{table.title}, {scale} scale: convergence of the fleet model on the "
+                                           "pooled test set (mean over seeds, band: min to max)",
+                                           out / f"{table.name}-{scale}-convergence", plot_format)
+    labels, boxes = [], {"own_own": [], "fleet_own": []}
     for row in table.rows:
-        per_silo = [v for s in found.get(row.name, []) for v in (s.get("per_silo_rmse") or [])
-                    if v is not None and math.isfinite(v)]
-        if per_silo:
+        per_view = {view: [v for s in found.get(row.name, []) for v in
+                           (((s.get("views") or {}).get(view) or {}).get("per_silo_rmse") or [])
+                           if v is not None and math.isfinite(v)] for view in boxes}
+        if not any(per_view.values()):  # summaries from before the own test frames: the validation view
+            per_view["fleet_own"] = [v for s in found.get(row.name, []) for v in (s.get("per_silo_rmse") or [])
+                                     if v is not None and math.isfinite(v)]
+        if any(per_view.values()):
             labels.append(f"{row.method}\n{row.scheme}")
-            data.append(per_silo)
-    if data:
-        fig, ax = plt.subplots(figsize=(max(6, 0.8 * len(data)), 4))
-        ax.boxplot(data)
-        ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=7, rotation=45, ha="right")
-        ax.set_ylabel("global model RMSE on each silo's held-out frames")
-        ax.set_title(f"{table.title} — {scale}: per-silo view (all seeds)", fontsize=9)
+            for view in boxes:
+                boxes[view].append(per_view[view] or [np.nan])
+    if labels:
+        from fedcdl.runtime.report import VIEW_NAMES
+
+        fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(labels)), 4.2))
+        positions = np.arange(1, len(labels) + 1)
+        handles = []
+        for offset, (view, colour) in zip((-0.2, 0.2), (("own_own", "#1f77b4"), ("fleet_own", "#ff7f0e"))):
+            parts = ax.boxplot(boxes[view], positions=positions + offset, widths=0.35, patch_artist=True,
+                               manage_ticks=False)
+            for patch in parts["boxes"]:
+                patch.set_facecolor(colour)
+                patch.set_alpha(0.6)
+            handles.append(parts["boxes"][0])
+        if constant_rmse is not None:
+            handles.append(ax.axhline(constant_rmse, color="grey", linestyle=":"))
+        ax.set_xticks(positions, labels, fontsize=7, rotation=45, ha="right")
+        ax.set_ylabel("RMSE on each silo's own test frames")
+        ax.set_title(f"{table.title}, {scale} scale: each silo's own test frames, every silo of every seed",
+                     fontsize=9)
         ax.grid(alpha=0.3, axis="y")
-        paths["per_silo"] = save_png(fig, out / f"{table.name}-{scale}-per_silo.png")
+        names = [VIEW_NAMES["own_own"], VIEW_NAMES["fleet_own"]] + (["Constant baseline, pooled test"]
+                                                                     if constant_rmse is not None else [])
+        legend_outside(ax, handles=handles, labels=names, fontsize=7)
+        paths["per_silo"] = save_figure(fig, out / f"{table.name}-{scale}-per_silo", plot_format)
         plt.close(fig)
     panels = dial_panels(table, found)
     if panels:
-        constant = next((e for e in table_rows(table, scale, seeds, out) if e["method"] == "Constant"
-                         and e["rmse_mean"] is not None), None)
         fig, axes = panel_grid(plt, len(panels), (6.5, 4.2))
         for ax, (scheme, series) in zip(axes.flat, panels.items()):
             for k, (method, points) in enumerate(series.items()):
@@ -563,22 +712,23 @@ def write_table_plots(table: Table, scale: str, seeds: list[int], out: Path) -> 
                 ax.errorbar([h for h, *_ in points], [m for _, m, _, _ in points],
                             yerr=[sd for _, _, sd, _ in points], marker="o", capsize=3, label=label,
                             color=PALETTE[k % len(PALETTE)])
-            if constant is not None:
-                ax.axhline(constant["rmse_mean"], color="grey", linestyle=":", label="Constant")
+            if constant_rmse is not None:
+                ax.axhline(constant_rmse, color="grey", linestyle=":", label="Constant baseline")
             ax.set_title(scheme, fontsize=9)
             ax.set_xlabel("heterogeneity H (0: frames dealt IID; 1: the strongest preset)", fontsize=8)
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=6)
-        paths["dial"] = finish_grid(plt, fig, axes, "RMSE, whole test set (mean ± sample std over seeds)",
-                                    f"{table.title} — {scale}: RMSE against the dial, one panel per scheme "
-                                    f"(seeds {', '.join(map(str, seeds))})", out / f"{table.name}-{scale}-dial.png")
+            legend_outside(ax, fontsize=6)
+        paths["dial"] = finish_grid(plt, fig, axes, "fleet model RMSE, pooled test (mean ± sample std over seeds)",
+                                    f"{table.title}, {scale} scale: the fleet model's RMSE against the "
+                                    f"heterogeneity dial, one panel per scheme (seeds {', '.join(map(str, seeds))})",
+                                    out / f"{table.name}-{scale}-dial", plot_format)
     return paths
 
 
 def panel_grid(plt: Any, panels: int, size: tuple[float, float], alone: tuple[float, float] | None = None):
-    """Axes for ``panels`` panels, two a row, sharing y (the spare one hidden); ``size`` is one
-    panel's, ``alone`` the figure's when there is a single panel."""
-    ncols = min(2, panels)
+    """Axes for ``panels`` panels, one a row (each legend sits right of its panel), sharing y;
+    ``size`` is one panel's, ``alone`` the figure's when there is a single panel."""
+    ncols = 1
     nrows = -(-panels // ncols)
     figsize = alone if panels == 1 and alone else (size[0] * ncols, size[1] * nrows)
     fig, axes = plt.subplots(nrows, ncols, figsize=figsize, sharey=True, squeeze=False)
@@ -587,13 +737,13 @@ def panel_grid(plt: Any, panels: int, size: tuple[float, float], alone: tuple[fl
     return fig, axes
 
 
-def finish_grid(plt: Any, fig: Any, axes: Any, ylabel: str, title: str, path: Path) -> Path:
-    """The grid's y label, title and layout, saved to ``path`` (returned) and closed."""
+def finish_grid(plt: Any, fig: Any, axes: Any, ylabel: str, title: str, path: Path, plot_format: str = "png") -> Path:
+    """The grid's y label, title and layout, saved to ``path`` in ``plot_format`` (returned) and closed."""
     for ax in axes[:, 0]:
         ax.set_ylabel(ylabel, fontsize=8)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
-    saved = save_png(fig, path)
+    saved = save_figure(fig, path, plot_format)
     plt.close(fig)
     return saved
 

@@ -18,7 +18,6 @@ import numpy as np
 
 from fedcdl.runtime.rundir import RunDir, cycle_breakdown, percentiles, write_summary
 from fedcdl.runtime.settings import RunConfig
-from fedcdl.runtime.plots import save_png
 from fedcdl.runtime.storage import atomic_write_json
 
 
@@ -136,7 +135,7 @@ def process_outcomes(config: RunConfig, failures: dict[str, dict[str, Any]], mem
     return outcomes
 
 
-def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]:
+def finalize(run_dir: RunDir | str | Path, plots: bool = True, plot_format: str = "png") -> dict[str, Any]:
     run_dir = run_dir if isinstance(run_dir, RunDir) else RunDir(Path(run_dir))
     config = RunConfig.load(run_dir.config)
     meta = read_run_meta(run_dir)
@@ -214,9 +213,9 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
     summary.update(meta.get("extra", {}))
     write_summary(run_dir, summary)
     if plots and os.environ.get("FEDCDL_PLOTS", "1") != "0":  # FEDCDL_PLOTS=0: no PNGs (the test suite)
-        digest = plot_inputs_digest(coord_rows, silo_rows, summary)
+        digest = plot_inputs_digest(coord_rows, silo_rows, summary) + f".{plot_format}"
         if not plots_current(run_dir, digest):
-            written = write_plots(run_dir, coord_rows, silo_rows, summary)
+            written = write_plots(run_dir, coord_rows, silo_rows, summary, plot_format)
             atomic_write_json(run_dir.plots / PLOT_STAMP, {"digest": digest, "plots": [p.name for p in written]})
     return summary
 
@@ -332,17 +331,19 @@ def bytes_per_round(coord_rows: list[dict], silo_rows: dict[int, list[dict]]) ->
 
 
 def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, list[dict]],
-                summary: dict[str, Any]) -> list[Path]:
+                summary: dict[str, Any], plot_format: str = "png") -> list[Path]:
+    """plots/convergence, cycle_time and per_silo in ``plot_format`` (png, svg or pdf)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    title = f"{summary['mode'].upper()} {summary['algo']} {summary['model']} {summary['topology']}"
-    if summary.get("codec") == "stc":
-        title += " (STC codec: STAR)"
+    from fedcdl.runtime.plots import integer_axis, legend_outside, run_title, save_figure
+
+    title = run_title(summary)
     written = []
     evals = curve_rows(coord_rows)
+    constant = (summary.get("baselines") or {}).get("constant", {}).get("rmse")
     if evals:
         frames = summary.get("curve_frames")
         fig, ax = plt.subplots(figsize=(6.5, 3.8))
@@ -355,14 +356,16 @@ def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, li
                 ax.plot([summary["eval_round"]], [final], marker="*", markersize=12, linestyle="none",
                         color=line.get_color(), label=f"{metric.upper()}, whole test set "
                                                       f"({summary.get('test_frames')} frames), final")
+        if constant is not None:
+            ax.axhline(constant, color="grey", linestyle=":", label="Constant baseline (training mean), RMSE")
         ax.set_xlabel("round")
-        ax.set_ylabel("error of the global model (steering units)")
-        ax.set_title(title, fontsize=10)
-        ax.legend(fontsize=7)
+        integer_axis(ax.xaxis)
+        ax.set_ylabel("error of the fleet model (steering units)")
+        ax.set_title(f"Convergence: {title}", fontsize=9, wrap=True)
+        legend_outside(ax, fontsize=7)
         ax.grid(alpha=0.3)
-        save_png(fig, run_dir.plots / "convergence.png")
+        written.append(save_figure(fig, run_dir.plots / "convergence", plot_format))
         plt.close(fig)
-        written.append(run_dir.plots / "convergence.png")
     cycles = [(r["round"], r["cycle_time_ms"]) for r in coord_rows
               if r.get("cycle_time_ms") is not None and np.isfinite(r["cycle_time_ms"])]
     if cycles or silo_rows:
@@ -383,36 +386,52 @@ def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, li
             ax.axhline(summary["cycle_time_ms_simulated"], color="grey", linestyle="--",
                        label="simulated: delay model, measured compute and message size")
         ax.set_xlabel("round")
+        integer_axis(ax.xaxis)
         ax.set_ylabel("milliseconds per round")
-        ax.set_title(f"cycle time, {title}")
-        ax.legend(fontsize=8)
+        ax.set_title(f"Cycle time: {title}", fontsize=9, wrap=True)
+        legend_outside(ax, fontsize=7)
         ax.grid(alpha=0.3)
-        save_png(fig, run_dir.plots / "cycle_time.png")
+        written.append(save_figure(fig, run_dir.plots / "cycle_time", plot_format))
         plt.close(fig)
-        written.append(run_dir.plots / "cycle_time.png")
     per_silo = [r for r in evals if r.get("per_silo_rmse")]
-    if per_silo:
-        final = np.asarray(per_silo[-1]["per_silo_rmse"], dtype=np.float64)
-        fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.5))
-        left.bar(np.arange(len(final)), final, color="tab:blue")
+    views = summary.get("views") or {}
+    if per_silo or any(k in views for k in ("own_own", "fleet_own")):
+        fig, (left, right) = plt.subplots(1, 2, figsize=(11, 3.8))
+        bars = [(VIEW_NAMES[k], views[k]["per_silo_rmse"]) for k in ("own_own", "sub_own", "fleet_own") if k in views]
+        if not bars and per_silo:
+            bars = [("fleet model on each silo's validation frames", per_silo[-1]["per_silo_rmse"])]
+        silos = max(len(values) for _, values in bars)
+        width = 0.8 / len(bars)
+        for k, (label, values) in enumerate(bars):
+            heights = [np.nan if v is None else v for v in values]
+            left.bar(np.arange(len(heights)) + (k - (len(bars) - 1) / 2) * width, heights, width=width, label=label)
         if summary.get("rmse") is not None:
-            left.axhline(summary["rmse"], color="grey", linestyle="--", label="whole test set, final")
-            left.legend(fontsize=8)
-        left.set_xlabel("silo")
-        left.set_ylabel("RMSE on the silo's own held-out frames")
-        left.set_title(f"round {per_silo[-1]['round']}: std {np.nanstd(final):.4f}, "
-                       f"max-min {np.nanmax(final) - np.nanmin(final):.4f}", fontsize=9)
-        rounds = [r["round"] for r in per_silo]
-        curves = np.asarray([r["per_silo_rmse"] for r in per_silo], dtype=np.float64)
-        for silo in range(curves.shape[1]):
-            right.plot(rounds, curves[:, silo], color="tab:blue", alpha=0.35, linewidth=1)
-        right.plot(rounds, np.nanmean(curves, axis=1), color="black", label="mean over silos")
-        right.set_xlabel("round")
-        right.set_ylabel("per-silo RMSE")
-        right.legend(fontsize=8)
-        right.grid(alpha=0.3)
-        fig.suptitle(f"per-silo view, {title}")
-        save_png(fig, run_dir.plots / "per_silo.png")
+            left.axhline(summary["rmse"], color="black", linestyle="--", label=VIEW_NAMES["fleet_pooled"])
+        if constant is not None:
+            left.axhline(constant, color="grey", linestyle=":", label="Constant baseline, pooled test")
+        left.set_xticks(np.arange(silos), [f"silo {i}" for i in range(silos)], fontsize=7, rotation=45, ha="right")
+        left.set_ylabel("RMSE on the silo's own frames")
+        left.set_title("final models, silo by silo", fontsize=9)
+        left.grid(alpha=0.3, axis="y")
+        legend_outside(left, fontsize=7)
+        if per_silo:
+            rounds = [r["round"] for r in per_silo]
+            curves = np.asarray([r["per_silo_rmse"] for r in per_silo], dtype=np.float64)
+            colours = plt.get_cmap("tab20")
+            for silo in range(curves.shape[1]):
+                right.plot(rounds, curves[:, silo], color=colours(silo % 20), alpha=0.7, linewidth=1,
+                           label=f"silo {silo}")
+            right.plot(rounds, np.nanmean(curves, axis=1), color="black", linewidth=2, label="mean over silos")
+            right.set_xlabel("round")
+            integer_axis(right.xaxis)
+            right.set_ylabel("fleet model RMSE on each silo's validation frames")
+            right.set_title("fleet model during training, silo by silo", fontsize=9)
+            right.grid(alpha=0.3)
+            legend_outside(right, fontsize=6, ncol=2 if curves.shape[1] > 12 else 1)
+        else:
+            right.set_visible(False)
+        fig.suptitle(f"Per-silo view: {title}", fontsize=9)
+        fig.tight_layout()
+        written.append(save_figure(fig, run_dir.plots / "per_silo", plot_format))
         plt.close(fig)
-        written.append(run_dir.plots / "per_silo.png")
     return written

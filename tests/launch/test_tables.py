@@ -110,7 +110,7 @@ def test_rows_pick_the_heterogeneity_of_their_synthetic_set(tmp_path):
     table = load_table(spec)
     paths = [ensure_dataset(table, row, "smoke", tmp_path / "cache") for row in table.rows]
     assert [open_dataset(p).manifest["heterogeneity"] for p in paths] == [1.0, HETEROGENEITY_DEFAULT, 0.0]
-    assert len(set(paths)) == 3 and all(p.name.endswith("-g2-seed0") for p in paths)
+    assert len(set(paths)) == 3 and all(p.name.endswith("-g3-seed0") for p in paths)
     for bad, message in (('heterogeneity = 1.5', "heterogeneity"), ('heterogeneity = "high"', "heterogeneity"),
                          ('data = "iid"\nheterogeneity = 0.5', "iid")):
         spec.write_text(head.format("gaia") + f'[[row]]\nname = "x"\nmethod = "X"\n{bad}\n')
