@@ -59,7 +59,7 @@ class CentralLearner:
         """The per-silo view of centralized learning: its one model (and sub-network) is every
         silo's own model, scored on each silo's own test frames (records/own-test-<i>.json)."""
         from fedcdl.runtime.storage import atomic_write_json
-        from fedcdl.silo.evaluate import own_test_scores
+        from fedcdl.learn.evaluate import own_test_scores
 
         models = self.learner.objective.own_models(self.learner)
         for silo, split in enumerate(own_test_splits):

@@ -318,7 +318,7 @@ class SiloRole:
         touches no weight, BN statistic, optimiser or RNG state, so it changes no training."""
         if self.own_test is None or len(self.own_test.labels) == 0:
             return None
-        from fedcdl.silo.evaluate import own_test_scores
+        from fedcdl.learn.evaluate import own_test_scores
 
         models = self.learner.objective.own_models(self.learner)
         return {"silo": self.silo_id, "frames": int(len(self.own_test.labels)),

@@ -15,7 +15,7 @@ from fedcdl.launch.engine import run_memory
 from fedcdl.runtime.report import VIEW_NAMES
 from fedcdl.runtime.rundir import RunDir
 from fedcdl.runtime.settings import RunConfig, TrainConfig
-from fedcdl.silo.learner import ArraySplit
+from fedcdl.learn.learner import ArraySplit
 
 OFFSETS = (-0.6, 0.0, 0.6)
 

@@ -183,7 +183,7 @@ def test_every_silo_has_own_test_frames_of_its_own_distribution(tmp_path):
     """Own test frames: test_size // silos per silo, from the silo's own vehicle at H = 1 (the
     same mixture as its train frames below), true-steering labels; asking for them changes
     no train, val or shared test frame."""
-    from fedcdl.silo.data.scenes import FACTORS
+    from fedcdl.learn.data.scenes import FACTORS
 
     kwargs = dict(silos=4, per_silo=12, image_size=32, test_size=16, val_fraction=0.25, seed=5)
     alone = open_dataset(synthesize(tmp_path / "h1", heterogeneity=1.0, **kwargs), verify=True)
