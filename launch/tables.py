@@ -55,7 +55,7 @@ DATA_VARIANTS = ("noniid", "iid")
 BASELINES = ("random", "constant")
 DATA_KEYS = {"data_preset": str, "image_size": int, "per_silo": int, "test_size": int}
 ROW_KEYS = {"name", "method", "scheme", "data", "heterogeneity", "baseline", "paper_params", "reported", "compare"}
-TABLE_KEYS = {"name", "title", "note", "margin", "compare"}
+TABLE_KEYS = {"name", "title", "note", "margin", "compare", "published"}
 MARGIN_DEFAULT = 0.005  # RMSE: the equivalence margin of a file that states none
 SETTING_ALIASES = {"mu": "fedprox_mu", "bus": "bus.kind"}
 
@@ -124,6 +124,7 @@ class Table:
     settings: dict[str, Any] = field(default_factory=dict)  # run settings every row shares
     margin: float = MARGIN_DEFAULT  # equivalence margin of the verdicts (RMSE and MAE units)
     compare: str = ""               # the rows' default baseline row ("": none)
+    published: dict[str, Any] = field(default_factory=dict)  # the scale and seeds docs/RESULTS.md shows
 
     def baseline_of(self, row: Row) -> Row | None:
         """The row ``row`` is compared with: its own ``compare``, else the table's; never itself."""
@@ -200,9 +201,16 @@ def load_table(path: str | Path) -> Table:
             [(f"row {r.name} compare", r.compare) for r in rows if r.compare]:
         if target and target not in runs:
             raise TableError(f"{path} {where}: {target!r} is not a row with runs (rows: {sorted(runs)})")
+    published = head.get("published", {})
+    if published:
+        if not isinstance(published, dict) or set(published) != {"scale", "seeds"} or \
+                published["scale"] not in scales or not isinstance(published["seeds"], list) or \
+                not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in published["seeds"]):
+            raise TableError(f"{path} [table] published: expected {{ scale = one of {sorted(scales)}, "
+                             f"seeds = [0, 1, ...] }}, got {published!r}")
     return Table(name=name, title=head.get("title", name), path=path, rows=tuple(rows), scales=scales,
                  note=head.get("note", ""), settings=table_settings, margin=float(margin),
-                 compare=head.get("compare", ""))
+                 compare=head.get("compare", ""), published=dict(published))
 
 
 # --------------------------------------------------------------------------- row -> RunConfig
@@ -276,8 +284,9 @@ class RowRun:
 
 def plan(table: Table, scale: str, seeds: list[int], out: Path) -> list[RowRun]:
     root = out / table.name / scale
-    return [RowRun(row, seed, root / f"{row.name}-s{seed}") for row in table.rows if not row.is_baseline
-            for seed in seeds]
+    # seed by seed: a campaign cut short leaves every row with the same seeds (paired comparisons)
+    return [RowRun(row, seed, root / f"{row.name}-s{seed}") for seed in seeds for row in table.rows
+            if not row.is_baseline]
 
 
 def execute_run(config: RunConfig, run_dir: Path, progress: Callable[[int, Any], None] | None = None) -> dict:
@@ -292,7 +301,34 @@ def execute_run(config: RunConfig, run_dir: Path, progress: Callable[[int, Any],
     code, summary = execute(config, layout, progress, say=log.info)
     if code != 0:
         raise RuntimeError(f"{config.run_id}: run failed (exit {code}); logs in {layout.logs}")
-    return summary
+    return record_code_commit(layout)
+
+
+def code_commit() -> str | None:
+    """The commit of the code that runs (``+dirty`` with uncommitted changes); None outside a
+    git checkout (an installed wheel)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if dirty else "")
+
+
+def record_code_commit(layout: RunDir) -> dict:
+    """Put the code's commit into the run's facts (records/run.json) and its summary, so a
+    results table can say what code made each number."""
+    from fedcdl.runtime.report import finalize, read_run_meta, write_run_meta
+
+    meta = read_run_meta(layout) or {}
+    meta.setdefault("extra", {})["code_commit"] = code_commit()
+    write_run_meta(layout, meta)
+    return finalize(layout, plots=False)
 
 
 def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: Path,
