@@ -54,8 +54,9 @@ SCALES = ("smoke", "small", "paper")
 DATA_VARIANTS = ("noniid", "iid")
 BASELINES = ("random", "constant")
 DATA_KEYS = {"data_preset": str, "image_size": int, "per_silo": int, "test_size": int}
-ROW_KEYS = {"name", "method", "scheme", "data", "heterogeneity", "baseline", "paper_params", "reported", "compare"}
-TABLE_KEYS = {"name", "title", "note", "margin", "compare", "published"}
+ROW_KEYS = {"name", "method", "scheme", "data", "heterogeneity", "baseline", "paper_params", "reported", "compare",
+            "tunes"}
+TABLE_KEYS = {"name", "title", "note", "margin", "compare", "published", "tunes"}
 MARGIN_DEFAULT = 0.005  # RMSE: the equivalence margin of a file that states none
 SETTING_ALIASES = {"mu": "fedprox_mu", "bus": "bus.kind"}
 
@@ -107,6 +108,7 @@ class Row:
     settings: dict[str, Any] = field(default_factory=dict)  # the row's run settings
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)  # per scale: data keys and settings
     compare: str | None = None  # the row this one is compared with (None: the table's; "": none)
+    tunes: str = ""             # a tuning file's row: the row of the tuned file it is a grid point of
 
     @property
     def is_baseline(self) -> bool:
@@ -125,6 +127,7 @@ class Table:
     margin: float = MARGIN_DEFAULT  # equivalence margin of the verdicts (RMSE and MAE units)
     compare: str = ""               # the rows' default baseline row ("": none)
     published: dict[str, Any] = field(default_factory=dict)  # the scale and seeds docs/RESULTS.md shows
+    tunes: str = ""  # a tuning file: the experiment file whose rows' settings it chooses
 
     def baseline_of(self, row: Row) -> Row | None:
         """The row ``row`` is compared with: its own ``compare``, else the table's; never itself."""
@@ -210,7 +213,7 @@ def load_table(path: str | Path) -> Table:
                              f"seeds = [0, 1, ...] }}, got {published!r}")
     return Table(name=name, title=head.get("title", name), path=path, rows=tuple(rows), scales=scales,
                  note=head.get("note", ""), settings=table_settings, margin=float(margin),
-                 compare=head.get("compare", ""), published=dict(published))
+                 compare=head.get("compare", ""), published=dict(published), tunes=head.get("tunes", ""))
 
 
 # --------------------------------------------------------------------------- row -> RunConfig
@@ -846,3 +849,123 @@ def parse_seeds(text: str) -> list[int]:
     if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
         raise TableError(f"--seeds {text!r}: expected distinct non-negative integers")
     return seeds
+
+
+# --------------------------------------------------------------------------- tuning
+
+TUNING_METRIC = "fleet model on each silo's validation frames, RMSE, mean over silos"
+"""What a tuning file chooses by: validation frames only, never a test frame."""
+
+
+def validation_rmse(summary: dict[str, Any]) -> float | None:
+    """The tuning criterion of one run (TUNING_METRIC): the mean over silos of the fleet model's
+    RMSE on each silo's validation frames, from its last evaluation."""
+    values = finite(summary.get("per_silo_rmse") or [])
+    return float(np.mean(values)) if values else None
+
+
+def tuned_settings(row: Row, target: Row) -> dict[str, Any]:
+    """The settings a grid point sets that its target row does not have (its grid values)."""
+    return {k: v for k, v in row.settings.items() if target.settings.get(k) != v}
+
+
+def choose(table: Table, scale: str, seeds: list[int], out: Path) -> tuple[list[dict[str, Any]], dict[str, dict]]:
+    """A tuning file's grid points scored on validation frames (mean over the seeds found) and,
+    per tuned row, the chosen point: the lowest validation RMSE among the points with every
+    seed (ties: the first in the file). Returns (one entry per grid point, tuned row -> its
+    chosen settings)."""
+    if not table.tunes:
+        raise TableError(f"{table.path}: not a tuning file ([table] tunes names the experiment file it tunes)")
+    target = load_table(resolve_beside(table.path, table.tunes))
+    targets = {r.name: r for r in target.rows}
+    found = summaries_of(table, scale, seeds, out)
+    entries = []
+    for row in table.rows:
+        if row.is_baseline:
+            continue
+        if row.tunes not in targets:
+            raise TableError(f"{table.path} row {row.name} tunes: {row.tunes!r} is not a row of {target.path}")
+        values = [validation_rmse(s) for s in found.get(row.name, [])]
+        mean, sd = mean_sd(values)
+        entries.append({"name": row.name, "tunes": row.tunes, "settings": tuned_settings(row, targets[row.tunes]),
+                        "seeds": len(finite(values)), "val_rmse_mean": mean, "val_rmse_std": sd,
+                        "test_rmse_mean": mean_sd([s.get("rmse") for s in found.get(row.name, [])])[0],
+                        "chosen": False})
+    chosen: dict[str, dict] = {}
+    for name in dict.fromkeys(e["tunes"] for e in entries):
+        points = [e for e in entries if e["tunes"] == name and e["seeds"] == len(seeds) and
+                  e["val_rmse_mean"] is not None]
+        if points:
+            best = min(points, key=lambda e: e["val_rmse_mean"])
+            best["chosen"] = True
+            chosen[name] = best["settings"]
+    return entries, chosen
+
+
+def resolve_beside(path: Path, name: str) -> Path:
+    """A file another experiment file names: as given if it exists, else beside that file."""
+    given = Path(name)
+    return given if given.exists() else Path(path).parent / given.name
+
+
+def write_tuning_table(table: Table, scale: str, seeds: list[int], out: Path) -> Path:
+    """``<out>/<tuning>-<scale>.md``: every grid point's validation score and the choice."""
+    from fedcdl.runtime.storage import atomic_write_text
+
+    entries, chosen = choose(table, scale, seeds, out)
+    lines = [f"# {table.title} — scale `{scale}`", "",
+             f"Seeds {', '.join(map(str, seeds))}. Chosen by {TUNING_METRIC} (validation frames only; the test "
+             f"columns are never read by the choice): the lowest mean over seeds among the grid points with every "
+             f"seed. Tunes {table.tunes}; the chosen values are written into its rows by "
+             f"`fedcdl table {table.path} --tune`.", ""]
+    if table.note:
+        lines += [table.note, ""]
+    lines += ["| tuned row | grid point | seeds | validation RMSE (mean ± sd) | chosen | test RMSE, for the record |",
+              "|---|---|---:|---:|---|---:|"]
+    for e in entries:
+        point = ", ".join(f"{k} = {v!r}" for k, v in sorted(e["settings"].items())) or "(the row's own settings)"
+        lines.append(f"| {e['tunes']} | {point} | {e['seeds']} | {_pm(e['val_rmse_mean'], e['val_rmse_std'], e['seeds'])}"
+                     f" | {'**chosen**' if e['chosen'] else ''} | {_num(e['test_rmse_mean'], 4)} |")
+    missing = sorted({e["tunes"] for e in entries} - set(chosen))
+    if missing:
+        lines += ["", f"Not chosen yet (a grid point lacks a seed): {', '.join(missing)}."]
+    return atomic_write_text(out / f"{table.name}-{scale}.md", "\n".join(lines) + "\n")
+
+
+def write_back(target_path: Path, chosen: dict[str, dict[str, Any]]) -> list[str]:
+    """Set each tuned row's chosen settings in the experiment file (its own lines, in place;
+    comments and the rest of the file are kept). Returns what changed, as ``row: key = value``."""
+    import tomli_w
+
+    from fedcdl.runtime.storage import atomic_write_text
+
+    lines = Path(target_path).read_text().splitlines()
+    changed = []
+
+    def row_block(name: str) -> tuple[int, int]:
+        starts = [i for i, line in enumerate(lines) if line.strip() in ("[[row]]",)] + [len(lines)]
+        for start, stop in zip(starts, starts[1:]):
+            if any(line.strip() == f'name = "{name}"' for line in lines[start:stop]):
+                # the row's own keys end at its first sub-table ([row.<scale>]) or blank line run
+                end = next((k for k in range(start + 1, stop) if lines[k].startswith("[")), stop)
+                while end > start + 1 and not lines[end - 1].strip():
+                    end -= 1
+                return start, end
+        raise TableError(f"{target_path}: no row {name!r} to write its tuned settings into")
+
+    for name, settings in chosen.items():
+        for key, value in sorted(settings.items()):
+            text = tomli_w.dumps({key: value}).strip()
+            start, end = row_block(name)
+            at = next((k for k in range(start + 1, end) if re.match(rf"\s*{re.escape(key)}\s*=", lines[k])), None)
+            if at is None:
+                lines.insert(end, text)
+            elif lines[at].strip() != text:
+                lines[at] = text
+            else:
+                continue
+            changed.append(f"{name}: {text}")
+    if changed:
+        atomic_write_text(target_path, "\n".join(lines) + "\n")
+        load_table(target_path)  # still a valid experiment file
+    return changed

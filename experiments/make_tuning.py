@@ -1,0 +1,49 @@
+"""Writes experiments/tuning.toml: a small grid per method of experiments/methods.toml, at its
+settings (H = 1, u = 5), chosen on validation frames only.
+
+    python experiments/make_tuning.py
+    fedcdl table experiments/tuning.toml --scale small --seeds 0,1           # run the grid
+    fedcdl table experiments/tuning.toml --scale small --seeds 0,1 --tune    # choose, write back
+"""
+from pathlib import Path
+
+import tomli_w
+
+from fedcdl.launch.tables import load_table
+
+GRIDS = {  # row of methods.toml -> the settings each grid point sets (one key varied, or a pair)
+    "dronet": [{"lr": v} for v in (3e-4, 1e-3, 3e-3)],
+    "fedprox": [{"fedprox_mu": v} for v in (0.001, 0.01, 0.1)],
+    "moon-dfl": [{"moon_mu": v} for v in (0.1, 1.0, 5.0)],
+    "cdl": [{"cdl_lambda": v} for v in (0.5, 2.0, 8.0)],
+    "scaffold": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)],
+    "tracking": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)],
+}
+here = Path(__file__).parent
+methods = load_table(here / "methods.toml")
+rows = {r.name: r for r in methods.rows}
+text = Path(here / "methods.toml").read_text()
+scales = text[text.index("[scale.smoke]"):text.index("[[row]]")]
+out = ['''# The tuning grid of experiments/methods.toml: for each method a small grid of its own
+# hyperparameters, at that file's settings (Gaia, H = 1, u = 5), chosen on validation frames only
+# (the fleet model on each silo's validation frames, mean over silos), never on test frames.
+# Written by experiments/make_tuning.py: edit the grids there.
+#
+#   fedcdl table experiments/tuning.toml --scale small --seeds 0,1
+#   fedcdl table experiments/tuning.toml --scale small --seeds 0,1 --tune   # writes the choice into methods.toml
+
+[table]
+name = "tuning"
+title = "Tuning grid of the methods table (Gaia, H = 1, u = 5), chosen on validation frames"
+tunes = "experiments/methods.toml"
+''' + "".join(f"{k} = {tomli_w.dumps({k: v}).split('=', 1)[1].strip()}\n" for k, v in methods.settings.items())
+       + 'published = { scale = "small", seeds = [0, 1] }\n', scales]
+for name, points in GRIDS.items():
+    base = rows[name]
+    for point in points:
+        label = "-".join(f"{k}{v}" for k, v in point.items() if k != "optimizer")
+        settings = {**base.settings, **point}
+        entry = {"name": f"{name}-{label}", "method": base.method, "scheme": base.scheme, "tunes": name,
+                 "heterogeneity": base.heterogeneity, **settings}
+        out.append("[[row]]\n" + tomli_w.dumps({k: v for k, v in entry.items() if v is not None}))
+Path(here / "tuning.toml").write_text("\n".join(out))
