@@ -12,13 +12,19 @@ from fedcdl.cli.common import console, fail
 
 def table(
     file: Path = typer.Argument(..., help="experiment file, e.g. experiments/table2.toml"),
-    scale: str = typer.Option("smoke", help="smoke (minutes on a laptop) | small | paper (the paper's settings)"),
+    scale: Optional[str] = typer.Option(None, help="smoke (minutes on a laptop) | small | paper (the paper's settings) "
+                                        "[default: the file's published scale, else smoke]"),
     data: Optional[Path] = typer.Option(None, help="dataset cache for the non-IID rows [default: the built-in synthetic set]"),
     data_iid: Optional[Path] = typer.Option(None, help="dataset cache for the IID rows [default: the built-in synthetic set]"),
-    seeds: str = typer.Option("0", help="comma-separated seeds, e.g. 0,1,2"),
+    seeds: Optional[str] = typer.Option(None, help="comma-separated seeds, e.g. 0,1,2 [default: the file's published "
+                                        "seeds at its published scale, else 0]"),
     out: Path = typer.Option(Path("results"), help="results folder: run dirs under <out>/<table>/<scale>/"),
     only: str = typer.Option("", help="comma-separated row names to run [default: every row]"),
-    report_only: bool = typer.Option(False, "--report-only", help="rebuild the table from finished rows, run nothing [default: off]"),
+    report_only: bool = typer.Option(False, "--report-only", help="rebuild the table from finished rows, run nothing; "
+                                     "in a repository also docs/RESULTS.md and README's results block [default: off]"),
+    tune: bool = typer.Option(False, "--tune", help="a tuning file: choose each tuned row's grid point on validation "
+                              "frames and write it into the file it tunes [default: off]"),
+    plot_format: str = typer.Option("png", help="png | svg | pdf"),
 ) -> None:
     """Run every row of an experiment file (finished rows are kept) and write <out>/<table>-<scale>.md/.csv/.png."""
     import dataclasses
@@ -27,12 +33,21 @@ def table(
 
     from fedcdl.launch.data import default_cache_dir
     from fedcdl.launch.tables import SCALES, TableError, load_table, parse_seeds, run_table, write_table
+    from fedcdl.runtime.plots import PLOT_FORMATS
 
     try:
+        if plot_format not in PLOT_FORMATS:
+            raise TableError(f"--plot-format {plot_format!r}: use one of {list(PLOT_FORMATS)}")
+        spec = full = load_table(file)
+        published = spec.published
+        scale = scale or published.get("scale", "smoke")
         if scale not in SCALES:
             raise TableError(f"--scale {scale!r}: use one of {list(SCALES)}")
-        spec = full = load_table(file)
+        if seeds is None:
+            seeds = ",".join(map(str, published["seeds"])) if published.get("scale") == scale else "0"
         seed_list = parse_seeds(seeds)
+        if tune and not spec.tunes:
+            raise TableError(f"--tune: {file} is not a tuning file ([table] tunes names the file it tunes)")
         if only:
             wanted = {name.strip() for name in only.split(",") if name.strip()}
             unknown = wanted - {row.name for row in spec.rows}
@@ -81,8 +96,35 @@ def table(
                 run_table(spec, scale, seed_list, out, default_cache_dir(), data, data_iid,
                           on_start=on_start, on_round=on_round, on_done=on_done, on_busy=on_busy)
         except (TableError, ValueError, RuntimeError, FileNotFoundError) as err:
-            write_table(full, scale, seed_list, out)
+            write_table(full, scale, seed_list, out, plot_format)
             raise fail(str(err), 1) from None
-    paths = write_table(full, scale, seed_list, out)
-    console.print(Path(paths["md"]).read_text())
-    console.print("wrote " + ", ".join(str(p) for p in paths.values()))
+    try:
+        written = _write_all(full, file, scale, seed_list, out, plot_format, report_only, tune)
+    except TableError as err:
+        raise fail(str(err)) from None
+    console.print("wrote " + ", ".join(str(p) for p in written))
+
+
+def _write_all(table, file: Path, scale: str, seeds: list[int], out: Path, plot_format: str, report_only: bool,
+               tune: bool) -> list[Path]:
+    """The results file(s) of ``table``; a tuning file's choice table (and with ``tune`` the
+    choice written back); with ``report_only`` in a repository, docs/RESULTS.md and README's block."""
+    from fedcdl.launch.results_doc import repository_root, write_results_doc
+    from fedcdl.launch.tables import choose, resolve_beside, write_back, write_table, write_tuning_table
+
+    paths = write_table(table, scale, seeds, out, plot_format)
+    written = list(paths.values())
+    if table.tunes:
+        # the tuning file's own results file is its choice table (it replaces the generic one)
+        written = [p for p in written if p != paths["md"]] + [write_tuning_table(table, scale, seeds, out)]
+        if tune:
+            _, chosen = choose(table, scale, seeds, out)
+            target = resolve_beside(table.path, table.tunes)
+            for change in write_back(target, chosen) or ["nothing changed"]:
+                console.print(f"{target}: {change}")
+            written.append(target)
+    console.print(Path(written[-1] if table.tunes else paths["md"]).read_text())
+    root = repository_root(file)
+    if report_only and root is not None and out.resolve() == (root / "results").resolve():
+        written += write_results_doc(root, out)
+    return written

@@ -37,12 +37,6 @@ title = "Non-IID methods on the heterogeneity dial (Gaia)"
 algo = "plain"
 topology = "gaia"
 overlay = "ring"
-# The published results of this table were measured with fedcdl's first init (He-normal convs,
-# a zero head); it is pinned here so they stay reproducible and finished rows stay valid. The
-# default is now PyTorch's own convolution init with a zero head (docs/REFERENCE.md section 6): delete these
-# two lines to rerun the table with it.
-conv_init = "kaiming"
-head_init = "zero"
 
 [scale.smoke]
 data_preset = "tiny"

@@ -18,7 +18,7 @@ from typing import Any
 from fedcdl.launch.tables import (VIEWS, Table, TableError, choose, load_table, markdown_sections,
                                   statistics_note, table_rows)
 
-HEADLINE = "methods"  # the experiment file whose table heads the README
+HEADLINE = "methods"  # the experiment file whose table heads the README (else the first published one)
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
 
@@ -121,9 +121,13 @@ def _anchor(title: str) -> str:
 def headline_block(experiments: Path, out: Path) -> str:
     """The README's results block: the headline file's table, both views, and a link."""
     path = Path(experiments) / f"{HEADLINE}.toml"
-    if not path.exists():
-        raise TableError(f"{path}: the headline experiment file is missing")
-    table = load_table(path)
+    tables = published_tables(experiments)
+    if path.exists():
+        table = load_table(path)
+    elif tables:
+        table = next(t for t in tables if not t.tunes)
+    else:
+        raise TableError(f"{experiments}: no published experiment file for the headline table")
     scale, seeds = table.published["scale"], table.published["seeds"]
     rows = [e for e in table_rows(table, scale, seeds, out) if e["params_ours"] is not None or e["rmse_mean"]]
     against = next((f"{r.method} ({r.scheme})" for r in table.rows if r.name == table.compare), "each row's baseline")
@@ -169,8 +173,7 @@ def write_results_doc(root: Path, out: Path | None = None) -> list[Path]:
     out = Path(out) if out is not None else root / "results"
     experiments = root / "experiments"
     written = [atomic_write_text(root / "docs" / "RESULTS.md", results_markdown(experiments, out, root))]
-    if (experiments / f"{HEADLINE}.toml").exists() and update_readme(root / "README.md",
-                                                                      headline_block(experiments, out)):
+    if (root / "README.md").exists() and update_readme(root / "README.md", headline_block(experiments, out)):
         written.append(root / "README.md")
     return written
 

@@ -437,11 +437,34 @@ def paper_params_of(table: Table, row: Row) -> int | None:
 
 
 def summaries_of(table: Table, scale: str, seeds: list[int], out: Path) -> dict[str, list[dict]]:
+    """row name -> the summaries of its finished runs that the experiment file still describes
+    (a run finished under other settings is not counted: stale_runs names it)."""
     found: dict[str, list[dict]] = {}
     for run in plan(table, scale, seeds, out):
-        if run.done:
+        if run.done and report_stale_reason(table, run, scale) is None:
             found.setdefault(run.row.name, []).append(json.loads((run.run_dir / "summary.json").read_text()))
     return found
+
+
+def report_stale_reason(table: Table, run: RowRun, scale: str) -> str | None:
+    """Why a finished run is not the row the file describes now (None: it is). The dataset is
+    not compared: a table may be run on a given set (--data) the report does not know of."""
+    try:
+        wanted = row_config(table, run.row, scale, run.seed, Path("-"))
+    except TableError as err:
+        return str(err)
+    reason = stale_reason(run.run_dir, wanted.with_overrides(data=RunConfig.load(run.run_dir / "config.toml").data)
+                          if (run.run_dir / "config.toml").exists() else wanted)
+    return reason
+
+
+def stale_runs(table: Table, scale: str, seeds: list[int], out: Path) -> dict[str, list[int]]:
+    """row name -> seeds whose finished run was made under other settings than the file's now."""
+    stale: dict[str, list[int]] = {}
+    for run in plan(table, scale, seeds, out):
+        if run.done and report_stale_reason(table, run, scale) is not None:
+            stale.setdefault(run.row.name, []).append(run.seed)
+    return stale
 
 
 VIEWS = (("fleet_pooled", "Fleet model on pooled test"), ("own_own", "Own model on own test"),
@@ -475,6 +498,7 @@ def table_rows(table: Table, scale: str, seeds: list[int], out: Path) -> list[di
     """One dict per row: the numbers the .md and .csv show (mean ± sample std over the seeds
     found; per view, the paired difference against the row's baseline and its verdict)."""
     found = summaries_of(table, scale, seeds, out)
+    stale = stale_runs(table, scale, seeds, out)
     any_summary = {variant: next((s for row in table.rows for s in found.get(row.name, [])
                                   if row.data == variant), None) for variant in DATA_VARIANTS}
     rows = []
@@ -490,7 +514,8 @@ def table_rows(table: Table, scale: str, seeds: list[int], out: Path) -> list[di
                                  "baseline_method": f"{base_row.method} ({base_row.scheme})" if base_row else "",
                                  "paper_rmse": (row.reported.get("rmse") or [None])[0],
                                  "paper_mae": (row.reported.get("mae") or [None])[0],
-                                 "paper_cycle_ms": row.reported.get("cycle_ms"), "commits": []}
+                                 "paper_cycle_ms": row.reported.get("cycle_ms"), "commits": [],
+                                 "stale_seeds": stale.get(row.name, [])}
         for view, _ in VIEWS:
             for key in ("rmse_mean", "rmse_std", "mae_mean", "worst_mean", "spread_mean", "diff_mean", "diff_sd",
                         "diff_n", "diff_low", "diff_high"):
@@ -616,6 +641,9 @@ def markdown_sections(table: Table, scale: str, seeds: list[int], rows: list[dic
                if e["rmse_mean"] is None]
     if missing:
         lines += ["", f"Not run yet: {', '.join(missing)}."]
+    stale = [f"{e['name']} (seeds {', '.join(map(str, e['stale_seeds']))})" for e in rows if e.get("stale_seeds")]
+    if stale:
+        lines += ["", f"Finished under other settings than the file's now, so not counted: {'; '.join(stale)}."]
     return lines
 
 

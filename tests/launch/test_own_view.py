@@ -107,3 +107,17 @@ def test_a_dataset_without_own_test_frames_has_the_pooled_view_only(tmp_path, to
     config.save(run_dir.config)
     summary = run_memory(config, run_dir, dataset=toy_dataset(silos=3, per_silo=16, size=32))
     assert set(summary["views"]) == {"fleet_pooled"}
+
+
+def test_run_plots_name_the_run_in_words_in_every_format(tmp_path, monkeypatch):
+    from fedcdl.runtime.plots import run_title
+    from fedcdl.runtime.report import finalize
+
+    run_dir, summary = _run(tmp_path, "plots", mode="dfl", algo="cdl", overlay="ring", rounds=2)
+    assert run_title(summary) == ("CDL, DroNet, decentralized federated learning (DFL), ring overlay, "
+                                  "triangle topology, memory bus")
+    monkeypatch.setenv("FEDCDL_PLOTS", "1")
+    for fmt in ("pdf", "svg"):
+        finalize(run_dir, plot_format=fmt)
+        for name in ("convergence", "cycle_time", "per_silo"):
+            assert (run_dir.plots / f"{name}.{fmt}").stat().st_size > 1000, (fmt, name)
