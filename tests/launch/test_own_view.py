@@ -115,7 +115,7 @@ def test_run_plots_name_the_run_in_words_in_every_format(tmp_path, monkeypatch):
 
     run_dir, summary = _run(tmp_path, "plots", mode="dfl", algo="cdl", overlay="ring", rounds=2)
     assert run_title(summary) == ("CDL, DroNet, decentralized federated learning (DFL), ring overlay, "
-                                  "triangle topology, memory bus")
+                                  "Triangle topology, memory bus")
     monkeypatch.setenv("FEDCDL_PLOTS", "1")
     for fmt in ("pdf", "svg"):
         finalize(run_dir, plot_format=fmt)

@@ -22,7 +22,7 @@ from fedcdl.learn.models import MODELS
 from fedcdl.topologies import load_underlay
 
 EXPERIMENTS = sorted(glob.glob(str(Path(__file__).resolve().parents[2] / "experiments" / "*.toml")))
-OVERLAYS = ("ring", "mst", "mbst", "matcha", "matcha_plus", "complete", "star")
+OVERLAYS = ("ring", "mst", "mbst", "matcha", "matcha_plus", "complete", "star", "isolated")
 
 
 def test_the_four_experiment_files_exist():
