@@ -34,6 +34,7 @@ out = ['''# Issue 15: CDL's readings and the field's methods against client drif
 [table]
 name = "noniid_methods"
 title = "Non-IID methods on the heterogeneity dial (Gaia)"
+published = { scale = "small", seeds = [0, 1, 2] }
 algo = "plain"
 topology = "gaia"
 overlay = "ring"
