@@ -20,6 +20,7 @@ from fedcdl.proto.wire import Message
 from fedcdl.learn.aggregate import robustness_of, state_hash
 from fedcdl.learn import exchange
 from fedcdl.learn.compression import parameter_names, update_codec
+from fedcdl.learn.server_step import server_step_for
 
 log = logging.getLogger("fedcdl.coordinator")
 REPUBLISH_S = 2.0   # re-send the global model this often to silos still missing
@@ -39,6 +40,8 @@ class SflServer(Coordinator):
         self.extra_specs = exchange.extra_specs(self.config.algo, self.model)
         self.extra_rule = exchange.server_rule(self.config.algo, self.extra_specs, self.config.silos,
                                                robustness_of(self.config))
+        # the server optimizer after aggregation (FedAvgM, FedAdam: learn/server_step.py); None: FedAvg
+        self.server_step = server_step_for(self.config, parameter_names(self.model))
         self._sent_bytes = 0
 
     def _weights_inbox(self) -> Inbox:
@@ -120,7 +123,10 @@ class SflServer(Coordinator):
         parts = {keys.silo_id_of(s): exchange.split(m.tensors, self.extra_specs) for s, m in got.items()}
         updates = {j: model for j, (model, _) in parts.items()}
         samples = {keys.silo_id_of(s): m.samples for s, m in got.items()}
-        self.global_state = self.codec.aggregate(self.global_state, updates, samples)
+        aggregate = self.codec.aggregate(self.global_state, updates, samples)
+        if self.server_step is not None:
+            aggregate = self.server_step.step(self.global_state, aggregate)
+        self.global_state = aggregate
         if self.extra_rule is not None:
             self.extra_rule.aggregate({j: extra for j, (_, extra) in parts.items()})
         record.t_aggregate = self.clock() - start
@@ -148,6 +154,8 @@ class SflServer(Coordinator):
         state = dict(self.global_state)
         if self.extra_rule is not None:
             state = exchange.join(state, self.extra_rule.state())  # SCAFFOLD: c with global model k+1
+        if self.server_step is not None:
+            state = exchange.join(state, self.server_step.state())  # the server optimizer's moments
         tensors = {name: torch.from_numpy(np.array(value)) for name, value in state.items()}
         keep = max(2, self.config.checkpoint_every + 1)  # a whole-run resume may go back to a silo checkpoint
         save_checkpoint(folder, round_k, tensors, {"role": "sfl-server", "run_id": self.config.run_id}, keep=keep)
@@ -164,12 +172,16 @@ class SflServer(Coordinator):
             log.warning("no usable server checkpoint in %s, starting from round 0", folder)
             return 0
         expected = set(self.global_state) | set(self.extra_specs if self.extra_rule is not None else ())
-        if set(checkpoint.tensors) != expected:
+        step_state = {name: value for name, value in checkpoint.tensors.items()
+                      if self.server_step is not None and name.startswith(f"{self.server_step.prefix}/")}
+        if set(checkpoint.tensors) - set(step_state) != expected:
             raise ValueError(f"{checkpoint.path}: tensors do not match this run's model"
                              + (f" and {self.config.algo}'s server state" if self.extra_rule is not None else ""))
         self.global_state = {name: checkpoint.tensors[name].numpy() for name in self.global_state}
         if self.extra_rule is not None:
             self.extra_rule.load_state({name: checkpoint.tensors[name].numpy() for name in self.extra_specs})
+        if self.server_step is not None:
+            self.server_step.load_state({name: value.numpy() for name, value in step_state.items()})
         if checkpoint.round == self.config.rounds - 1:  # it had aggregated the last round
             self.final_state = self.global_state
         log.info("server resumed from %s", checkpoint.path)

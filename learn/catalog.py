@@ -53,6 +53,9 @@ def check_methods(config: Any) -> None:
     if config.mode not in found.modes:
         raise ConfigError(f"[run] algo: {config.algo!r} runs in mode {' or '.join(found.modes)}, "
                           f"not {config.mode}")
+    if found.server_step is not None and config.train.codec != "raw":
+        raise ConfigError(f"[train] codec: {config.algo}'s server step needs whole updates; "
+                          f"codec {config.train.codec!r} sends compressed deltas")
     if found.extra_state and config.train.codec != "raw":
         raise ConfigError(f"[train] codec: {config.train.codec!r} would ternarise {config.algo}'s "
                           f"{found.extra_state} tensors; use codec raw")

@@ -165,6 +165,9 @@ class Method:
     settings: type[MethodSettings] = MethodSettings
     needs_features: Callable[[RunConfig, Any], str] = _no_features
     """The setting that needs the model's features before the head, as the error names it; "": none."""
+    server_step: Callable[[Any, set[str]], Any] | None = None
+    """SFL: the server's step after aggregation (learn/server_step.py), built from (settings,
+    parameter names); None: the aggregate is the next global model (FedAvg)."""
 
     @property
     def extra_state(self) -> str:

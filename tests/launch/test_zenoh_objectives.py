@@ -76,3 +76,14 @@ def test_moon_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, mode):
     assert summary["objective_settings"] == {"mu": 5.0, "tau": 0.5}
     if mode == "sfl":
         assert len(set(summary["backbone_hashes"].values())) == 1
+
+
+# methods with a server step after aggregation (learn/server_step.py)
+SERVER_OPTIMIZERS = ["fedavgm"]
+
+
+@pytest.mark.parametrize("algo", SERVER_OPTIMIZERS)
+def test_a_server_optimizer_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, algo):
+    summary = _both_buses(triangle, tmp_path, "sfl", algo)
+    assert len(set(summary["backbone_hashes"].values())) == 1  # every silo ends on the final global model
+    assert summary["objective_settings"]  # its settings, spelled out
