@@ -299,3 +299,31 @@ def print_summary(summary: dict[str, Any], root: Path) -> None:
         table.add_row(name.capitalize(), _fmt(scores.get("rmse")), _fmt(scores.get("mae")), "0", "-", "-")
     console.print(table)
     console.print(f"run directory: [bold]{root}[/]  (summary.json, records/, plots/)")
+
+
+def print_cycle_breakdown(summary: dict[str, Any]) -> None:
+    """Measured cycle time and where each silo's round went (docs/CYCLE_TIME.md), beside the
+    delay model's simulated one, and the result against the Constant baseline."""
+    measured = (summary.get("cycle_time_ms_measured") or {}).get("mean")
+    parts = summary.get("cycle_time_breakdown_ms") or {}
+    simulated = summary.get("cycle_time_ms_simulated")
+    constant = (summary.get("baselines") or {}).get("constant", {}).get("rmse")
+    if measured is not None:
+        console.print(f"cycle time, measured: {measured:,.1f} ms a round (mean over rounds: the last silo done in "
+                      f"round k-1 to the last silo done in round k, on the silos' clocks)")
+    if parts.get("compute_ms") is not None:
+        from fedcdl.runtime.cycle import LABELS, PARTS
+
+        named = [f"{LABELS[p]} {parts[f'{p}_ms']:,.1f}" for p in PARTS if parts.get(f"{p}_ms") is not None]
+        cycle = parts.get("silo_cycle_ms")
+        total = f" = silo cycle {cycle:,.1f} ms" if cycle is not None else " ms"
+        note = "" if parts.get("transfer_measured") else " (records without transfer times: it is in waiting)"
+        console.print(f"per silo and round, mean: {' + '.join(named)}{total}{note}")
+        if summary.get("cycle_time_clock"):
+            console.print(f"  clocks: {summary['cycle_time_clock']}")
+    if simulated is not None:
+        console.print(f"cycle time, simulated (delay model, {summary.get('topology')} {summary.get('overlay')}, "
+                      f"measured compute and message size): {simulated:,.1f} ms")
+    if summary.get("rmse") is not None and constant:
+        console.print(f"RMSE {summary['rmse']:.4f} = {summary['rmse'] / constant:.0%} of the Constant baseline "
+                      f"({constant:.4f}) on the same {summary.get('test_frames')} test frames")

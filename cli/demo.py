@@ -46,31 +46,5 @@ def demo(
         given["emulate_wan"] = True
     with one_line_errors():
         settings = run_settings(None, given, image_size=PAPER_IMAGE_SIZE if paper else DEMO_IMAGE_SIZE)
-        code = execute_and_report(settings, out, force)
-        summary_path = (out or Path("runs") / settings.run_id) / "summary.json"
-        if summary_path.exists():
-            print_cycle_lines(summary_path)
+        code = execute_and_report(settings, out, force)  # the results, then where the cycle time went
     raise typer.Exit(code)
-
-
-def print_cycle_lines(summary_path: Path) -> None:
-    """Measured cycle time and where it went, beside the delay model's simulated one."""
-    import json
-
-    summary = json.loads(summary_path.read_text())
-    measured = (summary.get("cycle_time_ms_measured") or {}).get("mean")
-    parts = summary.get("cycle_time_breakdown_ms") or {}
-    simulated = summary.get("cycle_time_ms_simulated")
-    constant = (summary.get("baselines") or {}).get("constant", {}).get("rmse")
-    if measured is not None:
-        compute, comm, wait = (parts.get(key) or 0.0 for key in ("compute_ms", "communication_ms", "waiting_ms"))
-        console.print(f"cycle time, measured: {measured:,.1f} ms a round (mean over rounds); per silo, mean: "
-                      f"compute {compute:,.1f} ms + communication {comm:,.1f} ms + waiting {wait:,.1f} ms, "
-                      f"and {measured - compute - comm - wait:,.1f} ms the silos are out of step (mixing, "
-                      f"records, checkpoints, the slowest silo's lag)")
-    if simulated is not None:
-        console.print(f"cycle time, simulated (delay model, Gaia ring, measured compute and message size): "
-                      f"{simulated:,.1f} ms")
-    if summary.get("rmse") is not None and constant:
-        console.print(f"RMSE {summary['rmse']:.4f} = {summary['rmse'] / constant:.0%} of the Constant baseline "
-                      f"({constant:.4f}) on the same {summary.get('test_frames')} test frames")

@@ -7,8 +7,9 @@ from typing import Optional
 
 import typer
 
-from fedcdl.cli.common import (RoundProgress, console, given_settings, one_line_errors, print_summary, registry_option,
-                               run_settings, setting_choices, setting_option, with_default, with_method_flags)
+from fedcdl.cli.common import (RoundProgress, console, given_settings, one_line_errors, print_cycle_breakdown,
+                               print_summary, registry_option, run_settings, setting_choices, setting_option,
+                               with_default, with_method_flags)
 
 # the choices of the flags that have a fixed set of names: the registries' and the settings'
 Mode = setting_choices("mode")
@@ -122,6 +123,7 @@ def execute_and_report(settings, out: Path | None, force: bool = False, log: str
         code, summary = execute(settings, layout, progress, say=console.print)
     if summary:
         print_summary(summary, layout.root)
+        print_cycle_breakdown(summary)
         _track(log, layout)
     return code
 
@@ -142,5 +144,6 @@ def _resume(path: Path, log: str = "none") -> int:
     code, summary = resume(layout, say=console.print)
     if summary:
         print_summary(summary, layout.root)
+        print_cycle_breakdown(summary)
         _track(log, layout)
     return code

@@ -47,6 +47,8 @@ class Gathered:
     t_wait: float = 0.0       # waiting for the messages, WAN hold included
     t_hold: float = 0.0       # of which: the emulated WAN's hold
     nbytes: int = 0           # frame bytes of the messages returned
+    t_transfer: float = 0.0   # of t_wait: while the message waited for longest was in flight (Channel.transfer)
+    t_flight: float = float("nan")  # mean over the messages: arrival - send, seconds (nan: none arrived)
 
 
 @dataclass(frozen=True)
@@ -160,7 +162,32 @@ class Channel:
             alive = alive.polled()
         messages = inbox.wait(round_k, senders, deadline_s, alive=alive)
         held = self.hold_wan(messages.values()) if hold else 0.0
-        return Gathered(messages, self.clock() - start, held, sum(m.nbytes for m in messages.values()))
+        waited = self.clock() - start
+        transfer, flight = self.transfer(inbox, messages.values(), waited)
+        return Gathered(messages, waited, held, sum(m.nbytes for m in messages.values()), transfer, flight)
+
+    def transfer(self, inbox: Inbox, messages: Iterable[Message], waited_s: float) -> tuple[float, float]:
+        """(transfer + receive within a wait of ``waited_s``, mean flight) of ``messages``, in s.
+
+        A message's flight is its arrival (filed in ``inbox``, verified: this host's wall clock)
+        minus its send stamp (``clock_ns``: the sender's wall clock as it began encoding), held
+        to the emulated WAN's arrival time where one is emulated. The wait ends when the last
+        message arrives, so the part of it spent in transfer is that message's flight, at most
+        the whole wait; the rest is waiting for the sender. On one host both stamps are one
+        clock; across hosts the flight includes the offset between their clocks (nan when
+        nothing arrived)."""
+        flights = []
+        for message in messages:
+            arrived_ns = inbox.arrival_ns(message.round, message.sender)
+            if arrived_ns is None:
+                continue
+            if self.wan is not None:
+                arrived_ns = max(arrived_ns, message.clock_ns + int(self.wan.delay_s(message.sender) * 1e9))
+            flights.append((arrived_ns, (arrived_ns - message.clock_ns) / 1e9))
+        if not flights:
+            return 0.0, float("nan")
+        last_flight = max(flights)[1]
+        return min(max(last_flight, 0.0), max(waited_s, 0.0)), sum(f for _, f in flights) / len(flights)
 
     def hold_wan(self, messages: Iterable[Message]) -> float:
         """With WAN emulation, sleep until the last message's delay-model arrival time.

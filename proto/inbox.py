@@ -60,6 +60,7 @@ class Inbox:
         self._current = 0
         self._rounds: dict[int, dict[str, Message]] = {}
         self.newest: dict[str, int] = {}  # sender -> newest round seen in a verified message
+        self._arrived_ns: dict[tuple[int, str], int] = {}  # (round, sender) -> time.time_ns() it was filed
         self._buffered_bytes = 0
 
     # ------------------------------------------------------------------ receive path
@@ -108,6 +109,7 @@ class Inbox:
             if self._buffered_bytes - freed + size > self.max_buffered_bytes:
                 raise WireError("oversized", "inbox buffer full")
             box[msg.sender] = msg
+            self._arrived_ns[(msg.round, msg.sender)] = time.time_ns()
             self._buffered_bytes += size - freed
             self.accepted += 1
             self.bytes_rx += size
@@ -143,7 +145,15 @@ class Inbox:
             self._current = max(self._current, round_)
             for old in [r for r in self._rounds if r < self._current]:
                 self._buffered_bytes -= sum(m.nbytes for m in self._rounds.pop(old).values())
+            for key in [key for key in self._arrived_ns if key[0] < self._current]:
+                del self._arrived_ns[key]
             self._cond.notify_all()
+
+    def arrival_ns(self, round_: int, sender: str) -> int | None:
+        """When (this host's wall clock, ns) ``sender``'s round-``round_`` message was verified
+        and filed; None when it is not (or no longer) here."""
+        with self._cond:
+            return self._arrived_ns.get((round_, sender))
 
     def messages(self, round_: int) -> dict[str, Message]:
         """A snapshot of what has arrived for ``round_`` (sender -> message)."""

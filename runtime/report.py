@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from fedcdl.runtime.rundir import RunDir, cycle_breakdown, percentiles, write_summary
+from fedcdl.runtime.cycle import clock_note, cycle_breakdown
+from fedcdl.runtime.rundir import RunDir, percentiles, write_summary
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.runtime.plots import save_png
 from fedcdl.runtime.storage import atomic_write_json
@@ -183,6 +184,7 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True) -> dict[str, Any]
         "baselines": meta.get("baselines", {}),
         "cycle_time_ms_measured": percentiles(cycle_times),
         "cycle_time_breakdown_ms": cycle_breakdown(silo_rows),
+        "cycle_time_clock": clock_note(config),  # which clocks the breakdown's transfer is on
         "compute_ms_per_round": compute_ms,
         "cycle_time_ms_simulated": simulated,
         "backbone_hashes": meta.get("backbone_hashes", {}),
@@ -302,30 +304,7 @@ def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, li
     cycles = [(r["round"], r["cycle_time_ms"]) for r in coord_rows
               if r.get("cycle_time_ms") is not None and np.isfinite(r["cycle_time_ms"])]
     if cycles or silo_rows:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        if cycles:
-            ax.plot([c[0] for c in cycles], [c[1] for c in cycles], marker=".",
-                    label="measured cycle: last silo done, round k-1 to round k")
-        for label, col in (("local steps (mean over silos)", "t_train"), ("waiting for neighbours (mean over silos)",
-                                                                          "t_wait")):
-            per_round: dict[int, list[float]] = {}
-            for rows in silo_rows.values():
-                for row in rows:
-                    per_round.setdefault(row["round"], []).append(float(row.get(col, 0.0)) * 1e3)
-            if per_round:
-                ks = sorted(per_round)
-                ax.plot(ks, [np.mean(per_round[k]) for k in ks], label=label)
-        if summary.get("cycle_time_ms_simulated"):
-            ax.axhline(summary["cycle_time_ms_simulated"], color="grey", linestyle="--",
-                       label="simulated: delay model, measured compute and message size")
-        ax.set_xlabel("round")
-        ax.set_ylabel("milliseconds per round")
-        ax.set_title(f"cycle time, {title}")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-        save_png(fig, run_dir.plots / "cycle_time.png")
-        plt.close(fig)
-        written.append(run_dir.plots / "cycle_time.png")
+        written.append(plot_cycle_time(plt, run_dir.plots / "cycle_time.png", cycles, silo_rows, summary, title))
     per_silo = [r for r in evals if r.get("per_silo_rmse")]
     if per_silo:
         final = np.asarray(per_silo[-1]["per_silo_rmse"], dtype=np.float64)
@@ -352,3 +331,39 @@ def write_plots(run_dir: RunDir, coord_rows: list[dict], silo_rows: dict[int, li
         plt.close(fig)
         written.append(run_dir.plots / "per_silo.png")
     return written
+
+
+def plot_cycle_time(plt: Any, path: Path, cycles: list[tuple[int, float]], silo_rows: dict[int, list[dict]],
+                    summary: dict[str, Any], title: str) -> Path:
+    """Each round's silo cycle as a stack of its parts (mean over silos; runtime/cycle.py,
+    docs/CYCLE_TIME.md), with the measured run cycle and the delay model's beside it."""
+    from fedcdl.runtime.cycle import LABELS, PARTS, per_round
+
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    rounds = per_round(silo_rows)
+    ks = sorted(rounds)
+    bottom = np.zeros(len(ks))
+    colours = {"compute": "tab:blue", "encode_publish": "tab:orange", "transfer_receive": "tab:red",
+               "waiting": "tab:grey", "mixing": "tab:green", "other": "tab:purple"}
+    for part in PARTS:
+        heights = np.asarray([max(rounds[k].get(part, 0.0), 0.0) for k in ks])
+        if ks and heights.any():
+            ax.bar(ks, heights, bottom=bottom, width=0.8, color=colours[part], label=LABELS[part])
+            bottom += heights
+    if cycles:
+        ax.plot([c[0] for c in cycles], [c[1] for c in cycles], color="black", marker=".",
+                label="run cycle: last silo done, round k-1 to k")
+    if summary.get("cycle_time_ms_simulated"):
+        ax.axhline(summary["cycle_time_ms_simulated"], color="grey", linestyle="--",
+                   label="simulated: delay model, measured compute and message size")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("round")
+    ax.set_ylabel("ms per round (mean over silos)")
+    ax.set_title(f"cycle time, {title}", fontsize=10)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.grid(alpha=0.3, axis="y")
+    save_png(fig, path)
+    plt.close(fig)
+    return path

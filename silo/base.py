@@ -70,6 +70,8 @@ class RoundRecord:
     backbone_hash: str = ""
     end_ns: int = 0
     t_queue: float = 0.0  # waiting for a compute slot ([run] max_concurrent_compute), not in t_train
+    t_transfer: float = 0.0  # of t_wait: the awaited message in flight (send to verified arrival; docs/CYCLE_TIME.md)
+    t_flight: float = float("nan")  # mean arrival - send of the messages received, s (across hosts: clock offset too)
 
     def as_row(self) -> dict[str, Any]:
         return asdict(self)

@@ -118,6 +118,7 @@ class DflSilo(SiloRole):
         gathered = self.channel.gather(self.weights_inbox, round_k, wanted, deadline, alive=self.liveness)
         arrived = gathered.messages
         record.t_wait = gathered.t_wait
+        record.t_transfer, record.t_flight = gathered.t_transfer, gathered.t_flight
         start = self.clock()
         parts = {keys.silo_id_of(sender): exchange.split(msg.tensors, self.extra_specs)
                  for sender, msg in arrived.items()}

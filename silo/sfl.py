@@ -76,6 +76,7 @@ class SflSilo(SiloRole):
             return
         self.channel.hold_wan([message])
         record.t_wait = self.clock() - start
+        record.t_transfer, record.t_flight = self.channel.transfer(self.global_inbox, [message], record.t_wait)
         record.bytes_rx = message.nbytes
         start = self.clock()
         self.learner.load_backbone(self._global_from(message))

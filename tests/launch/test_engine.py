@@ -7,6 +7,7 @@ import pytest
 
 from fedcdl.launch.engine import run_cll, run_memory
 from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.cycle import SUMMARY_KEYS as CYCLE_BREAKDOWN_KEYS
 from fedcdl.runtime.settings import RunConfig, TrainConfig
 
 
@@ -148,7 +149,7 @@ def _check_readme_layout(run_dir, summary, n: int, rounds: int, rebuild: bool) -
     assert state_hash(load_file(str(root / "backbones" / "global.safetensors"))) == summary["global_hash"]
     assert SUMMARY_FIELDS <= summary.keys()
     assert {"mean", "p50", "p95"} <= summary["cycle_time_ms_measured"].keys()
-    assert set(summary["cycle_time_breakdown_ms"]) == {"compute_ms", "communication_ms", "waiting_ms"}
+    assert CYCLE_BREAKDOWN_KEYS <= set(summary["cycle_time_breakdown_ms"])
     assert summary["status"] == "complete" and set(summary["processes"].values()) == {"finished"}
     plots = {"convergence.png", "cycle_time.png", "per_silo.png"}
     assert {p.name for p in (root / "plots").iterdir()} == plots | {"inputs.sha256"}  # + what they were drawn from

@@ -20,6 +20,8 @@ import psutil
 import pytest
 
 from fedcdl.proto.zenoh_bus import free_tcp_port
+from fedcdl.runtime.cycle import PARTS as CYCLE_PARTS
+from fedcdl.runtime.cycle import SUMMARY_KEYS as CYCLE_BREAKDOWN_KEYS
 from runs_support import ROUNDS, fedcdl, memory_twin, records, run_args, summary_of, triangle_gml, wait_for
 
 pytestmark = pytest.mark.process  # every test here starts real fedcdl processes
@@ -67,7 +69,15 @@ def test_dfl_over_zenoh_matches_the_in_memory_run(triangle, tmp_path):
     measured = z["cycle_time_ms_measured"]
     assert measured["count"] == ROUNDS and measured["mean"] > 0
     assert z["cycle_time_ms_simulated"] > 0
-    assert set(z["cycle_time_breakdown_ms"]) == {"compute_ms", "communication_ms", "waiting_ms"}
+    # where each silo's round went, on the silos' clocks (docs/CYCLE_TIME.md): the parts add up to
+    # the silo cycle, and transfer + receive (real frames between real processes) is measured
+    parts = z["cycle_time_breakdown_ms"]
+    assert CYCLE_BREAKDOWN_KEYS <= set(parts) and parts["transfer_measured"]
+    assert parts["transfer_receive_ms"] > 0 and parts["flight_ms"] > 0 and parts["compute_ms"] > 0
+    assert sum(parts[f"{part}_ms"] for part in CYCLE_PARTS) == pytest.approx(parts["silo_cycle_ms"])
+    assert z["cycle_time_clock"].startswith("one clock")
+    for i in range(3):
+        assert all(0 < r["t_transfer"] <= r["t_wait"] for r in records(tmp_path / "zenoh", f"silo-{i}"))
 
 
 def test_sfl_through_a_router_matches_the_in_memory_run(triangle, tmp_path):
