@@ -11,6 +11,9 @@ records, whatever process wrote them, and writing them again gives the same scal
 - ``curve/rmse``, ``curve/mae``: the fixed evaluation subset (the convergence plot's points);
 - ``eval/per_silo_rmse_std``: the spread of the global model over the silos' held-out frames;
 - ``cycle/measured_ms``: the measured cycle time of the round;
+- ``breakdown/<part>_ms``: the parts of a silo's round as docs/CYCLE_TIME.md names them
+  (``compute``, ``encode_publish``, ``transfer_receive``, ``waiting``, ``mixing``, ``other``) and
+  ``breakdown/silo_cycle_ms`` they add up to, the mean over silos (runtime/cycle.py);
 - ``cycle/<column>_ms``: each timing column of the silos' records (``t_train``, ``t_encode``,
   ``t_publish``, ``t_wait``, ``t_mix``, ...), the mean over the silos that recorded the round,
   in ms; ``silo-<i>/<column>_ms`` the same for each silo;
@@ -68,6 +71,7 @@ def _number(value: Any) -> float | None:
 
 def scalars(run_dir: RunDir | str | Path) -> dict[str, dict[int, float]]:
     """Every scalar the run's records give, tag -> {round: value} (what :func:`write_tensorboard` writes)."""
+    from fedcdl.runtime.cycle import per_round
     from fedcdl.runtime.report import curve_rows, curve_value
     from fedcdl.runtime.settings import RunConfig
 
@@ -91,8 +95,12 @@ def scalars(run_dir: RunDir | str | Path) -> dict[str, dict[int, float]]:
         put("curve/rmse", row.get("round"), curve_value(row, "rmse"))
         put("curve/mae", row.get("round"), curve_value(row, "mae"))
 
+    silo_rows = run_dir.silo_rows(config.silos)
+    for k, parts in per_round(silo_rows).items():
+        for part, value in parts.items():
+            put(f"breakdown/{part}_ms", k, value)
     sums: dict[str, dict[int, list[float]]] = {}
-    for silo, rows in run_dir.silo_rows(config.silos).items():
+    for silo, rows in silo_rows.items():
         for row in rows:
             k = row.get("round")
             for column, value in row.items():

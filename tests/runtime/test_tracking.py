@@ -60,6 +60,19 @@ def _expected(run_dir: Path) -> dict[str, dict[int, float]]:
         expected[f"cycle/{column}_ms"] = {
             k: float(np.mean([row[column] * 1e3 for rows in silos.values() for row in rows if row["round"] == k]))
             for k in rounds}
+    # the named parts of docs/CYCLE_TIME.md, by hand: the mean over silos of each round
+    for part, columns in (("compute", ("t_train",)), ("encode_publish", ("t_encode", "t_publish")),
+                          ("mixing", ("t_mix",))):
+        expected[f"breakdown/{part}_ms"] = {
+            k: float(np.mean([sum(row[c] for c in columns) * 1e3 for rows in silos.values() for row in rows
+                              if row["round"] == k])) for k in rounds}
+    cycles: dict[int, list[float]] = {}
+    for rows in silos.values():
+        by_round = {row["round"]: row["end_ns"] for row in rows}
+        for k in by_round:
+            if k - 1 in by_round:
+                cycles.setdefault(k, []).append((by_round[k] - by_round[k - 1]) / 1e6)
+    expected["breakdown/silo_cycle_ms"] = {k: float(np.mean(v)) for k, v in cycles.items()}
     expected["train/divergence"] = {k: float(np.mean([row["divergence"] for rows in silos.values()
                                                       for row in rows if row["round"] == k]))
                                     for k in sorted({row["round"] for row in silos[0]})}
@@ -82,6 +95,7 @@ def test_run_writes_the_records_as_tensorboard_scalars(tmp_path, triangle):
     expected = _expected(out)
     assert set(expected["eval/rmse"]) == {0, 1, 2}
     assert all(len(expected[f"cycle/{c}_ms"]) == 3 for c in ("t_train", "t_wait"))
+    assert set(expected["breakdown/silo_cycle_ms"]) == {1, 2}  # a silo's cycle needs the round before
     _assert_written(events, expected)
     summary = json.loads((out / "summary.json").read_text())
     assert events["eval/rmse"][2] == np.float32(summary["rmse"])
