@@ -79,7 +79,7 @@ def test_moon_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, mode):
 
 
 # methods with a server step after aggregation (learn/server_step.py)
-SERVER_OPTIMIZERS = ["fedavgm"]
+SERVER_OPTIMIZERS = ["fedavgm", "fedadam"]
 
 
 @pytest.mark.parametrize("algo", SERVER_OPTIMIZERS)
