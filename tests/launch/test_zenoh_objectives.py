@@ -87,3 +87,9 @@ def test_a_server_optimizer_over_zenoh_matches_the_in_memory_run(triangle, tmp_p
     summary = _both_buses(triangle, tmp_path, "sfl", algo)
     assert len(set(summary["backbone_hashes"].values())) == 1  # every silo ends on the final global model
     assert summary["objective_settings"]  # its settings, spelled out
+
+
+@pytest.mark.parametrize("mode", ["sfl", "dfl"])
+def test_ditto_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, mode):
+    summary = _both_buses(triangle, tmp_path, mode, "ditto", "--ditto-lambda", "0.5")
+    assert summary["objective_settings"] == {"lam": 0.5}
