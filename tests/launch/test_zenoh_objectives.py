@@ -93,3 +93,9 @@ def test_a_server_optimizer_over_zenoh_matches_the_in_memory_run(triangle, tmp_p
 def test_ditto_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, mode):
     summary = _both_buses(triangle, tmp_path, mode, "ditto", "--ditto-lambda", "0.5")
     assert summary["objective_settings"] == {"lam": 0.5}
+
+
+@pytest.mark.parametrize("mode", ["sfl", "dfl"])
+def test_fedbn_over_zenoh_matches_the_in_memory_run(triangle, tmp_path, mode):
+    summary = _both_buses(triangle, tmp_path, mode, "fedbn")
+    assert summary["algo"] == "fedbn" and summary["objective_settings"] == {}
