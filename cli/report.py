@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import typer
 
@@ -10,8 +11,8 @@ from fedcdl.cli.common import console, one_line_errors, print_summary
 
 
 def report(run_dir: Path = typer.Argument(..., help="a run directory"),
-           log: str = typer.Option("none", "--log", help="also write the records as: none | tensorboard "
-                                                         "(RUN_DIR/tensorboard/, needs the tensorboard extra)")) -> None:
+           log: Literal["none", "tensorboard"] = typer.Option("none", "--log", help="also write the records for a tracker: "
+                                                         "tensorboard (RUN_DIR/tensorboard/, needs the tensorboard extra)")) -> None:
     """Rebuild summary.json and the plots of a run from its records."""
     from fedcdl.runtime.report import finalize
     from fedcdl.runtime.tracking import require, track

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import typer
 
@@ -55,8 +55,8 @@ def run(
                                rich_help_panel=RUN),
     resume: Optional[Path] = typer.Option(None, help=with_default(
         "continue the stopped Zenoh run in this run directory", "a new run"), rich_help_panel=RUN),
-    log: str = typer.Option("none", "--log", help="also write the records as: none | tensorboard (RUN_DIR/"
-                                "tensorboard/, needs the tensorboard extra)", rich_help_panel=RUN),
+    log: Literal["none", "tensorboard"] = typer.Option("none", "--log", help="also write the records for a tracker: "
+                                "tensorboard (RUN_DIR/tensorboard/, needs the tensorboard extra)", rich_help_panel=RUN),
     # training
     model: Optional[str] = registry_option("model", "backbone", TRAINING),
     local_steps: Optional[int] = setting_option("local_steps", "u: local steps a round", TRAINING, min=1),

@@ -134,5 +134,5 @@ def test_an_unknown_tracker_is_a_usage_error(tmp_path, triangle):
     out = tmp_path / "run"
     result = _run(triangle, out, "--log", "wandb")
     assert result.exit_code == 2
-    assert "--log: 'wandb' is not one of none, tensorboard" in result.output
+    assert "'wandb' is not one of 'none', 'tensorboard'" in " ".join(result.output.replace("│", " ").split())
     assert not out.exists()
