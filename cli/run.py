@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import typer
 
-from fedcdl.cli.common import (RoundProgress, console, given_settings, one_line_errors, print_summary, registry_option,
-                               run_settings, setting_choices, setting_option, with_default, with_method_flags)
+from fedcdl.cli.common import (RoundProgress, console, given_settings, one_line_errors, print_cycle_breakdown,
+                               print_summary, registry_option, run_settings, setting_choices, setting_option,
+                               with_default, with_method_flags)
 
 # the choices of the flags that have a fixed set of names: the registries' and the settings'
 Mode = setting_choices("mode")
@@ -54,8 +55,8 @@ def run(
                                rich_help_panel=RUN),
     resume: Optional[Path] = typer.Option(None, help=with_default(
         "continue the stopped Zenoh run in this run directory", "a new run"), rich_help_panel=RUN),
-    log: str = typer.Option("none", "--log", help="also write the records as: none | tensorboard (RUN_DIR/"
-                                "tensorboard/, needs the tensorboard extra)", rich_help_panel=RUN),
+    log: Literal["none", "tensorboard"] = typer.Option("none", "--log", help="also write the records for a tracker: "
+                                "tensorboard (RUN_DIR/tensorboard/, needs the tensorboard extra)", rich_help_panel=RUN),
     # training
     model: Optional[str] = registry_option("model", "backbone", TRAINING),
     local_steps: Optional[int] = setting_option("local_steps", "u: local steps a round", TRAINING, min=1),
@@ -122,6 +123,7 @@ def execute_and_report(settings, out: Path | None, force: bool = False, log: str
         code, summary = execute(settings, layout, progress, say=console.print)
     if summary:
         print_summary(summary, layout.root)
+        print_cycle_breakdown(summary)
         _track(log, layout)
     return code
 
@@ -142,5 +144,6 @@ def _resume(path: Path, log: str = "none") -> int:
     code, summary = resume(layout, say=console.print)
     if summary:
         print_summary(summary, layout.root)
+        print_cycle_breakdown(summary)
         _track(log, layout)
     return code
