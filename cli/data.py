@@ -99,6 +99,9 @@ def import_(
     dataset: Optional[str] = typer.Option(None, help="AIOZ dataset folder under --root (e.g. driving_gazebo). [default: the only one there]"),
     val_fraction: float = typer.Option(0.1, "--val-fraction", help="Held-out fraction per silo."),
     test_fraction: float = typer.Option(0.1, "--test-fraction", help="Raw sources: test share of every source."),
+    own_test_fraction: float = typer.Option(0.1, "--own-test-fraction",
+                                            help="Each silo's own test frames: this share of its own frames, held "
+                                                 "out before validation (0: none)."),
     alpha: float = typer.Option(0.5, help="Dirichlet concentration of --partition quantile."),
     seed: int = typer.Option(0),
     overwrite: bool = typer.Option(False, help="Replace an existing cache folder."),
@@ -110,7 +113,8 @@ def import_(
     try:
         path, report = import_dataset(format.value, root, out, network=network, silos=silos,
                                       partition_method=partition.value if partition else None, skip_bad=skip_bad,
-                                      val_fraction=val_fraction, test_fraction=test_fraction, alpha=alpha,
+                                      val_fraction=val_fraction, test_fraction=test_fraction,
+                                      own_test_fraction=own_test_fraction, alpha=alpha,
                                       seed=seed, dataset=dataset, overwrite=overwrite)
     except (DataError, FileExistsError) as error:
         _fail(str(error))

@@ -49,6 +49,11 @@ class Ditto(Objective):
                 "sub_loss": float(pulled.detach()), "divergence": float(personal.detach())}
 
 
+    def own_models(self, learner):
+        """The silo's own model is its personal model v (the federated one is the fleet's)."""
+        return {"model": learner.sub_network}
+
+
 METHOD = Method("ditto", Ditto, modes=("sfl", "dfl"), settings=DittoSettings, reference="Li et al., ICML 2021",
                 summary="the federated model trains as plain; a personal model per silo trains on L_lr + "
                         "lambda/2 \\|v - w_t\\|^2 and never leaves it")

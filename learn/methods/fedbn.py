@@ -40,6 +40,18 @@ class FedBN(Plain):
         state = learner.backbone.state_dict()
         self.local = {name: state[name].detach().clone() for name in self.names}
 
+    def own_models(self, learner):
+        """The silo's own model: the federated layers it ends with, its own BatchNorm layers."""
+        import copy
+
+        own = copy.deepcopy(learner.backbone)
+        if self.local is not None:
+            state = own.state_dict()
+            with torch.no_grad():
+                for name in self.names:
+                    state[name].copy_(self.local[name])
+        return {"model": own}
+
     def checkpoint_state(self, learner):
         if self.local is None:
             return {}, {"local": False}

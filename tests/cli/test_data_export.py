@@ -23,7 +23,7 @@ def cache_200(tmp_path_factory):
 
 def _import(root, out, val_fraction):
     result = runner.invoke(app, ["data", "import", "--format", "aioz", "--root", str(root), "--network", "gaia",
-                                 "--out", str(out), "--val-fraction", str(val_fraction)])
+                                 "--out", str(out), "--val-fraction", str(val_fraction), "--own-test-fraction", "0"])
     assert result.exit_code == 0, result.output
     return open_dataset(out)
 

@@ -121,3 +121,12 @@ def test_run_plots_name_the_run_in_words_in_every_format(tmp_path, monkeypatch):
         finalize(run_dir, plot_format=fmt)
         for name in ("convergence", "cycle_time", "per_silo"):
             assert (run_dir.plots / f"{name}.{fmt}").stat().st_size > 1000, (fmt, name)
+
+
+@pytest.mark.parametrize("algo", ["ditto", "fedbn"])
+def test_personalised_methods_are_scored_by_their_own_model(tmp_path, algo):
+    """Ditto's own model is its personal model, FedBN's the federated layers with the silo's own
+    BatchNorm layers: on SFL both differ from the global model each silo ends on."""
+    _, summary = _run(tmp_path, algo, mode="sfl", algo=algo, rounds=2)
+    own, fleet = summary["views"]["own_own"], summary["views"]["fleet_own"]
+    assert own["silos"] == 3 and own["per_silo_rmse"] != pytest.approx(fleet["per_silo_rmse"], rel=1e-5)
