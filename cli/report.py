@@ -7,7 +7,7 @@ from typing import Literal
 
 import typer
 
-from fedcdl.cli.common import console, one_line_errors, print_summary
+from fedcdl.cli.common import console, one_line_errors, print_cycle_breakdown, print_summary
 
 
 def report(run_dir: Path = typer.Argument(..., help="a run directory"),
@@ -22,5 +22,6 @@ def report(run_dir: Path = typer.Argument(..., help="a run directory"),
         summary = finalize(run_dir)
         written = track(log, run_dir)
     print_summary(summary, run_dir)
+    print_cycle_breakdown(summary)
     if written is not None:
         console.print(f"{log}: {written}")

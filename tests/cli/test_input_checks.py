@@ -62,9 +62,13 @@ def test_a_bad_overlay_leaves_nothing_and_the_fix_is_not_refused(tmp_path, trian
     _refused(_run(triangle, "--data", str(triangle[1]), "--set", "overlay=rung", "--out", str(out)), "overlay",
              "rung")
     assert not out.exists()
-    fixed = _run(triangle, "--data", str(triangle[1]), "--overlay", "ring", "--out", str(out))
+    fixed = _run(triangle, "--data", str(triangle[1]), "--overlay", "ring", "--rounds", "2", "--out", str(out))
     assert fixed.exit_code == 0, fixed.output
     assert (out / "summary.json").exists()
+    # and, as `fedcdl demo`, it says where the cycle time went (docs/CYCLE_TIME.md)
+    breakdown = next(line for line in fixed.output.splitlines() if line.startswith("per silo and round, mean:"))
+    for part in ("compute", "encode + publish", "transfer + receive", "waiting", "mixing", "= silo cycle"):
+        assert part in breakdown, breakdown
 
 
 def test_a_missing_data_cache_leaves_nothing(tmp_path, triangle, empty_cache):
