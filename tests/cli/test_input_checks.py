@@ -182,3 +182,23 @@ def test_a_fork_server_that_cannot_start_says_why(tmp_path):
         children.stop_all()
     message = str(caught.value)
     assert "started 0 of 2 processes" in message and "config" in message and "forkserver.log" in message, message
+
+
+# -- a role process started by hand ---------------------------------------------------------------
+
+@pytest.mark.parametrize("command", [["silo", "--id", "0"], ["coordinator"]])
+def test_a_role_on_a_missing_run_directory_is_one_line_and_exit_2(tmp_path, command):
+    result = runner.invoke(app, [*command, "--run-dir", str(tmp_path / "nowhere")])
+    _refused(result, "config.toml")
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_a_role_with_a_bad_secret_or_id_is_refused_before_it_starts(tmp_path):
+    layout = RunDir(tmp_path / "run").create()
+    RunConfig().with_overrides(silos=3, **{"bus.kind": "zenoh"}).save(layout.config)
+    _refused(runner.invoke(app, ["silo", "--run-dir", str(layout.root), "--id", "0"]), "secret")
+    layout.write_secret()
+    os.chmod(layout.secret, 0o644)
+    _refused(runner.invoke(app, ["coordinator", "--run-dir", str(layout.root)]), "chmod 600")
+    os.chmod(layout.secret, 0o600)
+    _refused(runner.invoke(app, ["silo", "--run-dir", str(layout.root), "--id", "3"]), "--id 3", "3 silos")
