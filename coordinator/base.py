@@ -140,7 +140,7 @@ class Coordinator:
         self.model = self.evaluator.model
         self.global_state = state_arrays(self.model)
         self.final_state: dict[str, np.ndarray] | None = None  # the last round's aggregate: the run's model
-        self.channel = Channel(bus, secret, config.run_id, keys.COORDINATOR, clock=clock,
+        self.channel = Channel(bus, secret, config.run_id, keys.COORDINATOR, clock=clock, mac=config.bus.mac,
                                wan=emulated_wan(config, self._transit_ms) if overlay is not None else None)
         self.weights_inbox: Inbox | None = None
         self.metrics_inbox: Inbox | None = None

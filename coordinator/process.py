@@ -24,8 +24,8 @@ from fedcdl.runtime.driver import drive
 from fedcdl.runtime.records import JsonlWriter, refuse_to_forget, truncate_records
 from fedcdl.runtime.report import finalize
 from fedcdl.runtime.rundir import RunDir
-from fedcdl.runtime.session import (EXIT_BAD_RESULT, EXIT_NO_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm, use_configured_mac,
-                             zenoh_config_for)
+from fedcdl.proto.factory import open_bus, prepare_process
+from fedcdl.runtime.session import EXIT_BAD_RESULT, EXIT_NO_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm
 from fedcdl.runtime.storage import atomic_write_json, os_error_line
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.learn.aggregate import state_hash
@@ -54,7 +54,6 @@ def backbone_hashes(layout: RunDir, silos: int) -> dict[str, str]:
 
 def run_coordinator(run_dir: Path, resume: bool = False) -> int:
     from fedcdl.coordinator.roles import coordinator_role
-    from fedcdl.proto.zenoh_bus import ZenohBus
     from fedcdl.runtime.allocator import keep_freed_memory
     from fedcdl.learn.data import open_dataset
     from fedcdl.learn.learner import configure_torch, exchanged_float_count, init_model
@@ -65,15 +64,15 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
     started = time.perf_counter()
     layout = RunDir(Path(run_dir))
     config = RunConfig.load(layout.config)
+    prepare_process(config.bus.kind)
     if resume and layout.finished():
         log.info("%s: the run is finished (its model is %s): nothing to resume, nothing changed", layout.root,
                  layout.global_backbone)
         return 0
     secret = layout.read_secret()
-    use_configured_mac(config)
     dataset = open_dataset(config.data)
     writer = None
-    bus = ZenohBus(zenoh_config_for(config, "coordinator"))
+    bus = open_bus(config.bus, "coordinator")
     try:
         overlay = None
         if config.mode == "sfl":  # the star, for --emulate-wan
@@ -204,9 +203,6 @@ def observer_resume_round(observer, wait_s: float, recorded: set[int] = frozense
 def main(run_dir: Path, resume: bool = False) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s coordinator %(levelname)s %(message)s")
-    from fedcdl.proto.zenoh_bus import log_zenoh_warnings
-
-    log_zenoh_warnings()
     try:
         code = run_coordinator(run_dir, resume)
         log.info("coordinator exits (pid %d, %.1f s CPU)", os.getpid(), time.process_time())

@@ -175,7 +175,7 @@ def _mounts(service: dict[str, Any], compose_dir: Path, workdir: Path) -> dict[s
 
 
 def free_port() -> int:
-    from fedcdl.proto.zenoh_bus import free_tcp_port
+    from fedcdl.proto.ports import free_tcp_port
 
     return free_tcp_port()
 

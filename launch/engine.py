@@ -16,7 +16,7 @@ from typing import Any
 from fedcdl.coordinator.base import CoordinatorRecord, val_splits_of, write_run_facts
 from fedcdl.coordinator.central import CentralLearner
 from fedcdl.coordinator.roles import coordinator_role
-from fedcdl.proto.memory_bus import MemoryHub
+from fedcdl.proto.factory import new_hub, open_bus
 from fedcdl.runtime.allocator import keep_freed_memory
 from fedcdl.runtime.driver import drive
 from fedcdl.runtime.records import JsonlWriter
@@ -48,17 +48,17 @@ def build_roles(config: RunConfig, dataset: Any, silo_record: Callable[[int, Any
     """Every silo and the coordinator of a run on one in-memory hub, joined, clock started."""
     image_size = dataset.image_size
     secret = secrets.token_bytes(32)
-    hub = MemoryHub()
+    hub = new_hub()
     model = init_model(config.model, image_size, config.seed)
     overlay = build_run_overlay(config, exchanged_float_count(model, config.algo))
     silos = []
     for i in range(config.silos):
         on_record = None if silo_record is None else (lambda rec, i=i: silo_record(i, rec))
         silo = silo_role(config.mode)(config, i, dataset.train(i), image_size, secret, overlay, on_record=on_record)
-        silo.connect(hub.endpoint())
+        silo.connect(open_bus(config.bus, "silo", silo.silo_id, hub=hub))
         silos.append(silo)
     coordinator = coordinator_role(config.mode)(
-        config, hub.endpoint(), image_size, secret, dataset.test(), on_record=coordinator_record,
+        config, open_bus(config.bus, "coordinator", hub=hub), image_size, secret, dataset.test(), on_record=coordinator_record,
         overlay=overlay if config.mode == "sfl" else None, val_splits=val_splits_of(dataset, config.silos))
     coordinator.join()
     for silo in silos:

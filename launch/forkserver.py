@@ -46,13 +46,14 @@ def parse_ids(text: str) -> list[int]:
     return ids
 
 
-def warm_up(run_dir: Path) -> None:
-    """Import what every silo needs and build the run's overlay once, before forking."""
+def warm_up(run_dir: Path) -> object:
+    """Import what every silo needs and build the run's overlay once, before forking; the
+    overlay (None for CLL) goes to each forked silo as an argument."""
     import numpy  # noqa: F401
     import torch  # noqa: F401
     import zenoh  # noqa: F401
 
-    from fedcdl.proto.zenoh_bus import ZenohBus  # noqa: F401
+    from fedcdl.proto.factory import preload
     from fedcdl.runtime.rundir import RunDir
     from fedcdl.runtime.session import build_run_overlay
     from fedcdl.runtime.settings import RunConfig
@@ -63,11 +64,10 @@ def warm_up(run_dir: Path) -> None:
 
     layout = RunDir(run_dir)
     config = RunConfig.load(layout.config)
+    preload(config.bus.kind)
     dataset = open_dataset(config.data)
     model = init_model(config.model, dataset.image_size, 0)
-    overlay = build_run_overlay(config, exchanged_float_count(model, config.algo))
-    if overlay is not None:
-        process.PREBUILT_OVERLAYS[str(layout.root)] = overlay
+    return build_run_overlay(config, exchanged_float_count(model, config.algo))
 
 
 def role_named(process_name: str) -> str | None:
@@ -134,18 +134,18 @@ def _coordinator(run_dir: Path, resume: bool) -> Callable[[], int]:
     return run
 
 
-def _silo(run_dir: Path, silo_id: int, resume: bool) -> Callable[[], int]:
+def _silo(run_dir: Path, silo_id: int, resume: bool, overlay: object = None) -> Callable[[], int]:
     def run() -> int:
         from fedcdl.silo.process import main
 
-        return main(run_dir, silo_id, resume)
+        return main(run_dir, silo_id, resume, overlay)
     return run
 
 
 def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger_s: float = 0.0,
           coordinator: bool = False) -> int:
     began = time.monotonic()
-    warm_up(run_dir)
+    overlay = warm_up(run_dir)
     print(f"warm-up {time.monotonic() - began:.2f} s", file=sys.stderr, flush=True)
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -166,7 +166,7 @@ def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger
     gc.collect()
     gc.freeze()  # the children's collector never touches (so never copies) what the imports built
     roles = ([("coordinator", _coordinator(run_dir, resume))] if coordinator else []) + \
-        [(f"silo-{silo_id}", _silo(run_dir, silo_id, resume)) for silo_id in ids]
+        [(f"silo-{silo_id}", _silo(run_dir, silo_id, resume, overlay)) for silo_id in ids]
     for name, run in roles:
         if stopping:
             break

@@ -257,7 +257,7 @@ def prepare(run_dir: RunDir, config: RunConfig) -> RunConfig:
     """Pick the ports, write config.toml and the secret: everything a child needs to start."""
     bus = config.bus
     if bus.zenoh_mode == "peer" and bus.base_port == 0:
-        from fedcdl.proto.zenoh_bus import free_port_range
+        from fedcdl.proto.ports import free_port_range
 
         bus = dataclasses.replace(bus, base_port=free_port_range(config.silos + 1, bus.host))
     config = dataclasses.replace(config, bus=dataclasses.replace(bus, kind="zenoh")).validate()

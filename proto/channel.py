@@ -80,8 +80,9 @@ class Channel:
 
     def __init__(self, bus: Bus, secret: bytes, run_id: str, sender: str, wan: EmulatedWan | None = None,
                  clock: Callable[[], float] = time.perf_counter,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] = time.sleep, mac: str | None = None) -> None:
         self.bus = bus
+        self.mac = mac  # the MAC this sender signs with (receivers verify either); None: the wire's default
         self.secret = check_secret(secret)
         self.run_id = run_id
         self.sender = sender
@@ -99,7 +100,7 @@ class Channel:
         message = Message(kind=kind, run=self.run_id, round=round_k, sender=self.sender,
                           clock_ns=time.time_ns() if clock_ns is None else clock_ns, samples=samples,
                           tensors=tensors, codec=codec, meta=dict(meta or {}))
-        data = encode(message, self.secret)
+        data = encode(message, self.secret, mac=self.mac)
         t_encode = self.clock() - start
         start = self.clock()
         self._last.setdefault(key, collections.deque(maxlen=KEEP_FRAMES)).append(data)

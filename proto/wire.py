@@ -9,7 +9,7 @@ Frame layout (all integers little-endian)::
     end - 32   the tag over everything before it (preamble, header, padding, payload), keyed
                with the run's secret: HMAC-SHA256 (mac 0, the default) or keyed BLAKE3 (mac 1,
                key = BLAKE3 derive_key("fedcdl wire mac v1", secret); needs the ``blake3``
-               package). The sender picks (``[bus] mac``, :func:`set_default_mac`); a
+               package). The sender picks (``[bus] mac``, given to its :class:`proto.channel.Channel`); a
                receiver verifies whichever of the two the preamble names, so both are
                strong keyed MACs of the same bytes and a run may mix them. BLAKE3 is offered
                because the MAC dominates the exchange cost: per 1.26 MB message, HMAC-SHA256
@@ -65,17 +65,7 @@ PREAMBLE_BYTES = _PREAMBLE.size  # 20
 TAG_BYTES = hashlib.sha256().digest_size  # 32
 MACS = ("hmac-sha256", "blake3")  # index = the preamble's mac byte
 _BLAKE3_CONTEXT = "fedcdl wire mac v1"
-_default_mac = "hmac-sha256"
-
-
-def set_default_mac(name: str) -> None:
-    """The MAC :func:`encode` uses when not told (a process sets it once from its config)."""
-    global _default_mac
-    if name not in MACS:
-        raise ValueError(f"unknown mac {name!r}; expected one of {MACS}")
-    if name == "blake3":
-        _blake3()
-    _default_mac = name
+DEFAULT_MAC = "hmac-sha256"  # what a sender signs with unless told ([bus] mac, through its Channel)
 
 
 def _blake3():
@@ -215,9 +205,9 @@ def encode(msg: Message, secret: bytes, mac: str | None = None) -> bytes:
     +mu}, as produced by :class:`proto.codecs.StcEncoder`) and is sent as positions + signs +
     mu; other dtypes go raw. An empty ``secret`` produces an unsigned frame, which every
     decoder rejects (for tests of that path only). ``mac``: ``"hmac-sha256"`` or
-    ``"blake3"`` (default: the process default, see :func:`set_default_mac`).
+    ``"blake3"`` (default: :data:`DEFAULT_MAC`).
     """
-    mac_id = MACS.index(mac or _default_mac)
+    mac_id = MACS.index(mac or DEFAULT_MAC)
     signed = bool(secret)
     head, payload, _ = _layout(msg, mac_id, signed)
     pieces = [head, *(piece for _, piece in payload)]
@@ -245,11 +235,11 @@ class FrameEncoder:
         if mac == "blake3":
             _blake3()
         self.secret = secret
-        self.mac = mac  # None: the process default at each encode
+        self.mac = mac  # None: DEFAULT_MAC
         self._buffer = bytearray()
 
     def encode(self, msg: Message) -> bytearray:
-        mac_id = MACS.index(self.mac or _default_mac)
+        mac_id = MACS.index(self.mac or DEFAULT_MAC)
         signed = bool(self.secret)
         head, payload, total = _layout(msg, mac_id, signed)
         if len(self._buffer) != total:

@@ -46,86 +46,12 @@ import zenoh
 
 from fedcdl.proto.bus import Bus, Callback, check_timeout
 from fedcdl.proto.keys import key_matches
+from fedcdl.proto.ports import (PORTS_ENV, _ports_free, ephemeral_port_floor, free_port_range,  # noqa: F401
+                                free_tcp_port, loopback, port_window)
 
 log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
-
-
-def _ports_free(host: str, ports: range) -> bool:
-    sockets = []
-    try:
-        for port in ports:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            sockets.append(sock)
-            sock.bind((host, port))
-        return True
-    except OSError:
-        return False
-    finally:
-        for sock in sockets:
-            sock.close()
-
-
-def ephemeral_port_floor(default: int = 32768) -> int:
-    """The lowest port the kernel hands out for outgoing connections (Linux; else the IANA default)."""
-    try:
-        with open("/proc/sys/net/ipv4/ip_local_port_range") as ports:
-            return int(ports.read().split()[0])
-    except (OSError, ValueError, IndexError):
-        return default
-
-
-PORTS_ENV = "FEDCDL_PORTS"
-"""``LO-HI``: where fedcdl picks its run ports (a firewall's opening; the test suite gives each
-worker its own slice so concurrent runs never draw the same ports)."""
-
-
-def port_window(environ: dict[str, str] | None = None) -> tuple[int, int] | None:
-    """The ``FEDCDL_PORTS`` window as (lo, hi exclusive), or None when unset."""
-    text = (os.environ if environ is None else environ).get(PORTS_ENV, "").strip()
-    if not text:
-        return None
-    try:
-        lo, hi = (int(part) for part in text.split("-"))
-    except ValueError:
-        raise ValueError(f"{PORTS_ENV}={text!r}: expected LO-HI, e.g. 20000-25999") from None
-    if not 1024 <= lo <= hi <= 65535:
-        raise ValueError(f"{PORTS_ENV}={text!r}: expected 1024 <= LO <= HI <= 65535")
-    return lo, hi + 1
-
-
-def free_port_range(count: int, host: str = "127.0.0.1", start: int = 20000, stop: int | None = None) -> int:
-    """A base port such that base .. base+count-1 are all free on ``host`` right now.
-
-    The range stays below the ephemeral ports: between our check and a silo's bind, any
-    outgoing connection on the machine (a silo dialling its neighbours) could take a port
-    from that range, and the silo would fail with "address in use". ``FEDCDL_PORTS=LO-HI``
-    replaces the default window."""
-    import random
-
-    window = port_window() if stop is None else None
-    if window is not None:
-        start, stop = window
-        if stop - start < count:
-            raise ValueError(f"{PORTS_ENV}: {stop - start} ports, a run here needs {count}")
-    floor = ephemeral_port_floor()
-    stop = stop if stop is not None else (floor if floor - start >= 4 * count else 60000)
-    rng = random.Random(os.getpid() ^ time.time_ns())
-    for _ in range(200):
-        base = rng.randrange(start, stop - count + 1)
-        if _ports_free(host, range(base, base + count)):
-            return base
-    raise RuntimeError(f"no {count} consecutive free ports on {host}")
-
-
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port on ``host`` that was free a moment ago, below the ephemeral range."""
-    return free_port_range(1, host)
-
-
-def loopback(port: int) -> str:
-    return f"tcp/127.0.0.1:{int(port)}"
 
 
 @dataclass(frozen=True)
@@ -184,6 +110,29 @@ class ZenohConfig:
         for key, value in self.extra:
             conf.insert_json5(key, value)
         return conf
+
+
+CONNECT_WAIT_MS = 2_000    # a session waits this long for its first links at open; the rest come in the background
+
+
+def session_config(bus, role: str, silo_id: int | None = None, sources: list[int] | None = None) -> ZenohConfig:
+    """The Zenoh session settings of one process of a run, from its ``[bus]`` settings.
+
+    Peer mode: the coordinator listens on ``base_port``, silo i on ``base_port + 1 + i``;
+    silo i connects to the coordinator and to each in-neighbour (peers do not relay, so the
+    in-neighbour's messages must reach us on a direct link). Client mode: connect to the routers.
+    """
+    # connecting never blocks start-up: a peer that is not up yet (or never comes) is retried in
+    # the background, and the join deadline decides who is in the run
+    common = {"shared_memory": bus.shared_memory, "lease_ms": bus.lease_ms, "connect_timeout_ms": CONNECT_WAIT_MS,
+              "connect_blocking": False}
+    if bus.zenoh_mode == "client":
+        return ZenohConfig(mode="client", connect=tuple(bus.routers), **common)
+    if role == "coordinator":
+        return ZenohConfig(mode="peer", listen=(bus.coordinator_endpoint(),), **common)
+    assert silo_id is not None
+    connect = [bus.coordinator_endpoint()] + [bus.silo_endpoint(j) for j in sorted(sources or [])]
+    return ZenohConfig(mode="peer", listen=(bus.silo_endpoint(silo_id),), connect=tuple(connect), **common)
 
 
 def log_zenoh_warnings() -> None:

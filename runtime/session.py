@@ -1,4 +1,4 @@
-"""What a run's processes need to meet on the bus: Zenoh settings, the overlay, start-up limits.
+"""What a run's processes need to meet on the bus: the overlay, the emulated WAN, start-up limits.
 
 One place for the facts every process of a run agrees on: who listens where and connects
 to whom, which overlay (consensus matrices or star) the run uses under the delay model,
@@ -15,7 +15,6 @@ from fedcdl.proto.channel import EmulatedWan
 from fedcdl.runtime.settings import RunConfig
 
 ROSTER_MARGIN_S = 30.0     # a silo waits this much past the join deadline for the coordinator's roster
-CONNECT_WAIT_MS = 2_000    # a session waits this long for its first links at open; the rest come in the background
 
 # Exit statuses of a run's processes, and what the launcher and the summary call them.
 EXIT_STARTUP_FAILED = 3    # never joined (bad config or data, no peers, run aborted)
@@ -44,29 +43,6 @@ def emulated_wan(config: RunConfig, transit_ms: Callable[[str], float]) -> Emula
     if not bus.emulate_wan:
         return None
     return EmulatedWan(transit_ms, bus.wan_extra_latency_ms, bus.wan_loss, config.seed)
-
-
-def zenoh_config_for(config: RunConfig, role: str, silo_id: int | None = None, sources: list[int] | None = None):
-    """The Zenoh session settings of one process of a run.
-
-    Peer mode: the coordinator listens on ``base_port``, silo i on ``base_port + 1 + i``;
-    silo i connects to the coordinator and to each in-neighbour (peers do not relay, so the
-    in-neighbour's messages must reach us on a direct link). Client mode: connect to the routers.
-    """
-    from fedcdl.proto.zenoh_bus import ZenohConfig
-
-    bus = config.bus
-    # connecting never blocks start-up: a peer that is not up yet (or never comes) is retried in
-    # the background, and the join deadline decides who is in the run
-    common = {"shared_memory": bus.shared_memory, "lease_ms": bus.lease_ms, "connect_timeout_ms": CONNECT_WAIT_MS,
-              "connect_blocking": False}
-    if bus.zenoh_mode == "client":
-        return ZenohConfig(mode="client", connect=tuple(bus.routers), **common)
-    if role == "coordinator":
-        return ZenohConfig(mode="peer", listen=(bus.coordinator_endpoint(),), **common)
-    assert silo_id is not None
-    connect = [bus.coordinator_endpoint()] + [bus.silo_endpoint(j) for j in sorted(sources or [])]
-    return ZenohConfig(mode="peer", listen=(bus.silo_endpoint(silo_id),), connect=tuple(connect), **common)
 
 
 def build_run_overlay(config: RunConfig, exchanged_floats: int | None = None) -> Any:
@@ -99,11 +75,3 @@ def exit_on_sigterm() -> None:
         raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, stop)
-
-
-def use_configured_mac(config: RunConfig) -> None:
-    """Sign with the run's MAC (receivers verify either; see proto/wire.py)."""
-    if config.bus.mac != "hmac-sha256":
-        from fedcdl.proto.wire import set_default_mac
-
-        set_default_mac(config.bus.mac)

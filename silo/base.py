@@ -113,7 +113,8 @@ class SiloRole:
         """Attach the bus (opened after the learner is built: start-up order, see silo.process)."""
         self.bus = bus
         self.channel = Channel(bus, self.secret, self.config.run_id, self.name,
-                               wan=emulated_wan(self.config, self._transit_ms), clock=self.clock)
+                               wan=emulated_wan(self.config, self._transit_ms), clock=self.clock,
+                               mac=self.config.bus.mac)
 
     def join(self) -> None:
         """Subscribe first, then declare liveliness: a peer that sees our token can publish to us."""

@@ -17,15 +17,14 @@ from pathlib import Path
 from fedcdl.runtime.driver import drive
 from fedcdl.runtime.records import JsonlWriter, refuse_to_forget, truncate_records
 from fedcdl.runtime.rundir import RunDir
+from fedcdl.proto.factory import open_bus, prepare_process
 from fedcdl.runtime.session import (EXIT_ABSENT, EXIT_DIVERGED, EXIT_STARTUP_FAILED, ROSTER_MARGIN_S, build_run_overlay,
-                             exit_on_sigterm, use_configured_mac, zenoh_config_for)
+                             exit_on_sigterm)
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.runtime.storage import os_error_line
 
 log = logging.getLogger("fedcdl.silo")
 
-# run dir -> overlay built once by a fork server (launch.forkserver) before it forks the silos
-PREBUILT_OVERLAYS: dict[str, object] = {}
 
 
 COORDINATOR_CLOSE_MARGIN_S = 30.0  # past the last round's waits: the coordinator's final evaluation
@@ -35,11 +34,11 @@ class StartupFailed(RuntimeError):
     """The silo could not join its run (config, data, session or peers); nothing was trained."""
 
 
-def run_silo(run_dir: Path, silo_id: int, resume: bool = False) -> int:
+def run_silo(run_dir: Path, silo_id: int, resume: bool = False, overlay: object = None) -> int:
     from fedcdl.silo.base import LeftOut
 
     try:
-        role, bus, layout, start_round = _start(run_dir, silo_id, resume)
+        role, bus, layout, start_round = _start(run_dir, silo_id, resume, overlay)
     except (SystemExit, KeyboardInterrupt, LeftOut):
         raise
     except Exception as error:
@@ -47,9 +46,9 @@ def run_silo(run_dir: Path, silo_id: int, resume: bool = False) -> int:
     return _run(role, bus, layout, start_round, resume)
 
 
-def _start(run_dir: Path, silo_id: int, resume: bool):
-    """Everything up to a joined role: load, restore, open the session, wait for the peers."""
-    from fedcdl.proto.zenoh_bus import ZenohBus
+def _start(run_dir: Path, silo_id: int, resume: bool, overlay: object = None):
+    """Everything up to a joined role: load, restore, open the session, wait for the peers.
+    ``overlay``: the run's, when the process that forked this one built it already."""
     from fedcdl.runtime.allocator import keep_freed_memory
     from fedcdl.learn.data import open_dataset
     from fedcdl.learn.learner import configure_torch, exchanged_float_count, init_model
@@ -69,13 +68,13 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
     phase("torch")
     layout = RunDir(Path(run_dir))
     config = RunConfig.load(layout.config)
+    prepare_process(config.bus.kind)
     if not 0 <= silo_id < config.silos:
         raise ValueError(f"--id {silo_id}: this run has silos 0..{config.silos - 1}")
     secret = layout.read_secret()
-    use_configured_mac(config)
     dataset = open_dataset(config.data)
     phase("data")
-    overlay = PREBUILT_OVERLAYS.get(str(layout.root)) or \
+    overlay = overlay or \
         build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0), config.algo))
     phase("overlay")
     role = silo_role(config.mode)(config, silo_id, dataset.train(silo_id), dataset.image_size, secret, overlay,
@@ -92,7 +91,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool):
         truncate_records(layout.silo_records(silo_id), start_round)
     phase("learner")
     role.first_round = start_round
-    bus = ZenohBus(zenoh_config_for(config, "silo", silo_id, role.sources()))
+    bus = open_bus(config.bus, "silo", silo_id, role.sources())
     try:
         role.connect(bus)
         phase("session")
@@ -134,17 +133,14 @@ def _run(role, bus, layout: RunDir, start_round: int, resume: bool) -> int:
         bus.close()
 
 
-def main(run_dir: Path, silo_id: int, resume: bool = False) -> int:
+def main(run_dir: Path, silo_id: int, resume: bool = False, overlay: object = None) -> int:
     from fedcdl.silo.base import Diverged, LeftOut
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s silo-{silo_id} %(levelname)s %(message)s")
-    from fedcdl.proto.zenoh_bus import log_zenoh_warnings
-
-    log_zenoh_warnings()
     start = time.perf_counter()
     try:
-        code = run_silo(run_dir, silo_id, resume)
+        code = run_silo(run_dir, silo_id, resume, overlay)
     except SystemExit as exit_:
         log.warning("silo %d stopped by signal", silo_id)
         return int(exit_.code or 1)

@@ -108,6 +108,36 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
+# what no role may import: a concrete transport (a bus is built by proto/factory.py from the
+# settings), and, for the coordinator, the silo role's own modules
+FORBIDDEN = {"silo": ("proto.zenoh_bus", "proto.memory_bus"), "coordinator": ("proto.zenoh_bus", "proto.memory_bus", "silo"),
+             "launch": ("proto.zenoh_bus", "proto.memory_bus")}
+
+
+def forbidden_imports(graph: dict[str, set[str]]) -> list[str]:
+    """``source -> target`` for every import :data:`FORBIDDEN` rules out."""
+    return sorted(f"{source} -> {target}" for source, targets in graph.items() for target in targets
+                  for banned in FORBIDDEN.get(source.split(".")[0], ())
+                  if target == banned or target.startswith(banned + "."))
+
+
+def test_no_role_names_a_transport_and_no_coordinator_imports_the_silo_role():
+    assert forbidden_imports(imports_of(REPO)) == []
+
+
+def test_the_transport_check_fails_on_such_an_import(tmp_path):
+    for pkg in ("proto", "silo", "coordinator", "launch"):
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("")
+    (tmp_path / "proto" / "zenoh_bus.py").write_text("")
+    (tmp_path / "silo" / "base.py").write_text("")
+    (tmp_path / "silo" / "process.py").write_text("def f():\n    from fedcdl.proto.zenoh_bus import ZenohBus\n")
+    (tmp_path / "coordinator" / "server.py").write_text("from fedcdl.silo.base import robustness_of\n")
+    (tmp_path / "launch" / "runner.py").write_text("import fedcdl.proto.zenoh_bus\n")
+    assert forbidden_imports(imports_of(tmp_path)) == ["coordinator.server -> silo.base", "launch.runner -> proto.zenoh_bus",
+                                                       "silo.process -> proto.zenoh_bus"]
+
+
 def test_imports_go_one_way_and_never_in_a_circle():
     graph = imports_of(REPO)
     assert len(graph) > 50 and "silo.dfl" in graph and "cli.app" in graph

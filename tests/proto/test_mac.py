@@ -54,11 +54,13 @@ def test_unknown_mac_id_is_malformed():
     assert _reason(bytes(frame)) == "malformed"
 
 
-def test_process_default_mac():
-    try:
-        wire.set_default_mac("blake3")
-        assert encode(_msg(), SECRET)[5] == 1
-    finally:
-        wire.set_default_mac("hmac-sha256")
-    with pytest.raises(ValueError):
-        wire.set_default_mac("md5")
+def test_a_channel_signs_with_the_mac_it_is_given():
+    from fedcdl.proto.channel import Channel
+    from fedcdl.proto.memory_bus import MemoryHub
+
+    hub = MemoryHub()
+    frames = []
+    hub.endpoint().subscribe("run/x", lambda key, data: frames.append(bytes(data)))
+    for mac in ("blake3", None):
+        Channel(hub.endpoint(), SECRET, "run", "silo-0", mac=mac).send("run/x", "weights", 0, {})
+    assert [frame[5] for frame in frames] == [1, 0] and wire.DEFAULT_MAC == "hmac-sha256"
