@@ -21,6 +21,7 @@ Bus = setting_choices("bus")
 ZenohMode = setting_choices("zenoh_mode")
 Precision = setting_choices("precision")
 MemoryFormat = setting_choices("memory_format")
+Launcher = Literal["local", "ray"]  # launch.runner.LAUNCHERS
 
 # the panels of `fedcdl run --help`
 RUN, TRAINING, METHOD, BUS, FAULTS, PERFORMANCE = "Run", "Training", "Method", "Bus", "Faults", "Performance"
@@ -79,6 +80,11 @@ def run(
     bus: Optional[Bus] = setting_option("bus", "zenoh: one OS process per silo | memory: one process, in lockstep",
                                         BUS),
     zenoh_mode: Optional[ZenohMode] = setting_option("zenoh_mode", "peer | client (via --router)", BUS),
+    launcher: Launcher = typer.Option("local", help="who starts the processes: local: this machine | ray: a Ray "
+                                      "cluster, over Zenoh (needs the ray extra)", rich_help_panel=BUS),
+    ray_address: Optional[str] = typer.Option(None, help=with_default(
+        "--launcher ray: the cluster, e.g. auto or HOST:6379", "RAY_ADDRESS, else a new local Ray"),
+        rich_help_panel=BUS),
     router: Optional[list[str]] = setting_option("router", "router endpoint(s) for client mode, e.g. "
                                                  "tcp/127.0.0.1:7447 (repeatable)", BUS),
     # faults
@@ -96,31 +102,38 @@ def run(
 ) -> None:
     """Train one configuration and write its run directory."""
     flags = {k: v for k, v in locals().items()
-             if k not in ("set_", "config", "image_size", "out", "force", "resume", "log", "methods")}
+             if k not in ("set_", "config", "image_size", "out", "force", "resume", "log", "methods", "launcher",
+                          "ray_address")}
     with one_line_errors():
         from fedcdl.runtime.tracking import require
 
         require(log)  # before anything is generated or created
+        if launcher == "ray" and bus == "memory":
+            raise ValueError("--launcher ray runs one process per silo over Zenoh: drop --bus memory")
         if resume is not None:
-            raise typer.Exit(_resume(resume, log))
+            raise typer.Exit(_resume(resume, log, launcher, ray_address))
         settings = run_settings(config, {**(methods or {}), **given_settings(flags, set_)}, image_size=image_size)
-        raise typer.Exit(execute_and_report(settings, out, force, log))
+        raise typer.Exit(execute_and_report(settings, out, force, log, launcher, ray_address))
 
 
 
 run = with_method_flags(run, METHOD)  # each method's own flags, from its settings (learn/method.py)
 
-def execute_and_report(settings, out: Path | None, force: bool = False, log: str = "none") -> int:
+def execute_and_report(settings, out: Path | None, force: bool = False, log: str = "none", launcher: str = "local",
+                       ray_address: str | None = None) -> int:
     """Run ``settings`` with a progress bar and print the results table; the exit status.
-    ``log``: a tracker (runtime/tracking.py) written from the run directory once the run ends."""
-    from fedcdl.launch.runner import execute, new_run_dir
+    ``log``: a tracker (runtime/tracking.py) written from the run directory once the run ends;
+    ``launcher``: who starts the processes (launch.runner.LAUNCHERS)."""
+    from fedcdl.launch.runner import execute, launcher_settings, new_run_dir
 
+    settings = launcher_settings(settings, launcher)
     where = "" if settings.mode == "cll" or settings.bus.kind == "memory" else \
-        f" over Zenoh ({settings.silos + 1} processes)"
+        f" over Zenoh ({settings.silos + 1} processes{' on Ray' if launcher == 'ray' else ''})"
     label = f"{settings.mode.upper()} {settings.algo} {settings.topology}{where}"
     with new_run_dir(out or Path("runs") / settings.run_id, force, say=console.print) as layout, \
             RoundProgress(settings.rounds, label) as progress:
-        code, summary = execute(settings, layout, progress, say=console.print)
+        code, summary = execute(settings, layout, progress, say=console.print, launcher=launcher,
+                                ray_address=ray_address)
     if summary:
         print_summary(summary, layout.root)
         print_cycle_breakdown(summary)
@@ -136,12 +149,12 @@ def _track(log: str, layout) -> None:
         console.print(f"{log}: {written}")
 
 
-def _resume(path: Path, log: str = "none") -> int:
+def _resume(path: Path, log: str = "none", launcher: str = "local", ray_address: str | None = None) -> int:
     from fedcdl.launch.runner import resume
     from fedcdl.runtime.rundir import RunDir
 
     layout = RunDir(path)
-    code, summary = resume(layout, say=console.print)
+    code, summary = resume(layout, say=console.print, launcher=launcher, ray_address=ray_address)
     if summary:
         print_summary(summary, layout.root)
         print_cycle_breakdown(summary)

@@ -114,13 +114,17 @@ def check_ports(config: RunConfig) -> None:
                                   f"{err.strerror or err}") from None
 
 
+LAUNCHERS = ("local", "ray")  # who starts a Zenoh run's processes: this machine, or a Ray cluster
+
+
 def execute(config: RunConfig, run_dir: RunDir, progress: Progress | None = None,
-            say: Say = print) -> tuple[int, dict[str, Any]]:
+            say: Say = print, launcher: str = "local", ray_address: str | None = None) -> tuple[int, dict[str, Any]]:
     """Run ``config`` into ``run_dir`` (created) over the bus it names; (exit status, summary).
-    The saved config.toml spells out every setting of the run's method, defaults included."""
+    The saved config.toml spells out every setting of the run's method, defaults included.
+    ``launcher`` ray: its processes on the Ray cluster at ``ray_address`` (always over Zenoh)."""
     from fedcdl.learn.method import completed
 
-    config = completed(config)
+    config = launcher_settings(completed(config), launcher)
     run_dir.create()
     config.save(run_dir.config)
     if config.mode == "cll":
@@ -131,19 +135,41 @@ def execute(config: RunConfig, run_dir: RunDir, progress: Progress | None = None
         from fedcdl.launch.engine import run_memory
 
         return 0, run_memory(config, run_dir, progress)
+    if launcher == "ray":
+        from fedcdl.launch.ray_launcher import launch_ray
+
+        return launch_ray(run_dir, config, progress=progress, say=say, address=ray_address)
     from fedcdl.launch.launcher import launch
 
     return launch(run_dir, config, progress=progress, say=say)
 
 
-def resume(run_dir: RunDir, progress: Progress | None = None, say: Say = print) -> tuple[int, dict[str, Any]]:
-    """Continue a stopped Zenoh run in ``run_dir`` from the newest round all its processes saved."""
-    from fedcdl.launch.launcher import launch
+def launcher_settings(config: RunConfig, launcher: str) -> RunConfig:
+    """The settings as ``launcher`` runs them: ray runs one Zenoh process per silo."""
+    if launcher not in LAUNCHERS:
+        raise ConfigError(f"launcher: {launcher!r} is not one of {', '.join(LAUNCHERS)}")
+    if launcher == "ray":
+        if config.mode == "cll":
+            raise ConfigError("--launcher ray: a CLL run is one process; run it with the local launcher")
+        config = config.with_overrides("--launcher ray", **{"bus.kind": "zenoh"})
+    return config
 
+
+def resume(run_dir: RunDir, progress: Progress | None = None, say: Say = print, launcher: str = "local",
+           ray_address: str | None = None) -> tuple[int, dict[str, Any]]:
+    """Continue a stopped Zenoh run in ``run_dir`` from the newest round all its processes saved
+    (on this machine, or on the Ray cluster: either can continue a run the other started)."""
     config = RunConfig.load(run_dir.config)
     if config.bus.kind != "zenoh":
         raise ConfigError(f"{run_dir.root}: only Zenoh runs (one process per silo) can be resumed")
     run_dir.read_secret()  # missing, unreadable by us or readable by others: one line before any process starts
+    launcher_settings(config, launcher)
+    if launcher == "ray":
+        from fedcdl.launch.ray_launcher import launch_ray
+
+        return launch_ray(run_dir, config, progress=progress, say=say, resume=True, address=ray_address)
+    from fedcdl.launch.launcher import launch
+
     return launch(run_dir, config, progress=progress, say=say, resume=True)
 
 

@@ -101,6 +101,9 @@ class BusConfig:
     host: str = "127.0.0.1"
     base_port: int = 0                # peer mode: silo i listens on base_port + i + 1, coordinator on base_port
     routers: tuple[str, ...] = ()     # client mode: router endpoints, e.g. tcp/127.0.0.1:7447
+    # peer mode across hosts: each process's own listen endpoint, the coordinator's first, then silo
+    # 0..N-1 (the Ray launcher writes them); empty: host + base_port as above
+    endpoints: tuple[str, ...] = ()
     shared_memory: bool = True
     deadline_s: float = 120.0         # longest wait for a round's messages
     join_deadline_s: float = 0.0      # start-up: a silo not up by then is absent for the run; 0: 60 s + 2 s a silo
@@ -130,19 +133,25 @@ class BusConfig:
             raise ConfigError(f"[bus] min_fraction: must lie in (0, 1], got {self.min_fraction!r}")
         if self.kind == "zenoh" and self.zenoh_mode == "client" and not self.routers:
             raise ConfigError("[bus] routers: client mode needs at least one router endpoint")
-        for endpoint in self.routers:
-            if not isinstance(endpoint, str) or "/" not in endpoint:
-                raise ConfigError(f"[bus] routers: {endpoint!r} is not an endpoint like tcp/HOST:PORT")
+        for name in ENDPOINT_LISTS:
+            for endpoint in getattr(self, name):
+                if not isinstance(endpoint, str) or "/" not in endpoint:
+                    raise ConfigError(f"[bus] {name}: {endpoint!r} is not an endpoint like tcp/HOST:PORT")
 
     def join_deadline(self, silos: int) -> float:
         """Seconds every silo has to come up; after that the missing ones are absent."""
         return self.join_deadline_s or 60.0 + 2.0 * silos
 
     def silo_endpoint(self, silo_id: int) -> str:
+        if self.endpoints:
+            return self.endpoints[1 + silo_id]
         return f"tcp/{self.host}:{self.base_port + 1 + silo_id}"
 
     def coordinator_endpoint(self) -> str:
-        return f"tcp/{self.host}:{self.base_port}"
+        return self.endpoints[0] if self.endpoints else f"tcp/{self.host}:{self.base_port}"
+
+
+ENDPOINT_LISTS = ("routers", "endpoints")  # [bus] settings that are lists of Zenoh endpoints
 
 
 @dataclass(frozen=True)
@@ -181,6 +190,9 @@ class RunConfig:
         self.train.validate()
         self.bus.validate()
         _check_method_tables(self.method, "")
+        if self.bus.endpoints and len(self.bus.endpoints) != self.silos + 1:
+            raise ConfigError(f"[bus] endpoints: {len(self.bus.endpoints)} given, the run has {self.silos + 1} "
+                              "processes (the coordinator's first, then one a silo)")
         return self
 
     def needed_silos(self) -> int:
@@ -214,7 +226,7 @@ class RunConfig:
                 _check_method_value(section, name, value, where)
                 tables.setdefault(section[len("method."):], {})[name] = value
                 continue
-            sections[section][name] = tuple(value) if name == "routers" else value
+            sections[section][name] = tuple(value) if name in ENDPOINT_LISTS else value
         for section, values in sections.items():
             target = self if section == "run" else getattr(self, section)
             for name, value in values.items():
@@ -232,7 +244,8 @@ class RunConfig:
     def to_dict(self) -> dict[str, Any]:
         run = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _TABLES}
         bus = dataclasses.asdict(self.bus)
-        bus["routers"] = list(self.bus.routers)
+        for name in ENDPOINT_LISTS:
+            bus[name] = list(getattr(self.bus, name))
         out: dict[str, Any] = {"run": run, "train": dataclasses.asdict(self.train), "bus": bus}
         if self.method:
             out["method"] = {name: dict(values) for name, values in sorted(self.method.items())}
@@ -250,10 +263,11 @@ class RunConfig:
         train_data, tables = _split_legacy(data.get("train", {}), data.get("method", {}), where)
         train = _build(TrainConfig, train_data, "train", where)
         bus_data = dict(data.get("bus", {}))
-        if "routers" in bus_data:
-            if not isinstance(bus_data["routers"], list):
-                raise ConfigError(f"{where} [bus] routers: expected a list of endpoints")
-            bus_data["routers"] = tuple(bus_data["routers"])
+        for name in ENDPOINT_LISTS:
+            if name in bus_data:
+                if not isinstance(bus_data[name], list):
+                    raise ConfigError(f"{where} [bus] {name}: expected a list of endpoints")
+                bus_data[name] = tuple(bus_data[name])
         bus = _build(BusConfig, bus_data, "bus", where)
         try:
             return dataclasses.replace(run, train=train, bus=bus, method=tables).validate()

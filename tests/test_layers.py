@@ -164,3 +164,37 @@ def test_the_checker_finds_an_import_that_bypasses_the_namespace(tmp_path):
     (tmp_path / "silo").mkdir()
     (tmp_path / "silo" / "node.py").write_text("from fedcdl.proto import wire\nfrom proto.keys import x\n")
     assert bare_imports(tmp_path) == ["silo/node.py: proto.keys"]
+
+
+# Ray is an optional extra: one module imports it, so a user without `fedcdl[ray]` loses
+# only `--launcher ray`. Tests and two benches (ours on Ray, Flower's Ray simulation) drive
+# a cluster themselves and may import it.
+RAY_IMPORTERS_ALLOWED = {"launch/ray_launcher.py", "bench/bench_ray.py", "bench/bench_flower.py"}
+
+
+def ray_importers(root: Path) -> list[str]:
+    """Files of the tree (outside tests/ and hidden folders) that import ``ray``, lazily or not."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root)
+        if rel.parts[0] == "tests" or any(part.startswith(".") for part in rel.parts):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            if any(n.split(".")[0] == "ray" for n in names):
+                found.append(rel.as_posix())
+                break
+    return found
+
+
+def test_only_the_ray_launcher_imports_ray():
+    assert "launch/ray_launcher.py" in ray_importers(REPO)
+    assert set(ray_importers(REPO)) <= RAY_IMPORTERS_ALLOWED
+
+
+def test_the_ray_check_finds_a_lazy_import(tmp_path):
+    (tmp_path / "runtime").mkdir()
+    (tmp_path / "runtime" / "a.py").write_text("def f():\n    from ray.util import placement_group\n")
+    (tmp_path / "runtime" / "b.py").write_text("import rayon\nfrom .ray import x\n")
+    assert ray_importers(tmp_path) == ["runtime/a.py"]

@@ -62,3 +62,16 @@ def test_overrides_keep_everything_not_given_and_names_are_unique():
     assert (changed.train.lr, changed.rounds, changed.bus.deadline_s) == (0.05, 4, 9.0)
     assert changed.get("lr") == 0.05 and changed.get("bus.deadline_s") == 9.0
     assert RunConfig().bus.join_deadline(11) == 82.0 and base.with_overrides(join_deadline_s=5.0).bus.join_deadline(11) == 5.0
+
+
+def test_explicit_endpoints_round_trip_and_name_each_process(tmp_path):
+    """[bus] endpoints (a run placed over several hosts): one per process, coordinator first."""
+    endpoints = ("tcp/10.0.0.1:7000", "tcp/10.0.0.2:7001", "tcp/10.0.0.3:7002")
+    cfg = RunConfig(silos=2).with_overrides(**{"bus.kind": "zenoh", "bus.endpoints": list(endpoints)})
+    cfg.save(tmp_path / "config.toml")
+    assert RunConfig.load(tmp_path / "config.toml") == cfg
+    assert cfg.bus.coordinator_endpoint() == endpoints[0] and cfg.bus.silo_endpoint(1) == endpoints[2]
+    with pytest.raises(ConfigError, match=r"\[bus\] endpoints: 2 given, the run has 3 processes"):
+        RunConfig(silos=2).with_overrides(**{"bus.endpoints": list(endpoints[:2])})
+    with pytest.raises(ConfigError, match=r"\[bus\] endpoints: '10.0.0.1' is not an endpoint"):
+        RunConfig.from_dict({"run": {"silos": 1}, "bus": {"endpoints": ["10.0.0.1", "tcp/b:2"]}})

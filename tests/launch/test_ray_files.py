@@ -1,0 +1,52 @@
+"""The Ray launcher's file handling on real files, without a cluster: what a node receives,
+what it sends back, and that an archive cannot write outside the run directory."""
+
+from __future__ import annotations
+
+import io
+import tarfile
+
+import pytest
+
+from fedcdl.launch.ray_launcher import NodeAgent, dataset_manifest, tar_bytes, untar_bytes
+from fedcdl.runtime.rundir import RunDir
+from fedcdl.runtime.settings import RunConfig
+
+
+def test_an_archive_with_a_path_out_of_the_run_directory_is_refused(tmp_path):
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w") as tar:
+        info = tarfile.TarInfo("../escaped")
+        info.size = 2
+        tar.addfile(info, io.BytesIO(b"hi"))
+    with pytest.raises(tarfile.OutsideDestinationError):
+        untar_bytes(buffer.getvalue(), tmp_path / "run")
+    assert not (tmp_path / "escaped").exists()
+
+
+def test_a_node_without_the_dataset_gets_it_and_sends_back_only_what_its_processes_wrote(tmp_path, monkeypatch):
+    data = tmp_path / "data"
+    (data / "silo_0").mkdir(parents=True)
+    (data / "silo_0" / "frames.npy").write_bytes(b"\x00" * 100)
+    (data / "meta.json").write_text("{}")
+    driver = RunDir(tmp_path / "driver").create()
+    RunConfig(silos=1, data=str(data.resolve())).validate().save(driver.config)
+    driver.write_secret()
+    monkeypatch.setenv("FEDCDL_RAY_WORKDIR", str(tmp_path / "node"))
+    agent = NodeAgent("run-x")
+    assert agent.root.parent == tmp_path / "node"
+    assert not agent.has_dataset(str(tmp_path / "elsewhere"), dataset_manifest(data))
+    agent.receive(tar_bytes(driver.root, ["config.toml", "secret"]), dataset=tar_bytes(data))
+    local = RunConfig.load(agent.layout.config)
+    assert local.data == str(agent.root / "dataset") and agent.has_dataset(local.data, dataset_manifest(data))
+    assert agent.layout.read_secret() == driver.read_secret()  # still 0600, same key
+    agent.layout.create()
+    agent.layout.silo_records(0).write_text('{"round": 0}\n')
+    (agent.root / "logs" / "silo-0.log").write_text("trained\n")
+    assert agent.poll()["appends"] == {"records/silo-0.jsonl": b'{"round": 0}\n'}
+    assert agent.poll()["appends"] == {}  # streamed once
+    back = tmp_path / "back"
+    names = untar_bytes(agent.collect(), back)
+    assert sorted(names) == ["logs/silo-0.log", "records/silo-0.jsonl"]
+    agent.cleanup()
+    assert not agent.root.exists()
