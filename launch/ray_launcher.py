@@ -384,6 +384,10 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
     if config.bus.zenoh_mode != "peer":
         raise ConfigError("--launcher ray: peer mode only (each process listens on its node); "
                           "[bus] zenoh_mode is " + repr(config.bus.zenoh_mode))
+    if resume and run_dir.finished():
+        say(f"{run_dir.root}: the run is finished (its model is {run_dir.global_backbone}): nothing to resume, "
+            "nothing changed; a new run needs another --out, or --force to move this one aside")
+        return 0, run_dir.read_summary()
     if resume:
         last = plan_resume(run_dir, config)
         say(f"resuming {run_dir.root} after round {last}")
