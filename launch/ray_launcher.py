@@ -106,7 +106,7 @@ class NodeAgent:
         self.root = Path(tempfile.mkdtemp(prefix=f"fedcdl-{run_id}-", dir=base))
         self.layout = RunDir(self.root)
         self.children: Any = None
-        self.sent: dict[str, int] = {}
+        self.sent: dict[str, tuple[int, int]] = {}  # records file -> (inode, bytes the driver has)
 
     def facts(self) -> dict[str, Any]:
         import ray
@@ -135,7 +135,10 @@ class NodeAgent:
     def receive(self, files: bytes, dataset: bytes | None = None) -> None:
         """The run's files (config, secret, a resume's checkpoints and records); with
         ``dataset``, the dataset too, unpacked here and named in this node's config.toml."""
-        untar_bytes(files, self.root)
+        for name in untar_bytes(files, self.root):
+            if name.startswith("records/"):  # the driver has these bytes already
+                info = (self.root / name).stat()
+                self.sent[name] = (info.st_ino, info.st_size)
         if dataset is not None:
             target = self.root / "dataset"
             untar_bytes(dataset, target)
@@ -180,17 +183,24 @@ class NodeAgent:
         running = [name for name, proc in procs.items() if name != "forkserver" and proc.poll() is None]
         return {"exited": exited, "running": running, "appends": self._appends()}
 
-    def _appends(self) -> dict[str, bytes]:
+    def _appends(self) -> dict[str, tuple[int, bytes]]:
+        """records file -> (offset, bytes from there): what the driver's copy lacks. A file
+        rewritten since (a resumed role truncates its records: a new inode, or shorter) is
+        sent again from 0, and the driver's copy is cut there."""
         out = {}
         for path in sorted(self.layout.records.glob("*.jsonl")):
             rel = path.relative_to(self.root).as_posix()
-            offset = self.sent.get(rel, 0)
             with contextlib.suppress(OSError), open(path, "rb") as handle:
+                info = os.fstat(handle.fileno())
+                inode, offset = self.sent.get(rel, (info.st_ino, 0))
+                rewritten = inode != info.st_ino or info.st_size < offset
+                if rewritten:
+                    offset = 0
                 handle.seek(offset)
                 chunk = handle.read(STREAM_CHUNK_BYTES)
-                if chunk:
-                    out[rel] = chunk
-                    self.sent[rel] = offset + len(chunk)
+                if chunk or rewritten:
+                    out[rel] = (offset, chunk)
+                self.sent[rel] = (info.st_ino, offset + len(chunk))
         return out
 
     def stop(self) -> None:
@@ -456,11 +466,8 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
                     continue
                 if node is coordinator_node and tell is not None:
                     told = tell
-                for rel, chunk in state["appends"].items():
-                    target = run_dir.root / rel
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    with open(target, "ab") as handle:
-                        handle.write(chunk)
+                for rel, (offset, chunk) in state["appends"].items():
+                    _write_at(run_dir.root / rel, offset, chunk)
                 failed.update({n: rc for n, rc in state["exited"].items() if rc != 0})
                 running += len(state["running"])
             for name in sorted(set(failed) | set(lost)):
@@ -499,6 +506,15 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
     if code == 0 and (facts or summary.get("status") != "complete"):
         code = 1
     return code, summary
+
+
+def _write_at(path: Path, offset: int, chunk: bytes) -> None:
+    """The driver's copy of a streamed records file: cut at ``offset``, then ``chunk``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "r+b" if path.exists() else "wb") as handle:
+        handle.truncate(offset)
+        handle.seek(offset)
+        handle.write(chunk)
 
 
 def _complete_rows(path: Path) -> list[dict[str, Any]]:

@@ -43,10 +43,38 @@ def test_a_node_without_the_dataset_gets_it_and_sends_back_only_what_its_process
     agent.layout.create()
     agent.layout.silo_records(0).write_text('{"round": 0}\n')
     (agent.root / "logs" / "silo-0.log").write_text("trained\n")
-    assert agent.poll()["appends"] == {"records/silo-0.jsonl": b'{"round": 0}\n'}
+    assert agent.poll()["appends"] == {"records/silo-0.jsonl": (0, b'{"round": 0}\n')}
     assert agent.poll()["appends"] == {}  # streamed once
     back = tmp_path / "back"
     names = untar_bytes(agent.collect(), back)
     assert sorted(names) == ["logs/silo-0.log", "records/silo-0.jsonl"]
     agent.cleanup()
     assert not agent.root.exists()
+
+
+def test_a_resumed_node_streams_only_what_the_driver_lacks(tmp_path, monkeypatch):
+    """Records shipped for a resume are not sent back; a role that rewrites its records
+    (truncating the rounds it replays) has them sent again from the start, and the driver's
+    copy is cut there."""
+    from fedcdl.launch.ray_launcher import _write_at
+    from fedcdl.runtime.records import truncate_records
+
+    driver = RunDir(tmp_path / "driver").create()
+    rows = "".join(f'{{"round": {k}}}\n' for k in range(3))
+    driver.silo_records(0).write_text(rows)
+    monkeypatch.setenv("FEDCDL_RAY_WORKDIR", str(tmp_path / "node"))
+    agent = NodeAgent("run-y")
+    agent.receive(tar_bytes(driver.root, ["records/silo-0.jsonl"]))
+    assert agent.poll()["appends"] == {}
+    truncate_records(agent.layout.silo_records(0), 1)  # resumed after round 0
+    with open(agent.layout.silo_records(0), "a") as handle:
+        handle.write('{"round": 1, "again": true}\n')
+    appends = agent.poll()["appends"]
+    assert appends == {"records/silo-0.jsonl": (0, b'{"round": 0}\n{"round": 1, "again": true}\n')}
+    _write_at(driver.silo_records(0), *appends["records/silo-0.jsonl"])
+    assert driver.silo_records(0).read_bytes() == agent.layout.silo_records(0).read_bytes()
+    with open(agent.layout.silo_records(0), "a") as handle:
+        handle.write('{"round": 2}\n')
+    offset, chunk = agent.poll()["appends"]["records/silo-0.jsonl"]
+    _write_at(driver.silo_records(0), offset, chunk)
+    assert driver.silo_records(0).read_bytes() == agent.layout.silo_records(0).read_bytes()

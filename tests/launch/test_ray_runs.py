@@ -8,7 +8,7 @@ driver's side is checked as a user would read it: placement.json, summary.json, 
 from __future__ import annotations
 
 import json
-import time
+import signal
 from pathlib import Path
 
 import psutil
@@ -105,5 +105,35 @@ def test_a_node_that_dies_takes_its_silos_and_the_run_goes_on_degraded(gaia_tiny
         assert z["processes"]["coordinator"] == "finished"
         assert len(z["backbone_hashes"]) == 11 - len(lost)
         assert_no_process_left(out)
+    finally:
+        cluster.shutdown()
+
+
+def test_a_stopped_ray_run_leaves_no_process_and_resumes_on_the_cluster(gaia_tiny, tmp_path):
+    """SIGTERM to the driver mid-run stops every process on every node and still brings the
+    files back; `--resume --launcher ray` then finishes the run from the silos' checkpoints,
+    on the weights of the uninterrupted in-memory run."""
+    cluster = start_cluster(2)
+    try:
+        out = tmp_path / "ray"
+        args = ray_args(gaia_tiny, out, cluster.address, "--checkpoint-every", "1")
+        args[args.index("--rounds") + 1] = "5"
+        run = Launched(args, tmp_path / "run.out")
+        wait_for(lambda: len(records(out, "coordinator", torn_last_ok=True)) >= 2 or run.poll() is not None,
+                 240, "round 1")
+        assert run.poll() is None, run.output.read_text()
+        run.send_signal(signal.SIGTERM)
+        assert run.wait(timeout=120) == 128 + signal.SIGTERM, run.output.read_text()
+        assert_no_process_left(out)
+        assert all(list((out / "checkpoints" / f"silo-{i}").glob("*.safetensors")) for i in range(11))
+        resumed = fedcdl("run", "--resume", str(out), "--launcher", "ray", "--ray-address", cluster.address,
+                         timeout=240)
+        assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+        z = summary_of(out)
+        assert z["status"] == "complete" and len(z["backbone_hashes"]) == 11
+        assert [r["round"] for r in records(out, "coordinator")] == list(range(5))
+        assert_no_process_left(out)
+        m = memory_twin(out, tmp_path / "memory")
+        assert z["backbone_hashes"] == m["backbone_hashes"]
     finally:
         cluster.shutdown()

@@ -1,0 +1,183 @@
+"""The Ray launcher against the local one: the same run, started by each.
+
+    python bench/bench_ray.py [--rounds 5] [--nodes 3] [--data DIR]
+    python bench/bench_ray.py --scale [--silos 200] [--nodes 4] [--rounds 2]
+
+Default: the 11-silo Gaia ring run (CDL-DFL, 64 px synthetic frames) with ``--launcher local``
+and with ``--launcher ray`` on a ``--nodes``-node ``ray.cluster_utils.Cluster`` on this host
+(started before either run, so neither pays for it). From each run's own records: start-up,
+launch to round 0 done by every silo (the silos' ``end_ns``), and the mean round, the time
+between successive rounds' last silo. Last line:
+``ray start-up X.XXx local, round Y.YYx local`` (goal: <= 2.0x and <= 1.10x).
+
+``--scale``: one ``random:N`` run at 64 px on the Ray cluster, sampling once a second the PSS
+of every process this bench started (the cluster's GCS, raylets and workers, the node agents'
+fork servers and silos, the driver): peak total PSS (goal <= 16 GB) and first round, launch to
+round 0 done by every silo (goal <= 120 s). The ray extra is needed (pip install 'fedcdl[ray]').
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+GB = 1e9
+
+
+def start_cluster(nodes: int, cpus_per_node: int):
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": cpus_per_node, "include_dashboard": False})
+    for _ in range(nodes - 1):
+        cluster.add_node(num_cpus=cpus_per_node)
+    cluster.wait_for_nodes()
+    return cluster
+
+
+def silo_ends(run_dir: Path) -> dict[int, list[int]]:
+    """round -> every silo's end_ns of that round, from the records."""
+    ends: dict[int, list[int]] = {}
+    for path in (run_dir / "records").glob("silo-*.jsonl"):
+        for line in path.read_text().splitlines():
+            if line.strip():
+                row = json.loads(line)
+                ends.setdefault(int(row["round"]), []).append(int(row["end_ns"]))
+    return ends
+
+
+def timings(run_dir: Path, launched_ns: int) -> dict[str, float]:
+    """Start-up (launch to round 0 done by every silo) and the mean round, in s."""
+    ends = silo_ends(run_dir)
+    last = [max(ends[k]) for k in sorted(ends)]
+    rounds = [(b - a) / 1e9 for a, b in zip(last, last[1:])]
+    return {"startup_s": (last[0] - launched_ns) / 1e9, "round_s": sum(rounds) / len(rounds) if rounds else float("nan"),
+            "rounds": len(last)}
+
+
+def run_fedcdl(args: list[str], out: Path, timeout_s: float) -> tuple[int, int, str]:
+    """``fedcdl run ARGS --out OUT``; (exit status, launch time in ns, output tail)."""
+    env = dict(os.environ, FEDCDL_PLOTS="0")
+    launched = time.time_ns()
+    done = subprocess.run([sys.executable, "-m", "fedcdl", "run", *args, "--out", str(out)], env=env,
+                          capture_output=True, text=True, timeout=timeout_s)
+    return done.returncode, launched, (done.stdout + done.stderr)[-3000:]
+
+
+def tree_pss(root: psutil.Process) -> int:
+    total = 0
+    for proc in [root, *root.children(recursive=True)]:
+        try:
+            total += proc.memory_full_info().pss
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            pass
+    return total
+
+
+def compare(args: argparse.Namespace, work: Path) -> int:
+    from fedcdl.learn.data import synthesize
+
+    data = args.data or work / "gaia11"
+    if not Path(data).exists():
+        synthesize(data, silos=11, per_silo=48, seed=0, image_size=args.image_size, test_size=64, val_fraction=0.25)
+    common = ["--mode", "dfl", "--algo", "cdl", "--topology", "gaia", "--overlay", "ring", "--rounds", str(args.rounds),
+              "--seed", "0", "--batch-size", "8", "--data", str(data), "--bus", "zenoh"]
+    began = time.monotonic()
+    cluster = start_cluster(args.nodes, args.cpus_per_node)
+    print(f"{args.nodes}-node Ray cluster up in {time.monotonic() - began:.1f} s at {cluster.address}", flush=True)
+    results = {}
+    try:
+        for launcher in ("local", "ray"):
+            extra = ["--launcher", "ray", "--ray-address", cluster.address] if launcher == "ray" else []
+            out = work / launcher
+            code, launched, tail = run_fedcdl(common + extra, out, args.timeout)
+            if code != 0:
+                print(f"{launcher}: exit {code}\n{tail}")
+                return 1
+            results[launcher] = timings(out, launched)
+            print(f"{launcher}: start-up {results[launcher]['startup_s']:.2f} s, mean round "
+                  f"{results[launcher]['round_s']:.2f} s over {results[launcher]['rounds']} rounds", flush=True)
+    finally:
+        cluster.shutdown()
+    same = json.loads((work / "local" / "summary.json").read_text())["backbone_hashes"] == \
+        json.loads((work / "ray" / "summary.json").read_text())["backbone_hashes"]
+    print(json.dumps({"machine": platform.node(), "cpus": os.cpu_count(), "nodes": args.nodes,
+                      "rounds": args.rounds, "image_size": args.image_size, "same_hashes": same, **results}))
+    print(f"ray start-up {results['ray']['startup_s'] / results['local']['startup_s']:.2f}x local, "
+          f"round {results['ray']['round_s'] / results['local']['round_s']:.2f}x local")
+    return 0
+
+
+def scale(args: argparse.Namespace, work: Path) -> int:
+    from fedcdl.learn.data import synthesize
+
+    data = args.data or work / f"random{args.silos}"
+    if not Path(data).exists():
+        synthesize(data, silos=args.silos, per_silo=24, seed=0, image_size=args.image_size, test_size=64,
+                   val_fraction=0.25)
+    me = psutil.Process()
+    peak = {"pss": 0}
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.wait(1.0):
+            peak["pss"] = max(peak["pss"], tree_pss(me))
+
+    began = time.monotonic()
+    cluster = start_cluster(args.nodes, args.cpus_per_node)
+    print(f"{args.nodes}-node Ray cluster up in {time.monotonic() - began:.1f} s", flush=True)
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    try:
+        out = work / "scale"
+        code, launched, tail = run_fedcdl(
+            ["--mode", "dfl", "--algo", "cdl", "--topology", f"random:{args.silos}", "--overlay", "ring",
+             "--rounds", str(args.rounds), "--seed", "0", "--batch-size", "8", "--data", str(data), "--bus", "zenoh",
+             "--launcher", "ray", "--ray-address", cluster.address], out, args.timeout)
+        wall_s = (time.time_ns() - launched) / 1e9
+    finally:
+        stop.set()
+        sampler.join()
+        cluster.shutdown()
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    result = {"silos": args.silos, "nodes": args.nodes, "exit": code, "status": summary.get("status"),
+              "peak_total_pss_gb": round(peak["pss"] / GB, 2), "wall_s": round(wall_s, 1),
+              "first_round_s": round(timings(out, launched)["startup_s"], 1) if silo_ends(out) else None}
+    print(json.dumps(result))
+    if code != 0:
+        print(tail)
+    print(f"ray {args.silos} silos on {args.nodes} nodes: peak PSS {result['peak_total_pss_gb']} GB, "
+          f"first round {result['first_round_s']} s")
+    return 0 if code == 0 else 1
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--nodes", type=int, default=None, help="Ray nodes [default: 3, --scale 4]")
+    parser.add_argument("--cpus-per-node", type=int, default=4, help="each node's CPUs, as Ray counts them")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--data", type=Path, default=None, help="dataset cache [default: a synthetic one, made here]")
+    parser.add_argument("--scale", action="store_true", help="one random:N run on the cluster, with peak PSS")
+    parser.add_argument("--silos", type=int, default=200, help="--scale: silos")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="longest a run may take, s")
+    args = parser.parse_args()
+    if args.scale and args.rounds == 5:
+        args.rounds = 2
+    args.nodes = args.nodes or (4 if args.scale else 3)
+    with tempfile.TemporaryDirectory(prefix="bench-ray-") as work:
+        return scale(args, Path(work)) if args.scale else compare(args, Path(work))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
