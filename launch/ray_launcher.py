@@ -316,8 +316,9 @@ def assign_endpoints(config: RunConfig, nodes: list[Node]) -> RunConfig:
 
 
 def write_placement(run_dir: RunDir, config: RunConfig, nodes: list[Node], share: float,
-                    pids: dict[str, dict[str, int]]) -> Path:
-    """placement.json: which process ran on which node, with its endpoint and pid."""
+                    pids: dict[str, dict[str, int]], startup_s: dict[str, float]) -> Path:
+    """placement.json: which process ran on which node, with its endpoint and pid, and how
+    long each start-up step took (s)."""
     processes = {}
     for node in nodes:
         for name in node.names:
@@ -325,7 +326,7 @@ def write_placement(run_dir: RunDir, config: RunConfig, nodes: list[Node], share
             processes[name] = {"node_id": node.node_id, "ip": node.facts["ip"], "hostname": node.facts["hostname"],
                                "endpoint": config.bus.endpoints[index], "pid": pids.get(node.node_id, {}).get(name)}
     return atomic_write_json(run_dir.root / "placement.json", {
-        "launcher": "ray", "strategy": STRATEGY, "cpu_per_process": share,
+        "launcher": "ray", "strategy": STRATEGY, "cpu_per_process": share, "startup_s": startup_s,
         "nodes": {n.node_id: {"ip": n.facts["ip"], "hostname": n.facts["hostname"], "agent_pid": n.facts["agent_pid"],
                               "processes": n.names} for n in nodes},
         "processes": processes})
@@ -401,7 +402,17 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
     if resume:
         last = plan_resume(run_dir, config)
         say(f"resuming {run_dir.root} after round {last}")
+    clock = time.monotonic()
+    startup_s: dict[str, float] = {}
+
+    def step(name: str) -> None:
+        nonlocal clock
+        now = time.monotonic()
+        startup_s[name] = round(now - clock, 3)
+        clock = now
+
     started_ray = connect(address)
+    step("connect")
     interrupted: list[int] = []
 
     def on_signal(signum, _frame):
@@ -415,7 +426,9 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
     suffix = f".resume-{int(time.time())}" if resume else ""
     try:
         group, share, placed = place(config, say)
+        step("place")
         nodes = start_agents(group, config, placed)
+        step("agents")
         config = assign_endpoints(config, nodes)
         if not resume:
             run_dir.create()
@@ -425,10 +438,12 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
         config.save(run_dir.config)
         atomic_write_json(run_dir.failures, {})
         ship(run_dir, config, nodes, resume, say)
+        step("ship")
         pids = dict(zip((n.node_id for n in nodes), ray.get(
             [n.agent.start.remote(n.silo_ids, "coordinator" in n.names, resume, suffix) for n in nodes],
             timeout=COLLECT_TIMEOUT_S)))
-        write_placement(run_dir, config, nodes, share, pids)
+        step("start")
+        write_placement(run_dir, config, nodes, share, pids, startup_s)
         atomic_write_json(run_dir.pids, {"launcher": os.getpid(),
                                          **{name: pid for node_pids in pids.values() for name, pid in node_pids.items()},
                                          **{f"agent-{n.facts['hostname']}-{n.node_id[:8]}": n.facts["agent_pid"]
