@@ -145,8 +145,9 @@ class NodeAgent:
             config = RunConfig.load(self.layout.config).replace(data=str(target))
             config.save(self.layout.config)
 
-    def start(self, silo_ids: list[int], coordinator: bool, resume: bool, suffix: str) -> dict[str, int]:
-        """Start this node's processes (the coordinator first, if it is here); their pids."""
+    def start(self, silo_ids: list[int], coordinator: bool, resume: bool, suffix: str, tag: str) -> dict[str, int]:
+        """Start this node's processes (the coordinator first, if it is here); their pids.
+        ``tag`` names this node's fork server log (every node has one)."""
         from fedcdl.launch.launcher import Children, child_command, child_environment, forking_wanted
 
         config = RunConfig.load(self.layout.config)
@@ -160,7 +161,7 @@ class NodeAgent:
         self.children = Children()
         count = len(silo_ids) + (1 if coordinator else 0)
         if forking_wanted(count):
-            self.children.start_forked(silo_ids, self.root, self.layout.logs / f"forkserver{suffix}.log", env,
+            self.children.start_forked(silo_ids, self.root, self.layout.logs / f"forkserver-{tag}{suffix}.log", env,
                                        resume=resume, suffix=suffix, coordinator=coordinator)
         else:
             if coordinator:
@@ -440,7 +441,7 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
         ship(run_dir, config, nodes, resume, say)
         step("ship")
         pids = dict(zip((n.node_id for n in nodes), ray.get(
-            [n.agent.start.remote(n.silo_ids, "coordinator" in n.names, resume, suffix) for n in nodes],
+            [n.agent.start.remote(n.silo_ids, "coordinator" in n.names, resume, suffix, n.node_id[:8]) for n in nodes],
             timeout=COLLECT_TIMEOUT_S)))
         step("start")
         write_placement(run_dir, config, nodes, share, pids, startup_s)
