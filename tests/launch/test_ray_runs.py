@@ -60,6 +60,7 @@ def test_ray_run_spreads_the_silos_and_matches_the_in_memory_run(gaia_tiny, tmp_
         silo_nodes = {fact["node_id"] for name, fact in placement["processes"].items() if name.startswith("silo-")}
         assert len(silo_nodes) >= 3 and placement["strategy"] == "SPREAD"
         assert set(placement["processes"]) == {"coordinator", *(f"silo-{i}" for i in range(11))}
+        assert len(list((out / "logs").glob("forkserver-*.log"))) == len(placement["nodes"])  # one a node
         z = summary_of(out)
         assert z["status"] == "complete" and z["failed"] == {}
         assert len(z["backbone_hashes"]) == 11 and len(set(z["backbone_hashes"].values())) == 11
@@ -109,6 +110,7 @@ def test_a_node_that_dies_takes_its_silos_and_the_run_goes_on_degraded(gaia_tiny
         cluster.shutdown()
 
 
+@pytest.mark.slow  # two runs and a twin: minutes on a shared 2-core machine; run with -m slow
 def test_a_stopped_ray_run_leaves_no_process_and_resumes_on_the_cluster(gaia_tiny, tmp_path):
     """SIGTERM to the driver mid-run stops every process on every node and still brings the
     files back; `--resume --launcher ray` then finishes the run from the silos' checkpoints,
