@@ -111,7 +111,9 @@ class NodeAgent:
     def facts(self) -> dict[str, Any]:
         import ray
 
-        return {"node_id": ray.get_runtime_context().get_node_id(), "ip": ray.util.get_node_ip_address(),
+        node_id = ray.get_runtime_context().get_node_id()
+        cpus = next((n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n["NodeID"] == node_id), 0.0)
+        return {"node_id": node_id, "ip": ray.util.get_node_ip_address(), "cpus": cpus,
                 "hostname": socket.gethostname(), "agent_pid": os.getpid(), "workdir": str(self.root)}
 
     def free_ports(self, ip: str, count: int) -> list[int]:
@@ -145,17 +147,26 @@ class NodeAgent:
             config = RunConfig.load(self.layout.config).replace(data=str(target))
             config.save(self.layout.config)
 
-    def start(self, silo_ids: list[int], coordinator: bool, resume: bool, suffix: str, tag: str) -> dict[str, int]:
+    def start(self, silo_ids: list[int], coordinator: bool, resume: bool, suffix: str, tag: str,
+              cpus: int) -> dict[str, int]:
         """Start this node's processes (the coordinator first, if it is here); their pids.
-        ``tag`` names this node's fork server log (every node has one)."""
+        ``tag`` names this node's fork server log (every node has one); ``cpus``: the node's
+        CPUs as Ray counts them. Many silos a CPU (Exodus on a few nodes): as on one machine,
+        at most ``cpus`` of them compute at once (unless the run sets its own cap), without
+        Zenoh shared memory, with glibc handing freed memory back."""
         from fedcdl.launch.launcher import Children, child_command, child_environment, forking_wanted
 
         config = RunConfig.load(self.layout.config)
+        crowded = many_per_core(len(silo_ids), max(1, cpus))
+        if crowded:
+            config = config.replace(max_concurrent_compute=config.max_concurrent_compute or max(1, cpus),
+                                    bus=dataclasses.replace(config.bus, shared_memory=False)).validate()
+            config.save(self.layout.config)
         self.layout.create()
         if not self.layout.failures.exists():
             atomic_write_json(self.layout.failures, {})
         env = child_environment(config)
-        if many_per_core(len(silo_ids)):
+        if crowded:
             env.setdefault("MALLOC_MMAP_THRESHOLD_", str(2**20))
             env.setdefault("MALLOC_ARENA_MAX", "2")
         self.children = Children()
@@ -329,6 +340,7 @@ def write_placement(run_dir: RunDir, config: RunConfig, nodes: list[Node], share
     return atomic_write_json(run_dir.root / "placement.json", {
         "launcher": "ray", "strategy": STRATEGY, "cpu_per_process": share, "startup_s": startup_s,
         "nodes": {n.node_id: {"ip": n.facts["ip"], "hostname": n.facts["hostname"], "agent_pid": n.facts["agent_pid"],
+                              "cpus": n.facts["cpus"],
                               "processes": n.names} for n in nodes},
         "processes": processes})
 
@@ -434,14 +446,13 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
         if not resume:
             run_dir.create()
             run_dir.write_secret()
-        if any(many_per_core(len(n.silo_ids), None) for n in nodes) and config.bus.shared_memory:
-            config = config.replace(bus=dataclasses.replace(config.bus, shared_memory=False))
         config.save(run_dir.config)
         atomic_write_json(run_dir.failures, {})
         ship(run_dir, config, nodes, resume, say)
         step("ship")
         pids = dict(zip((n.node_id for n in nodes), ray.get(
-            [n.agent.start.remote(n.silo_ids, "coordinator" in n.names, resume, suffix, n.node_id[:8]) for n in nodes],
+            [n.agent.start.remote(n.silo_ids, "coordinator" in n.names, resume, suffix, n.node_id[:8],
+                                  int(n.facts["cpus"])) for n in nodes],
             timeout=COLLECT_TIMEOUT_S)))
         step("start")
         write_placement(run_dir, config, nodes, share, pids, startup_s)
