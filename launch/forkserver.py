@@ -142,11 +142,27 @@ def _silo(run_dir: Path, silo_id: int, resume: bool, overlay: object = None) -> 
     return run
 
 
+HOLD_S = 600.0  # --hold: the longest the warm server waits for its go
+
+
+def await_go(hold_s: float = HOLD_S) -> bool:
+    """--hold: say ``ready`` (stdout), then wait for a ``go`` line on stdin; False when the
+    launcher went away (end of input) or said nothing within ``hold_s``."""
+    import select
+
+    print("ready", flush=True)
+    readable, _, _ = select.select([sys.stdin], [], [], hold_s)
+    return bool(readable) and sys.stdin.readline().strip() == "go"
+
+
 def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger_s: float = 0.0,
-          coordinator: bool = False) -> int:
+          coordinator: bool = False, hold: bool = False) -> int:
     began = time.monotonic()
     overlay = warm_up(run_dir)
     print(f"warm-up {time.monotonic() - began:.2f} s", file=sys.stderr, flush=True)
+    if hold and not await_go():
+        print("no go from the launcher: forking nothing", file=sys.stderr, flush=True)
+        return 1
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     children: dict[int, str] = {}
@@ -210,8 +226,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--coordinator", action="store_true", help="fork the coordinator first")
     parser.add_argument("--log-suffix", default="")
+    parser.add_argument("--hold", action="store_true", help="warm up, say ready, fork on a go line on stdin "
+                        "(several nodes' servers then fork together)")
     args = parser.parse_args(argv)
-    return serve(args.run_dir, parse_ids(args.ids), args.resume, args.log_suffix, coordinator=args.coordinator)
+    return serve(args.run_dir, parse_ids(args.ids), args.resume, args.log_suffix, coordinator=args.coordinator,
+                 hold=args.hold)
 
 
 if __name__ == "__main__":

@@ -188,27 +188,32 @@ class Children:
 
     def start_forked(self, ids: list[int], run_dir: Path, log_path: Path, env: dict[str, str],
                      resume: bool = False, suffix: str = "", timeout_s: float = 600.0,
-                     coordinator: bool = False) -> None:
+                     coordinator: bool = False, hold: bool = False) -> None:
         """Start silos ``ids`` (and first the coordinator, if asked) through one ``launch.forkserver``
-        process; returns once all are forked."""
+        process; returns once all are forked. ``hold``: returns once the server is warm, and
+        :meth:`release_forked` has it fork (the Ray launcher's nodes then fork together)."""
         import threading
 
         log = self._log(log_path)
         cmd = [sys.executable, "-m", "fedcdl.launch.forkserver", "--run-dir", str(run_dir),
                "--ids", ",".join(map(str, ids)), "--log-suffix", suffix] + (["--resume"] if resume else []) + \
-            (["--coordinator"] if coordinator else [])
+            (["--coordinator"] if coordinator else []) + (["--hold"] if hold else [])
         expected = len(ids) + (1 if coordinator else 0)
-        server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL,
+        server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log,
+                                  stdin=subprocess.PIPE if hold else subprocess.DEVNULL,
                                   env=env, preexec_fn=die_with_parent)
         self.procs["forkserver"] = server
         started = threading.Event()
+        ready = threading.Event()
         forked: dict[str, ForkedChild] = {}
 
         def read() -> None:
             assert server.stdout is not None
             for line in server.stdout:
                 parts = line.decode(errors="replace").split()
-                if len(parts) == 3 and parts[0] == "pid":
+                if parts == ["ready"]:
+                    ready.set()
+                elif len(parts) == 3 and parts[0] == "pid":
                     forked[parts[1]] = self.procs[parts[1]] = ForkedChild(int(parts[2]))
                     if len(forked) == expected:
                         started.set()
@@ -218,12 +223,30 @@ class Children:
             for child in forked.values():
                 if child.returncode is None:
                     child.returncode = -signal.SIGTERM
+            ready.set()
             started.set()
 
+        def wait_forked(wait_s: float) -> None:
+            if not started.wait(wait_s) or len(forked) != expected:
+                raise RuntimeError(f"the fork server started {len(forked)} of {expected} processes"
+                                   f"{start_failure(log_path)} (log {log_path})")
+
         threading.Thread(target=read, name="forkserver-reader", daemon=True).start()
-        if not started.wait(timeout_s) or len(forked) != expected:
-            raise RuntimeError(f"the fork server started {len(forked)} of {expected} processes"
-                               f"{start_failure(log_path)} (log {log_path})")
+        if not hold:
+            wait_forked(timeout_s)
+            return
+        if not ready.wait(timeout_s) or server.poll() is not None:
+            raise RuntimeError(f"the fork server did not warm up{start_failure(log_path)} (log {log_path})")
+        self._held = (server, wait_forked)
+
+    def release_forked(self, timeout_s: float = 600.0) -> None:
+        """The held fork server (``start_forked(hold=True)``) forks now; returns once all are forked."""
+        server, wait_forked = self._held
+        assert server.stdin is not None
+        server.stdin.write(b"go\n")
+        server.stdin.flush()
+        server.stdin.close()
+        wait_forked(timeout_s)
 
     def pids(self) -> dict[str, int]:
         return {name: proc.pid for name, proc in self.procs.items()}

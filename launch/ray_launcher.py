@@ -106,6 +106,7 @@ class NodeAgent:
         self.root = Path(tempfile.mkdtemp(prefix=f"fedcdl-{run_id}-", dir=base))
         self.layout = RunDir(self.root)
         self.children: Any = None
+        self.held = False  # a warm fork server waits for release()
         self.sent: dict[str, tuple[int, int]] = {}  # records file -> (inode, bytes the driver has)
 
     def facts(self) -> dict[str, Any]:
@@ -173,7 +174,8 @@ class NodeAgent:
         count = len(silo_ids) + (1 if coordinator else 0)
         if forking_wanted(count):
             self.children.start_forked(silo_ids, self.root, self.layout.logs / f"forkserver-{tag}{suffix}.log", env,
-                                       resume=resume, suffix=suffix, coordinator=coordinator)
+                                       resume=resume, suffix=suffix, coordinator=coordinator, hold=True)
+            self.held = True
         else:
             if coordinator:
                 self.children.start("coordinator", child_command("coordinator", self.root, resume=resume),
@@ -181,6 +183,13 @@ class NodeAgent:
             for i in silo_ids:
                 self.children.start(f"silo-{i}", child_command("silo", self.root, i, resume=resume),
                                     self.layout.logs / f"silo-{i}{suffix}.log", env)
+        return self.release() if not self.held else {}
+
+    def release(self) -> dict[str, int]:
+        """Fork the warm, held processes (every node at once, when the driver says so); their pids."""
+        if self.held:
+            self.children.release_forked()
+            self.held = False
         return {name: pid for name, pid in self.children.pids().items() if name != "forkserver"}
 
     def poll(self, failures: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -450,11 +459,12 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
         atomic_write_json(run_dir.failures, {})
         ship(run_dir, config, nodes, resume, say)
         step("ship")
-        pids = dict(zip((n.node_id for n in nodes), ray.get(
-            [n.agent.start.remote(n.silo_ids, "coordinator" in n.names, resume, suffix, n.node_id[:8],
-                                  int(n.facts["cpus"])) for n in nodes],
-            timeout=COLLECT_TIMEOUT_S)))
-        step("start")
+        ray.get([n.agent.start.remote(n.silo_ids, "coordinator" in n.names, resume, suffix, n.node_id[:8],
+                                      int(n.facts["cpus"])) for n in nodes], timeout=COLLECT_TIMEOUT_S)
+        step("warm")  # every node's fork server has imported torch and built the overlay
+        pids = dict(zip((n.node_id for n in nodes),
+                        ray.get([n.agent.release.remote() for n in nodes], timeout=COLLECT_TIMEOUT_S)))
+        step("start")  # every process forked, all nodes within about one call of each other
         write_placement(run_dir, config, nodes, share, pids, startup_s)
         atomic_write_json(run_dir.pids, {"launcher": os.getpid(),
                                          **{name: pid for node_pids in pids.values() for name, pid in node_pids.items()},
