@@ -49,6 +49,7 @@ from fedcdl.runtime.slots import many_per_core
 from fedcdl.runtime.storage import atomic_write_bytes, atomic_write_json
 
 STRATEGY = "SPREAD"          # Ray's placement strategy for the run's bundles
+CONNECT_TIMEOUT_S = 120.0   # joining the cluster (a dead address is retried by Ray for ever)
 PLACE_TIMEOUT_S = 120.0      # the placement group must be placed within this
 CALL_TIMEOUT_S = 60.0        # an agent that does not answer a call within this is lost (its node with it)
 COLLECT_TIMEOUT_S = 300.0    # the end: one node's files must come back within this
@@ -261,9 +262,26 @@ def connect(address: str | None) -> bool:
     this call started Ray (then the driver shuts it down at the end)."""
     import ray
 
+    import threading
+
     if ray.is_initialized():
         return False
-    ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    failure: list[BaseException] = []
+
+    def join() -> None:
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        except BaseException as err:  # noqa: BLE001 - reported below, in the caller's thread
+            failure.append(err)
+
+    joiner = threading.Thread(target=join, name="ray-connect", daemon=True)
+    joiner.start()
+    joiner.join(CONNECT_TIMEOUT_S)  # ray.init retries a dead address for ever
+    if joiner.is_alive():
+        raise RuntimeError(f"--ray-address {address or '(RAY_ADDRESS or a new local Ray)'}: no Ray cluster "
+                           f"answered within {CONNECT_TIMEOUT_S:.0f} s")
+    if failure:
+        raise RuntimeError(f"--ray-address {address}: {failure[0]}") from failure[0]
     return True
 
 
