@@ -127,7 +127,7 @@ def execute_and_report(settings, out: Path | None, force: bool = False, log: str
     from fedcdl.launch.runner import execute, launcher_settings, new_run_dir
 
     settings = launcher_settings(settings, launcher)
-    where = "" if settings.mode == "cll" or settings.bus.kind == "memory" else \
+    where = "" if settings.mode == "cll" or settings.processes == "one" else \
         f" over Zenoh ({settings.silos + 1} processes{' on Ray' if launcher == 'ray' else ''})"
     label = f"{settings.mode.upper()} {settings.algo} {settings.topology}{where}"
     with new_run_dir(out or Path("runs") / settings.run_id, force, say=console.print) as layout, \

@@ -8,6 +8,8 @@ CLL trains one model on the union of the silos' data (coordinator.central).
 
 from __future__ import annotations
 
+import dataclasses
+
 import secrets
 import time
 from collections.abc import Callable
@@ -49,6 +51,7 @@ def build_roles(config: RunConfig, dataset: Any, silo_record: Callable[[int, Any
     image_size = dataset.image_size
     secret = secrets.token_bytes(32)
     hub = new_hub()
+    bus = dataclasses.replace(config.bus, kind="memory")  # every role in this one process: the memory bus joins them
     model = init_model(config.model, image_size, config.seed)
     overlay = build_run_overlay(config, exchanged_float_count(model, config.algo))
     silos = []
@@ -57,10 +60,10 @@ def build_roles(config: RunConfig, dataset: Any, silo_record: Callable[[int, Any
         on_record = None if silo_record is None else (lambda rec, i=i: silo_record(i, rec))
         silo = silo_role(config.mode)(config, i, dataset.train(i), image_size, secret, overlay, on_record=on_record)
         silo.own_test = own_tests[i] if i < len(own_tests) else None
-        silo.connect(open_bus(config.bus, "silo", silo.silo_id, hub=hub))
+        silo.connect(open_bus(bus, "silo", silo.silo_id, hub=hub))
         silos.append(silo)
     coordinator = coordinator_role(config.mode)(
-        config, open_bus(config.bus, "coordinator", hub=hub), image_size, secret, dataset.test(), on_record=coordinator_record,
+        config, open_bus(bus, "coordinator", hub=hub), image_size, secret, dataset.test(), on_record=coordinator_record,
         overlay=overlay if config.mode == "sfl" else None, val_splits=val_splits_of(dataset, config.silos),
         own_test_splits=own_tests)
     coordinator.join()

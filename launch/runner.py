@@ -61,8 +61,8 @@ def check_inputs(config: RunConfig, image_size: int | None = None) -> None:
     against the topology's, its frame size against ``image_size`` when one was asked for."""
     from fedcdl.learn.catalog import check_methods
 
-    if config.bus.emulate_wan and config.bus.kind != "zenoh" and config.mode != "cll":
-        raise ConfigError("[bus] emulate_wan holds messages in real silo processes: it needs bus kind zenoh")
+    if config.bus.emulate_wan and config.processes != "per_silo" and config.mode != "cll":
+        raise ConfigError("[bus] emulate_wan holds messages in real silo processes: it needs processes = 'per_silo'")
     check_methods(config)
     if config.mode == "dfl":
         from fedcdl.topologies.overlays import resolve_overlay_name
@@ -131,7 +131,7 @@ def execute(config: RunConfig, run_dir: RunDir, progress: Progress | None = None
         from fedcdl.launch.engine import run_cll
 
         return 0, run_cll(config, run_dir, progress)
-    if config.bus.kind == "memory":
+    if config.processes == "one":
         from fedcdl.launch.engine import run_memory
 
         return 0, run_memory(config, run_dir, progress)
@@ -160,8 +160,8 @@ def resume(run_dir: RunDir, progress: Progress | None = None, say: Say = print, 
     """Continue a stopped Zenoh run in ``run_dir`` from the newest round all its processes saved
     (on this machine, or on the Ray cluster: either can continue a run the other started)."""
     config = RunConfig.load(run_dir.config)
-    if config.bus.kind != "zenoh":
-        raise ConfigError(f"{run_dir.root}: only Zenoh runs (one process per silo) can be resumed")
+    if config.processes != "per_silo":
+        raise ConfigError(f"{run_dir.root}: only runs of one process per silo can be resumed")
     run_dir.read_secret()  # missing, unreadable by us or readable by others: one line before any process starts
     launcher_settings(config, launcher)
     if launcher == "ray":

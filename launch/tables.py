@@ -59,6 +59,9 @@ ROW_KEYS = {"name", "method", "scheme", "data", "heterogeneity", "baseline", "pa
 TABLE_KEYS = {"name", "title", "note", "margin", "compare", "published", "tunes"}
 MARGIN_DEFAULT = 0.005  # RMSE: the equivalence margin of a file that states none
 SETTING_ALIASES = {"mu": "fedprox_mu", "bus": "bus.kind"}
+# A table's runs are on the memory bus, all roles in one process, unless a row names a bus:
+# the tables choose it explicitly, whatever `fedcdl run`'s default (one process per silo).
+TABLE_BASE = {"bus.kind": "memory"}
 
 
 class TableError(ValueError):
@@ -146,7 +149,8 @@ class Table:
 
     def base(self, row: Row) -> RunConfig:
         """The row's configuration before any scale: defaults, the table's settings, the row's."""
-        return RunConfig().with_overrides(where=f"{self.path} row {row.name}", **{**self.settings, **row.settings})
+        return RunConfig().with_overrides(where=f"{self.path} row {row.name}",
+                                          **{**TABLE_BASE, **self.settings, **row.settings})
 
 
 def load_table(path: str | Path) -> Table:
@@ -232,7 +236,7 @@ def row_config(table: Table, row: Row, scale: str, seed: int, data: str | Path) 
     where = f"{table.path} row {row.name} (scale {scale})"
     settings = {k: v for k, v in table.scale(row, scale).items() if k not in DATA_KEYS}
     try:
-        config = RunConfig().with_overrides(where=where, **{**table.settings, **row.settings, **settings})
+        config = RunConfig().with_overrides(where=where, **{**TABLE_BASE, **table.settings, **row.settings, **settings})
         config = config.with_overrides(where=where, run_id=run_id_for(table, row, scale, seed), seed=seed,
                                        data=str(data), silos=topology_silos(config.topology))
     except ConfigError as err:

@@ -27,6 +27,10 @@ MODES = ("cll", "sfl", "dfl")
 MAX_WAIT_S = 86_400.0      # no wait of a run is unbounded: a day at the most
 MIN_LEASE_MS, MAX_LEASE_MS = 500, 600_000  # Zenoh keep-alives every lease/4; below 0.5 s a busy host drops links
 BUSES = ("memory", "zenoh")
+# How a run's roles are laid out on the machine: every silo and the coordinator its own OS
+# process (the launcher forks them), or all of them in this one process, in lockstep.
+PROCESS_MODELS = ("per_silo", "one")
+PROCESSES_OF_BUS = {"zenoh": "per_silo", "memory": "one"}  # what `--bus KIND` alone asks for
 ZENOH_MODES = ("peer", "client")
 PRECISIONS = ("fp32", "bf16")                      # learn/precision.py runs them
 MEMORY_FORMATS = ("channels_last", "contiguous")
@@ -96,7 +100,7 @@ TOML_SCALARS = (str, int, float, bool)
 
 @dataclass(frozen=True)
 class BusConfig:
-    kind: str = "memory"
+    kind: str = "zenoh"
     zenoh_mode: str = "peer"          # peer: silos listen and connect to in-neighbours; client: via routers
     host: str = "127.0.0.1"
     base_port: int = 0                # peer mode: silo i listens on base_port + i + 1, coordinator on base_port
@@ -172,6 +176,7 @@ class RunConfig:
     checkpoint_every: int = 5         # silos checkpoint every K rounds (0: never); SFL server every round
     min_silos: int = 0                # fewer silos up by the join deadline fail the run at once; 0: any one
     max_concurrent_compute: int = 0   # silos training at once on this machine (lock files in the run dir); 0: no cap
+    processes: str = "per_silo"       # per_silo: one OS process per silo and one coordinator | one: every role here
     train: TrainConfig = field(default_factory=TrainConfig)
     bus: BusConfig = field(default_factory=BusConfig)
     method: dict[str, dict[str, Any]] = field(default_factory=dict)  # [method.<name>] tables, as given
@@ -187,8 +192,13 @@ class RunConfig:
             raise ConfigError(f"[run] matcha_budget: must lie in (0, 1], got {self.matcha_budget!r}")
         if not self.run_id or not all(c.isalnum() or c in "_.-" for c in self.run_id):
             raise ConfigError(f"[run] run_id: use letters, digits, '_', '.', '-', got {self.run_id!r}")
+        _choice(self, "processes", PROCESS_MODELS, section="run")
         self.train.validate()
         self.bus.validate()
+        if self.mode != "cll" and (self.bus.kind, self.processes) not in PROCESSES_OF_BUS.items():
+            raise ConfigError(f"[run] processes: {self.processes!r} with bus kind {self.bus.kind!r}: the memory bus "
+                              "joins roles inside one process (processes = 'one'), Zenoh links one process per "
+                              "silo (processes = 'per_silo')")
         _check_method_tables(self.method, "")
         if self.bus.endpoints and len(self.bus.endpoints) != self.silos + 1:
             raise ConfigError(f"[bus] endpoints: {len(self.bus.endpoints)} given, the run has {self.silos + 1} "
@@ -220,6 +230,9 @@ class RunConfig:
         given on top of a file or the defaults, and nothing else."""
         sections: dict[str, dict[str, Any]] = {"run": {}, "train": {}, "bus": {}}
         tables = {name: dict(values) for name, values in self.method.items()}
+        kind = given.get("bus.kind", given.get("kind"))
+        if kind in PROCESSES_OF_BUS and "processes" not in given and "run.processes" not in given:
+            given = {**given, "processes": PROCESSES_OF_BUS[kind]}  # a bus kind given alone brings its process model
         for key, value in given.items():
             section, name = _locate(key, where)
             if section.startswith("method."):
@@ -259,7 +272,11 @@ class RunConfig:
         unknown = set(data) - {"run", "train", "bus", "method"}
         if unknown:
             raise ConfigError(f"{where}: unknown section(s) {sorted(unknown)}")
-        run = _build(cls, data.get("run", {}), "run", where, skip=_TABLES)
+        run_data = dict(data.get("run", {})) if isinstance(data.get("run", {}), dict) else data.get("run")
+        bus_kind = data.get("bus", {}).get("kind") if isinstance(data.get("bus"), dict) else None
+        if isinstance(run_data, dict) and "processes" not in run_data and bus_kind in PROCESSES_OF_BUS:
+            run_data["processes"] = PROCESSES_OF_BUS[bus_kind]  # files before the setting: kind said both
+        run = _build(cls, run_data, "run", where, skip=_TABLES)
         train_data, tables = _split_legacy(data.get("train", {}), data.get("method", {}), where)
         train = _build(TrainConfig, train_data, "train", where)
         bus_data = dict(data.get("bus", {}))

@@ -240,3 +240,14 @@ def test_each_method_family_over_zenoh_matches_the_in_memory_run(triangle, tmp_p
         assert z["bytes_per_round"]["silo_tx"] > 8 * (z["exchanged_floats"] // 2 - 1000)  # model + extra, float32
     if family == "sfl-fedprox-star":  # STAR sends a sparse update: far fewer bytes than the model
         assert z["bytes_per_round"]["silo_tx"] < z["exchanged_floats"]  # under a byte a float, raw is four
+
+
+def test_fedcdl_run_without_a_bus_starts_one_process_per_silo(triangle, tmp_path):
+    """The default: every silo and the coordinator its own OS process over Zenoh."""
+    gml, data = triangle
+    out = tmp_path / "default"
+    done = fedcdl("run", "--mode", "dfl", "--algo", "plain", "--topology", str(gml), "--data", str(data),
+                  "--rounds", "1", "--batch-size", "8", "--out", str(out))
+    assert done.returncode == 0, done.stdout + done.stderr
+    summary = summary_of(out)
+    assert summary["bus"] == "zenoh" and set(summary["processes"]) == {"coordinator", "silo-0", "silo-1", "silo-2"}

@@ -75,3 +75,17 @@ def test_explicit_endpoints_round_trip_and_name_each_process(tmp_path):
         RunConfig(silos=2).with_overrides(**{"bus.endpoints": list(endpoints[:2])})
     with pytest.raises(ConfigError, match=r"\[bus\] endpoints: '10.0.0.1' is not an endpoint"):
         RunConfig.from_dict({"run": {"silos": 1}, "bus": {"endpoints": ["10.0.0.1", "tcp/b:2"]}})
+
+
+def test_the_process_model_is_its_own_setting_and_older_files_still_read():
+    assert (RunConfig().bus.kind, RunConfig().processes) == ("zenoh", "per_silo")  # fedcdl run's default
+    memory = RunConfig().with_overrides(**{"bus.kind": "memory"})  # a bus kind alone brings its process model
+    assert memory.processes == "one"
+    with pytest.raises(ConfigError, match=r"\[run\] processes: 'one' with bus kind 'zenoh'"):
+        RunConfig().with_overrides(processes="one")
+    with pytest.raises(ConfigError, match=r"\[run\] processes: 'fork' is not one of"):
+        RunConfig().with_overrides(processes="fork")
+    # a config.toml written before the setting: its bus kind said where the roles ran
+    assert RunConfig.from_dict({"bus": {"kind": "memory"}}).processes == "one"
+    assert RunConfig.from_dict({"run": {"mode": "cll"}, "bus": {"kind": "zenoh"}}).processes == "per_silo"
+    assert RunConfig.from_dict(memory.to_dict()) == memory
