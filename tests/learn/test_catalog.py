@@ -37,7 +37,7 @@ def test_docs_methods_table_is_generated_from_the_registry():
         assert f"| `{name}` |" in text
 
 
-def test_a_launch_checks_its_methods_without_importing_torch(tmp_path):
+def test_a_launch_checks_its_methods_without_importing_torch(gaia_tiny):
     """`fedcdl run`'s own process: settings resolved and checked, torch never imported
     (it would cost the launcher ~2.7 s of start-up and ~190 MB; the silos import it)."""
     code = textwrap.dedent(f"""
@@ -45,7 +45,7 @@ def test_a_launch_checks_its_methods_without_importing_torch(tmp_path):
         sys.path.insert(0, {str(ROOT)!r})
         from fedcdl.launch.runner import resolve
         from fedcdl.runtime.settings import RunConfig
-        resolve(RunConfig(algo="moon", mode="sfl", data={str(tmp_path)!r}, topology="gaia"), run_id="x")
+        resolve(RunConfig(algo="moon", mode="sfl", data={str(gaia_tiny)!r}, topology="gaia"), run_id="x")
         print("torch" in sys.modules)
     """)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
