@@ -240,6 +240,8 @@ def run_settings(config_file: Path | None, given: dict[str, Any], *, image_size:
     base = RunConfig.load(config_file) if config_file is not None else RunConfig()
     where = f"{config_file} + flags" if config_file is not None else "flags"
     config = base.with_overrides(where=where, **given)
+    if run_id is None and ("run_id" in given or "run.run_id" in given):  # --set run.run_id=X: this run's id
+        run_id = config.run_id
     return resolve(config, run_id=run_id, image_size=image_size, keep_silos=config_file is not None,
                    announce=lambda line: console.print(f"[cyan]{line}[/]"))
 

@@ -21,7 +21,7 @@ from fedcdl.proto.bus import Bus
 from fedcdl.proto.channel import Channel
 from fedcdl.proto.control import Roster, listen, roster_key, send_roster
 from fedcdl.proto.inbox import Inbox
-from fedcdl.proto.liveness import Liveness, alive_silos
+from fedcdl.proto.liveness import Liveness, alive_silos, token_key
 from fedcdl.runtime.session import emulated_wan
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.learn.evaluate import evaluate_state, predict, scores
@@ -162,7 +162,7 @@ class Coordinator:
         self.model = self.evaluator.model
         self.global_state = state_arrays(self.model)
         self.final_state: dict[str, np.ndarray] | None = None  # the last round's aggregate: the run's model
-        self.channel = Channel(bus, secret, config.run_id, keys.COORDINATOR, clock=clock, mac=config.bus.mac,
+        self.channel = Channel(bus, secret, config.bus_run, keys.COORDINATOR, clock=clock, mac=config.bus.mac,
                                wan=emulated_wan(config, self._transit_ms) if overlay is not None else None)
         self.weights_inbox: Inbox | None = None
         self.metrics_inbox: Inbox | None = None
@@ -190,13 +190,14 @@ class Coordinator:
 
     # -- lifecycle ---------------------------------------------------------------------------
     def join(self) -> None:
-        run = self.config.run_id
+        run = self.config.bus_run
         self.weights_inbox = self._weights_inbox()
         self.metrics_inbox = self.channel.inbox(keys.metrics_all(run), "metrics", expected_shapes={},
                                                 window_rounds=max(2, self.num_silos, self.config.rounds + 1))
-        self.liveness = Liveness(self.bus, run, self.num_silos, refresh_after_s=self.config.bus.lease_ms / 1e3)
+        self.liveness = Liveness(self.bus, run, self.num_silos, refresh_after_s=self.config.bus.lease_ms / 1e3,
+                                 secret=self.secret)
         listen(self.channel, self.config.rounds, lambda roster: None, self._on_status)
-        self.bus.declare_alive(keys.alive(run, "coordinator", "0"))
+        self.bus.declare_alive(token_key(self.secret, run, "coordinator", "0"))
         self.bus.alive(keys.alive_all(run))  # start tracking every token of the run now
 
     def wait_for_silos(self, timeout_s: float, exited: Callable[[], set[str]] = set) -> set[str]:
@@ -206,17 +207,17 @@ class Coordinator:
         Up: it holds its liveliness token (it has subscribed), or we already heard from it;
         the latter covers a lost token event, and a silo of a small run on a loaded machine
         that finished and left while we were still starting."""
-        run = self.config.run_id
+        run = self.config.bus_run
         end = time.monotonic() + timeout_s
         while True:
-            alive = alive_silos(self.bus, run)
+            alive = alive_silos(self.bus, run, self.secret)
             heard = (set(self.metrics_inbox.newest) | set(self.weights_inbox.newest)) & self.all_silos()
             up = alive | heard
             remaining = end - time.monotonic()
             if up | exited() >= self.all_silos() or remaining <= 0:
                 self.liveness()  # those up now count as seen: if they vanish later, they are dead
                 return up
-            tokens = {keys.alive(run, "silo", str(keys.silo_id_of(s))) for s in self.all_silos() - up}
+            tokens = {token_key(self.secret, run, "silo", str(keys.silo_id_of(s))) for s in self.all_silos() - up}
             self.bus.wait_for_alive(tokens, min(1.0, remaining))
 
     def settle_roster(self, join_deadline_s: float, exited: Callable[[], set[str]] = set) -> Roster:
@@ -271,7 +272,7 @@ class Coordinator:
         """The coordinator opens every round (SFL: and broadcasts); the roster goes out again,
         so a silo that came up late learns it is out."""
         if self.roster is not None:
-            self.channel.republish([roster_key(self.config.run_id)])
+            self.channel.republish([roster_key(self.config.bus_run)])
 
     def after_round(self, round_k: int) -> None:
         """Per-round bookkeeping after the round closed (SFL: the server's checkpoint)."""

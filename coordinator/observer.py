@@ -24,7 +24,7 @@ class DflObserver(Coordinator):
         return exchange.extra_specs(self.config.algo, self.model)
 
     def _weights_inbox(self) -> Inbox:
-        return self.channel.inbox(keys.weights_all(self.config.run_id), "weights",
+        return self.channel.inbox(keys.weights_all(self.config.bus_run), "weights",
                                   expected_shapes=exchange.with_extra(tensor_specs(self.model), self._extra),
                                   window_rounds=self.config.rounds + 1, admit_round=self.is_eval_round)
 

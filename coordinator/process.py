@@ -92,8 +92,8 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
             log.info("every silo has finished (its records and final backbone are on disk): the last round is "
                      "scored from them")
             send_closed(coordinator.channel, config.rounds - 1)  # a silo still waiting for us may leave
-            await_silos_leaving(bus, config.run_id, config.bus.lease_ms / 1e3 + LEAVE_MARGIN_S,
-                                resend=lambda: coordinator.channel.republish([closed_key(config.run_id)]))
+            await_silos_leaving(bus, config.bus_run, config.bus.lease_ms / 1e3 + LEAVE_MARGIN_S,
+                                resend=lambda: coordinator.channel.republish([closed_key(config.bus_run)]), secret=secret)
             return _close(layout, config, coordinator, dataset, started)
         coordinator.advance_to(start_round)
         roster = coordinator.settle_roster(config.bus.join_deadline(config.silos), lambda: exited_silos(layout))
@@ -121,8 +121,8 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
                                                   record.rmse if record.rmse is not None else record.curve_rmse,
                                                   record.cycle_time_ms))
         send_closed(coordinator.channel, config.rounds - 1)  # the silos may close their sessions now
-        await_silos_leaving(bus, config.run_id, config.bus.deadline_s + config.bus.lease_ms / 1e3 + LEAVE_MARGIN_S,
-                            resend=lambda: coordinator.channel.republish([closed_key(config.run_id)]))
+        await_silos_leaving(bus, config.bus_run, config.bus.deadline_s + config.bus.lease_ms / 1e3 + LEAVE_MARGIN_S,
+                            resend=lambda: coordinator.channel.republish([closed_key(config.bus_run)]), secret=secret)
         return _close(layout, config, coordinator, dataset, started)
     finally:
         if writer is not None:
@@ -171,13 +171,14 @@ def recorded_rounds(layout: RunDir) -> set[int]:
     return {int(row["round"]) for row in read_jsonl(path)} if path.exists() else set()
 
 
-def await_silos_leaving(bus: Bus, run_id: str, timeout_s: float, resend: Callable[[], None] = lambda: None) -> None:
+def await_silos_leaving(bus: Bus, run_id: str, timeout_s: float, resend: Callable[[], None] = lambda: None,
+                        secret: bytes | None = None) -> None:
     """Stay until every silo has closed its session (an SFL silo is then done with the final
     global model). Every second the token view is re-read, so one lost going-away event does
     not keep us here for the whole timeout, and ``resend`` runs (the closed word again)."""
     end = time.monotonic() + timeout_s
     next_refresh = time.monotonic() + 1.0
-    while alive_silos(bus, run_id) and time.monotonic() < end:
+    while alive_silos(bus, run_id, secret) and time.monotonic() < end:
         time.sleep(0.05)
         if time.monotonic() >= next_refresh:
             resend()

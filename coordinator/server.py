@@ -45,7 +45,7 @@ class SflServer(Coordinator):
         self._sent_bytes = 0
 
     def _weights_inbox(self) -> Inbox:
-        return self.channel.inbox(keys.weights_all(self.config.run_id), "weights", lossy=True,
+        return self.channel.inbox(keys.weights_all(self.config.bus_run), "weights", lossy=True,
                                   expected_shapes=exchange.with_extra(self.codec_spec.wire_specs(self.model),
                                                                       self.extra_specs),
                                   window_rounds=max(2, self.num_silos), horizon_rounds=self.config.rounds + 1)
@@ -75,7 +75,7 @@ class SflServer(Coordinator):
         tensors, meta = self.codec.broadcast_tensors(self.global_state)
         if self.extra_rule is not None:
             tensors = exchange.join(tensors, self.extra_rule.broadcast())
-        sent = self.channel.send(keys.global_model(self.config.run_id), "global", round_k, dict(tensors),
+        sent = self.channel.send(keys.global_model(self.config.bus_run), "global", round_k, dict(tensors),
                                  codec=self.codec_spec.name, meta=meta)
         return sent.nbytes
 
@@ -109,7 +109,7 @@ class SflServer(Coordinator):
                             round_k, len(got), self.num_silos, needed)
                 warned = True
             if missing_alive:
-                self.channel.republish([keys.global_model(self.config.run_id)])
+                self.channel.republish([keys.global_model(self.config.bus_run)])
 
     def aggregate(self, round_k: int, bytes_tx: int = 0, deadline_s: float | None = None) -> CoordinatorRecord:
         record = CoordinatorRecord(round_k, bytes_tx=bytes_tx)

@@ -283,7 +283,10 @@ def prepare(run_dir: RunDir, config: RunConfig) -> RunConfig:
         from fedcdl.proto.ports import free_port_range
 
         bus = dataclasses.replace(bus, base_port=free_port_range(config.silos + 1, bus.host))
-    config = dataclasses.replace(config, bus=dataclasses.replace(bus, kind="zenoh")).validate()
+    import secrets
+
+    bus = dataclasses.replace(bus, kind="zenoh", key_nonce=bus.key_nonce or secrets.token_hex(4))
+    config = dataclasses.replace(config, bus=bus).validate()
     if big_run(config):
         # many silos per core: N steps at a time (peak memory N steps' working sets, not 80), and
         # no 64 MB Zenoh shared-memory pool in each of 80 processes (5 GB of /dev/shm for 1.26 MB

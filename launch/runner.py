@@ -25,10 +25,15 @@ DEFAULT_PRESET = "small"
 
 
 def new_run_id(config: RunConfig) -> str:
+    """mode-algo-model-topology-seed-time-suffix: the random suffix keeps two runs started in the
+    same second (a sweep) apart; at most 64 characters, the key expressions' limit."""
+    import secrets
+
     from fedcdl.launch.data import topology_slug
 
-    return (f"{config.mode}-{config.algo}-{config.model}-{topology_slug(config.topology)}-s{config.seed}-"
-            f"{time.strftime('%Y%m%d-%H%M%S')}")
+    head = f"{config.mode}-{config.algo}-{config.model}-{topology_slug(config.topology)}-s{config.seed}"
+    tail = f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+    return f"{head[:64 - len(tail) - 1]}-{tail}"
 
 
 def resolve(config: RunConfig, *, run_id: str | None = None, image_size: int | None = None,

@@ -5,12 +5,12 @@ from __future__ import annotations
 import re
 
 PREFIX = "fedcdl"
-_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_ID = re.compile(r"^[A-Za-z0-9_.-]{1,80}$")  # a run: its id (<= 64) and its key nonce
 
 
 def _check(part: str, what: str) -> str:
     if not _ID.match(part):
-        raise ValueError(f"invalid {what} {part!r}: use 1-64 characters of [A-Za-z0-9_.-]")
+        raise ValueError(f"invalid {what} {part!r}: use 1-80 characters of [A-Za-z0-9_.-]")
     return part
 
 
@@ -57,8 +57,10 @@ def ctl_all(run: str) -> str:
     return f"{PREFIX}/{_check(run, 'run id')}/ctl/*"
 
 
-def alive(run: str, role: str, ident: str) -> str:
-    return f"{PREFIX}/{_check(run, 'run id')}/alive/{_check(role, 'role')}/{_check(ident, 'id')}"
+def alive(run: str, role: str, ident: str, tag: str = "") -> str:
+    """A process's liveliness token; ``tag``: its signature (proto.liveness.token_key)."""
+    key = f"{PREFIX}/{_check(run, 'run id')}/alive/{_check(role, 'role')}/{_check(ident, 'id')}"
+    return f"{key}/{_check(tag, 'token tag')}" if tag else key
 
 
 def alive_all(run: str) -> str:

@@ -1,5 +1,10 @@
 """Who of a run is up, from the liveliness tokens on a :class:`proto.bus.Bus` and what the
-run has declared (absent at start-up, diverged)."""
+run has declared (absent at start-up, diverged).
+
+A process of a run signs its token: the key ends in a tag, an HMAC of (run, role, id) under
+the run's secret (:func:`token_key`). Holding a token makes nobody a member: only a token
+whose tag verifies counts (for waiting, the dead grace and the roster), so a process started
+with another secret, or another run's on the same router, is never counted as a silo."""
 
 from __future__ import annotations
 
@@ -11,19 +16,48 @@ from fedcdl.proto.bus import Bus
 from fedcdl.proto.inbox import DEAD_GRACE_S
 
 
-def silo_tokens(bus: Bus, run_id: str) -> dict[str, str]:
-    """Sender name -> token key, for the silos whose liveliness token is held."""
+def token_tag(secret: bytes, run_id: str, role: str, ident: str) -> str:
+    """The signature a token of (run, role, id) carries: 128 bits of HMAC-SHA256 under the secret."""
+    import hashlib
+    import hmac
+
+    return hmac.new(secret, f"fedcdl-token/{run_id}/{role}/{ident}".encode(), hashlib.sha256).hexdigest()[:32]
+
+
+def token_key(secret: bytes | None, run_id: str, role: str, ident: str) -> str:
+    """The liveliness token key of a process of the run, signed (no secret: unsigned, for tests
+    of the bus alone)."""
+    return keys.alive(run_id, role, ident, token_tag(secret, run_id, role, ident) if secret else "")
+
+
+def silo_tokens(bus: Bus, run_id: str, secret: bytes | None = None) -> dict[str, str]:
+    """Sender name -> token key, for the silos whose liveliness token is held; with the run's
+    ``secret`` only signed tokens count, every other token is ignored."""
     names = {}
     for token in bus.alive(keys.alive_all(run_id)):
         parts = token.split("/")
-        if len(parts) >= 2 and parts[-2] == "silo" and parts[-1].isdigit():
-            names[keys.silo_name(int(parts[-1]))] = token
+        if secret is None:
+            if len(parts) >= 2 and parts[-2] == "silo" and parts[-1].isdigit():
+                names[keys.silo_name(int(parts[-1]))] = token
+        elif len(parts) >= 3 and parts[-3] == "silo" and parts[-2].isdigit() and \
+                token == token_key(secret, run_id, "silo", parts[-2]):
+            names[keys.silo_name(int(parts[-2]))] = token
     return names
 
 
-def alive_silos(bus: Bus, run_id: str) -> set[str]:
-    """Sender names of the silos whose liveliness token is held."""
-    return set(silo_tokens(bus, run_id))
+def alive_silos(bus: Bus, run_id: str, secret: bytes | None = None) -> set[str]:
+    """Sender names of the silos whose (signed, given the secret) liveliness token is held."""
+    return set(silo_tokens(bus, run_id, secret))
+
+
+def unsigned_tokens(bus: Bus, run_id: str, secret: bytes) -> set[str]:
+    """Tokens of the run whose signature does not verify: another secret's processes."""
+    out = set()
+    for token in bus.alive(keys.alive_all(run_id)):
+        parts = token.split("/")
+        if len(parts) < 3 or token != token_key(secret, run_id, parts[-3], parts[-2]):
+            out.add(token)
+    return out
 
 
 class Liveness:
@@ -34,9 +68,11 @@ class Liveness:
 
     def __init__(self, bus: Bus, run_id: str, silos: int,
                  on_return: Callable[[set[str]], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic, refresh_after_s: float = 3.0) -> None:
+                 clock: Callable[[], float] = time.monotonic, refresh_after_s: float = 3.0,
+                 secret: bytes | None = None) -> None:
         self.bus = bus
         self.run_id = run_id
+        self.secret = secret  # given: only signed tokens count
         self.everyone = {keys.silo_name(i) for i in range(silos)}
         self.seen: set[str] = set()
         self.gone: set[str] = set()
@@ -48,7 +84,7 @@ class Liveness:
         self._declared: dict[str, int] = {}  # name -> its token's declarations heard, at the last look
 
     def __call__(self) -> set[str]:
-        tokens = silo_tokens(self.bus, self.run_id)
+        tokens = silo_tokens(self.bus, self.run_id, self.secret)
         current = set(tokens) - set(self.out)
         # A token declared again since the last look came back even if we never saw it gone: a
         # link that broke and re-formed between two looks (what was sent meanwhile is lost, as

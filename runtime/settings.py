@@ -117,6 +117,7 @@ class BusConfig:
     wan_loss: float = 0.0             # with emulate_wan: fraction of weight messages lost on arrival (seeded)
     wan_extra_latency_ms: float = 0.0  # with emulate_wan: one-way latency added to every link
     mac: str = "hmac-sha256"          # message MAC this process signs with: hmac-sha256 | blake3 (keyed; pip install blake3)
+    key_nonce: str = ""               # random per run (written when the run is prepared): in every key expression
 
     def validate(self) -> None:
         _choice(self, "kind", BUSES)
@@ -133,6 +134,8 @@ class BusConfig:
             raise ConfigError(f"[bus] wan_loss: must lie in [0, 1), got {self.wan_loss!r}")
         if (self.wan_loss or self.wan_extra_latency_ms) and not self.emulate_wan:
             raise ConfigError("[bus] wan_loss / wan_extra_latency_ms: they shape the emulated WAN; set emulate_wan")
+        if self.key_nonce and not (len(self.key_nonce) <= 16 and all(c in "0123456789abcdef" for c in self.key_nonce)):
+            raise ConfigError(f"[bus] key_nonce: up to 16 lower-case hex digits, got {self.key_nonce!r}")
         if not 0.0 < self.min_fraction <= 1.0:
             raise ConfigError(f"[bus] min_fraction: must lie in (0, 1], got {self.min_fraction!r}")
         if self.kind == "zenoh" and self.zenoh_mode == "client" and not self.routers:
@@ -204,6 +207,12 @@ class RunConfig:
             raise ConfigError(f"[bus] endpoints: {len(self.bus.endpoints)} given, the run has {self.silos + 1} "
                               "processes (the coordinator's first, then one a silo)")
         return self
+
+    @property
+    def bus_run(self) -> str:
+        """The run's name on the bus (keys, headers): the run id and the run's random key nonce,
+        so two runs given the same id never share a key expression."""
+        return f"{self.run_id}.{self.bus.key_nonce}" if self.bus.key_nonce else self.run_id
 
     def needed_silos(self) -> int:
         """How many silos must be up by the join deadline for the run to go on (the rest are

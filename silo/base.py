@@ -24,7 +24,7 @@ from fedcdl.proto import keys
 from fedcdl.proto.bus import Bus
 from fedcdl.proto.channel import Channel
 from fedcdl.proto.control import Roster, listen, send_status
-from fedcdl.proto.liveness import Liveness
+from fedcdl.proto.liveness import Liveness, token_key, unsigned_tokens
 from fedcdl.runtime.session import emulated_wan
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.learn import exchange
@@ -42,6 +42,13 @@ class RunAborted(RuntimeError):
 
 class LeftOut(RuntimeError):
     """The roster names this silo absent: it came up after the join deadline."""
+
+
+class WrongSecret(RuntimeError):
+    """Every peer's frames fail their signature here: this process has another secret than its run."""
+
+
+WRONG_SECRET_AFTER_S = 3.0  # start-up: how long a silo hears only bad signatures before it says so
 
 
 class Diverged(RuntimeError):
@@ -113,20 +120,20 @@ class SiloRole:
     def connect(self, bus: Bus) -> None:
         """Attach the bus (opened after the learner is built: start-up order, see silo.process)."""
         self.bus = bus
-        self.channel = Channel(bus, self.secret, self.config.run_id, self.name,
+        self.channel = Channel(bus, self.secret, self.config.bus_run, self.name,
                                wan=emulated_wan(self.config, self._transit_ms), clock=self.clock,
                                mac=self.config.bus.mac)
 
     def join(self) -> None:
         """Subscribe first, then declare liveliness: a peer that sees our token can publish to us."""
         assert self.bus is not None, "connect() a bus before join()"
-        run = self.config.run_id
+        run = self.config.bus_run
         self.liveness = Liveness(self.bus, run, self.config.silos, on_return=self._peers_returned,
-                                 refresh_after_s=self.config.bus.lease_ms / 1e3)
+                                 refresh_after_s=self.config.bus.lease_ms / 1e3, secret=self.secret)
         self._subscribe()
         self._begin_at(self.first_round)  # before our token: a resumed silo must not drop its first round's inputs
-        listen(self.channel, self.config.rounds, self._on_roster, self._on_status, self._on_closed)
-        self.bus.declare_alive(keys.alive(run, "silo", str(self.silo_id)))
+        self._control = listen(self.channel, self.config.rounds, self._on_roster, self._on_status, self._on_closed)
+        self.bus.declare_alive(token_key(self.secret, run, "silo", str(self.silo_id)))
         self.bus.alive(keys.alive_all(run))  # start tracking every token of the run now, not mid-round
 
     def sources(self) -> list[int]:
@@ -143,7 +150,7 @@ class SiloRole:
     def wait_until_ready(self, timeout_s: float) -> None:
         """Start-up: wait until the coordinator and every expected peer holds its token, or
         until the roster says who is absent (then only for the others), at most ``timeout_s``."""
-        run = self.config.run_id
+        run = self.config.bus_run
         end = time.monotonic() + timeout_s
         while True:
             roster = self.roster
@@ -152,16 +159,33 @@ class SiloRole:
             if roster is not None and self.name in roster.absent:
                 raise LeftOut(f"{self.name}: up after the join deadline; the roster names it absent")
             absent = roster.absent if roster is not None else frozenset()
-            wanted = {keys.alive(run, "coordinator", "0")}
-            wanted |= {keys.alive(run, "silo", str(keys.silo_id_of(s))) for s in self.expected_peers() - absent}
+            wanted = {token_key(self.secret, run, "coordinator", "0")}
+            wanted |= {token_key(self.secret, run, "silo", str(keys.silo_id_of(s)))
+                       for s in self.expected_peers() - absent}
             remaining = end - time.monotonic()
             missing = self.bus.wait_for_alive(wanted, min(1.0, max(0.0, remaining)))
             if not missing:
                 self.liveness()  # the peers just confirmed count as seen: if they vanish now, they are dead
                 return
+            self._check_secret(time.monotonic() - (end - timeout_s))
             if remaining <= 0:
                 raise TimeoutError(f"{self.name}: peers not up after {timeout_s:.0f} s and no roster: "
                                    f"{sorted(missing)}")
+
+    def _inboxes(self) -> list:
+        return [box for box in vars(self).values() if hasattr(box, "rejected") and hasattr(box, "accepted")]
+
+    def _check_secret(self, waited_s: float) -> None:
+        """Start-up: a silo that hears only frames failing their signature, or sees only tokens
+        signed with another key, has another secret than its run: it says so and stops."""
+        if waited_s < WRONG_SECRET_AFTER_S:
+            return
+        boxes = self._inboxes() + ([self._control] if getattr(self, "_control", None) is not None else [])
+        bad = sum(box.rejected.get("bad_signature", 0) for box in boxes)
+        good = sum(box.accepted for box in boxes)
+        foreign = unsigned_tokens(self.bus, self.config.bus_run, self.secret)
+        if good == 0 and (bad > 0 or any("/alive/coordinator/" in t for t in foreign)):
+            raise WrongSecret(f"{self.name}: every frame from every peer fails its signature: another secret?")
 
     def after_round(self, round_k: int) -> None:
         """Checkpoint every ``checkpoint_every`` rounds and after the last one."""
@@ -205,7 +229,7 @@ class SiloRole:
         token is held: a paused or restarted observer catches up from what we publish, so our
         last frames stay available until it has them. They are sent again whenever its token
         comes back, and every REPUBLISH_S once the word is late. False when it never said so."""
-        token = keys.alive(self.config.run_id, "coordinator", "0")
+        token = token_key(self.secret, self.config.bus_run, "coordinator", "0")
         start = time.monotonic()
         end = start + timeout_s
         next_resend = start + REPUBLISH_S
@@ -289,7 +313,7 @@ class SiloRole:
             tensors = encode(tensors)
         tensors = exchange.join(tensors, self.learner.objective.outgoing())
         prepare_s = self.clock() - start
-        sent = self.channel.send(keys.weights(self.config.run_id, self.name), "weights", round_k, tensors,
+        sent = self.channel.send(keys.weights(self.config.bus_run, self.name), "weights", round_k, tensors,
                                  samples=self.learner.samples, codec=codec)
         record.t_encode = prepare_s + sent.t_encode
         record.t_publish = sent.t_publish
@@ -306,7 +330,7 @@ class SiloRole:
         meta = {k: v for k, v in record.as_row().items() if k not in ("heard", "missed", "rejected")}
         meta["heard"] = record.heard
         meta["missed"] = [f"{silo}:{reason}" for silo, reason in record.missed.items()]
-        self.channel.send(keys.metrics(self.config.run_id, self.name), "metrics", record.round, {},
+        self.channel.send(keys.metrics(self.config.bus_run, self.name), "metrics", record.round, {},
                           samples=self.learner.samples, meta=meta, clock_ns=record.end_ns)
         return record
 

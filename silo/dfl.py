@@ -57,7 +57,7 @@ class DflSilo(SiloRole):
         return float(self.overlay.transit_ms(keys.silo_id_of(sender), self.silo_id))
 
     def _subscribe(self) -> None:
-        run, rounds = self.config.run_id, self.config.rounds
+        run, rounds = self.config.bus_run, self.config.rounds
         self.weights_inbox = self.channel.inbox(
             [keys.weights(run, keys.silo_name(j)) for j in self.sources()], "weights", lossy=True,
             expected_shapes=exchange.with_extra(tensor_specs(self.learner.backbone), self.extra_specs),

@@ -31,16 +31,19 @@ log = logging.getLogger("fedcdl.silo")
 COORDINATOR_CLOSE_MARGIN_S = 30.0  # past the last round's waits: the coordinator's final evaluation
 
 
+USER_ERRORS = (ValueError, OSError, TimeoutError)  # bad config, data or secret; peers never up; a port taken
+
+
 class StartupFailed(RuntimeError):
     """The silo could not join its run (config, data, session or peers); nothing was trained."""
 
 
 def run_silo(run_dir: Path, silo_id: int, resume: bool = False, overlay: object = None) -> int:
-    from fedcdl.silo.base import LeftOut
+    from fedcdl.silo.base import LeftOut, WrongSecret
 
     try:
         role, bus, layout, start_round = _start(run_dir, silo_id, resume, overlay)
-    except (SystemExit, KeyboardInterrupt, LeftOut):
+    except (SystemExit, KeyboardInterrupt, LeftOut, WrongSecret):
         raise
     except Exception as error:
         raise StartupFailed(f"silo {silo_id} could not join: {error}") from error
@@ -137,7 +140,7 @@ def _run(role, bus, layout: RunDir, start_round: int, resume: bool) -> int:
 
 
 def main(run_dir: Path, silo_id: int, resume: bool = False, overlay: object = None) -> int:
-    from fedcdl.silo.base import Diverged, LeftOut
+    from fedcdl.silo.base import Diverged, LeftOut, RunAborted, WrongSecret
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s silo-{silo_id} %(levelname)s %(message)s")
@@ -147,8 +150,14 @@ def main(run_dir: Path, silo_id: int, resume: bool = False, overlay: object = No
     except SystemExit as exit_:
         log.warning("silo %d stopped by signal", silo_id)
         return int(exit_.code or 1)
-    except StartupFailed:
-        log.exception("silo %d failed to start", silo_id)
+    except WrongSecret as err:
+        log.error("%s", err)
+        return EXIT_STARTUP_FAILED
+    except StartupFailed as err:
+        if isinstance(err.__cause__, USER_ERRORS + (RunAborted,)):  # the user's to fix: one line, no traceback
+            log.error("silo %d failed to start: %s", silo_id, err.__cause__)
+        else:
+            log.exception("silo %d failed to start", silo_id)
         return EXIT_STARTUP_FAILED
     except LeftOut as err:
         log.error("%s", err)

@@ -11,6 +11,7 @@ import logging
 import time
 
 from fedcdl.proto import keys
+from fedcdl.proto.liveness import token_key
 from fedcdl.proto.inbox import Inbox
 from fedcdl.proto.wire import Message
 from fedcdl.learn import exchange
@@ -38,7 +39,7 @@ class SflSilo(SiloRole):
         self.first_deadline_s = seconds  # the first global model comes once every process is up
 
     def _subscribe(self) -> None:
-        self.global_inbox = self.channel.inbox(keys.global_model(self.config.run_id), "global",
+        self.global_inbox = self.channel.inbox(keys.global_model(self.config.bus_run), "global",
                                                expected_shapes=exchange.with_extra(
                                                    self.codec_spec.wire_specs(self.learner.backbone),
                                                    self.extra_specs),
@@ -102,8 +103,8 @@ class SflSilo(SiloRole):
         supervised restart) comes and goes between two looks. Returns None when the server is
         already past round k (it republishes the current global model while it waits).
         """
-        run = self.config.run_id
-        token = keys.alive(run, "coordinator", "0")
+        run = self.config.bus_run
+        token = token_key(self.secret, run, "coordinator", "0")
         stall_end = time.monotonic() + max(deadline_s, STALL_S)
         if self._server_declarations is None:  # kept across rounds: a restart between two waits counts
             self._server_declarations = self.bus.token_arrivals(token)

@@ -363,23 +363,23 @@ def _rogue(config, secret: bytes, stop_after_s: float, run_root: Path | None = N
         while time.monotonic() < end:
             for i in range(config.silos):
                 sender = keys.silo_name(i)
-                key = keys.weights(config.run_id, sender)
+                key = keys.weights(config.bus_run, sender)
                 for round_k in range(config.rounds):
                     def msg(tensors):
-                        return Message(kind="weights", run=config.run_id, round=round_k, sender=sender,
+                        return Message(kind="weights", run=config.bus_run, round=round_k, sender=sender,
                                        clock_ns=time.time_ns(), samples=10**6, tensors=tensors)
                     bus.publish(key, encode(msg(good), b"not the run secret"))   # forged
                     bus.publish(key, os.urandom(512))                           # garbage
                     bus.publish(key, encode(msg(nan), secret))                  # non-finite (insider key)
                     bus.publish(key, encode(msg(wrong), secret))                # wrong shape
-                far = Message(kind="weights", run=config.run_id, round=config.rounds + 10_000, sender=sender,
+                far = Message(kind="weights", run=config.bus_run, round=config.rounds + 10_000, sender=sender,
                               clock_ns=time.time_ns(), samples=10**6, tensors=good)
                 bus.publish(key, encode(far, secret))                                   # far future
-                other = Message(kind="weights", run=config.run_id + "-other", round=0, sender=sender,
+                other = Message(kind="weights", run=config.bus_run + "-other", round=0, sender=sender,
                                 clock_ns=time.time_ns(), samples=10**6, tensors=good)
                 bus.publish(key, encode(other, secret))                                 # another run
                 if run_root is not None and _all_past_round(run_root, config.silos, 1):
-                    stale = Message(kind="weights", run=config.run_id, round=0, sender=sender,
+                    stale = Message(kind="weights", run=config.bus_run, round=0, sender=sender,
                                     clock_ns=time.time_ns(), samples=10**6, tensors=good)
                     bus.publish(key, encode(stale, secret))                             # stale
             time.sleep(0.2)
