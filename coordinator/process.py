@@ -58,7 +58,7 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
     from fedcdl.learn.data import open_dataset
     from fedcdl.learn.learner import configure_torch, exchanged_float_count, init_model
 
-    exit_on_sigterm()
+    exit_on_sigterm(Path(run_dir) / "pids.json")
     configure_torch()
     keep_freed_memory()
     started = time.perf_counter()

@@ -96,6 +96,8 @@ def forked_child(setup: Callable[[], None], run: Callable[[], int], name: str | 
         setup()
         result = run()
         code = result if isinstance(result, int) else 1
+    except SystemExit as exit_:  # a SIGTERM that came before the role's own handling: its status
+        code = exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 1)
     except BaseException:  # noqa: BLE001 - a child must never return into the server loop
         import traceback
 
@@ -173,6 +175,7 @@ def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger
         for pid in list(children):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGTERM)
+                os.kill(pid, signal.SIGCONT)  # a stopped child takes its SIGTERM only once continued
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
@@ -191,7 +194,7 @@ def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger
         if pid == 0:
             forked_child(_own_log(logs / f"{name}{suffix}.log"), run, name)
         children[pid] = name
-        print(f"pid {name} {pid}", file=out, flush=True)
+        tell(out, f"pid {name} {pid}")
         print(f"forked {name} pid {pid}", file=sys.stderr, flush=True)
         if stagger_s and name != "coordinator":
             time.sleep(stagger_s)
@@ -215,8 +218,15 @@ def serve(run_dir: Path, ids: list[int], resume: bool, suffix: str = "", stagger
             continue
         name = children.pop(pid, None)
         if name is not None:
-            print(f"exit {name} {exit_status(raw)}", file=out, flush=True)
+            tell(out, f"exit {name} {exit_status(raw)}")
     return 0
+
+
+def tell(out, line: str) -> None:
+    """One protocol line to the launcher; once the launcher is gone (its pipe broken) nobody
+    reads them, and the children must still be stopped and reaped here."""
+    with contextlib.suppress(OSError, ValueError):
+        print(line, file=out, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,6 +31,7 @@ from fedcdl.runtime.storage import atomic_write_json
 from fedcdl.runtime.slots import many_per_core, usable_cores
 
 GRACE_S = 5.0
+STOPPED_CODES = (128 + signal.SIGINT, 128 + signal.SIGTERM, -signal.SIGTERM)  # a child the launcher stopped
 
 
 def die_with_parent() -> None:
@@ -396,6 +397,10 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
     from fedcdl.runtime.report import finalize
 
     summary = finalize(run_dir)  # what completed, with who failed and why: always written
+    if interrupted:
+        say(f"[yellow]stopped by signal {interrupted[0]}: every process of the run has ended. Continue it with:[/] "
+            f"fedcdl run --resume {run_dir.root}")
+        failed = {name: rc for name, rc in failed.items() if rc not in STOPPED_CODES}
     if failed:
         say(f"[bold red]failed processes:[/] " + ", ".join(f"{n} ({why['why']})" for n, why in
                                                           _failure_facts(failed, hung).items()))

@@ -56,6 +56,7 @@ def save_checkpoint(folder: Path, round_k: int, tensors: Mapping[str, torch.Tens
     from safetensors.torch import save
 
     folder = Path(folder)
+    remove_stale_temporaries(folder)
     clean = {name: t.detach().cpu().contiguous().clone() for name, t in tensors.items()}
     header = {"format": FORMAT, "round": str(int(round_k)), "sha256": _digest(clean),
               "meta": json.dumps(dict(meta), sort_keys=True)}
@@ -65,6 +66,17 @@ def save_checkpoint(folder: Path, round_k: int, tensors: Mapping[str, torch.Tens
     for old in ours[keep:]:  # never another run's files, whatever their round numbers say
         old.unlink(missing_ok=True)
     return path
+
+
+def remove_stale_temporaries(folder: Path) -> list[Path]:
+    """Delete the half-written checkpoints a killed process left (``.round-*.tmp``): one
+    process writes a role's folder, so any found when it saves or loads is stale."""
+    removed = []
+    if Path(folder).is_dir():
+        for stale in Path(folder).glob(".round-*.tmp"):
+            stale.unlink(missing_ok=True)
+            removed.append(stale)
+    return removed
 
 
 def _run_of(path: Path) -> str | None:
@@ -117,6 +129,8 @@ def load_latest(folder: Path, at_most_round: int | None = None, run_id: str | No
     A corrupt newer file, or one of another run, is reported and skipped in favour of the
     previous one; None when the folder holds no usable checkpoint.
     """
+    for stale in remove_stale_temporaries(folder):
+        log.warning("%s: a half-written checkpoint (its writer was killed): removed", stale)
     for path in list_checkpoints(folder):
         match = _NAME.match(path.name)
         if at_most_round is not None and match and int(match.group(1)) > at_most_round:

@@ -34,6 +34,8 @@ def exit_reason(code: int) -> str:
         return "finished"
     if code < 0:
         return f"killed (signal {-code})"
+    if code in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+        return f"stopped (signal {code - 128})"
     return EXIT_REASONS.get(code, f"failed (exit {code})")
 
 
@@ -62,16 +64,44 @@ def build_run_overlay(config: RunConfig, exchanged_floats: int | None = None) ->
 STOP_GRACE_S = 4.0  # after SIGTERM, the most a process spends in its finally blocks
 
 
-def exit_on_sigterm() -> None:
+def exit_on_sigterm(pids_file: Any = None) -> None:
     """Turn SIGTERM into SystemExit, so every ``finally`` (closing the Zenoh session) runs,
     and exit hard if that has not ended the process within STOP_GRACE_S: a session close
     stuck on peers that are going down too must not leave the process behind (after a killed
-    launcher nobody else would stop it)."""
+    launcher nobody else would stop it). When the SIGTERM is its launcher's death
+    (PR_SET_PDEATHSIG: the parent is gone), it first continues every process of the run named
+    in ``pids_file`` (pids.json): a stopped sibling's SIGTERM stays pending until then."""
+    import os
+
+    parent = os.getppid()
+
     def stop(signum, _frame):
+        if pids_file is not None and os.getppid() != parent:
+            continue_siblings(pids_file)
         # The kernel's SIGALRM (default action: terminate) needs no Python thread and no GIL,
         # which a close blocked inside the Zenoh binding may be holding.
         signal.signal(signal.SIGALRM, signal.SIG_DFL)
         signal.alarm(int(STOP_GRACE_S))
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one stop: a second SIGTERM must not interrupt it
         raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, stop)
+
+
+def continue_siblings(pids_file: Any) -> None:
+    """SIGCONT to every process named in a run's pids.json (but this one): harmless to a
+    running one, and it lets a stopped one take the signal that ends it."""
+    import json
+    import os
+
+    try:
+        pids = json.loads(open(pids_file).read())
+    except (OSError, ValueError):
+        return
+    for pid in pids.values() if isinstance(pids, dict) else ():
+        if isinstance(pid, int) and pid > 1 and pid != os.getpid():
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except OSError:
+                pass
+

@@ -66,7 +66,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool, overlay: object = None):
         phases[name] = now - mark
         mark = now
 
-    exit_on_sigterm()
+    exit_on_sigterm(Path(run_dir) / "pids.json")
     configure_torch()
     allocator = keep_freed_memory()
     phase("torch")

@@ -78,3 +78,17 @@ def test_another_runs_checkpoints_are_neither_pruned_nor_loaded(tmp_path):
     from fedcdl.runtime.checkpoint import available_rounds
 
     assert available_rounds(tmp_path, "mine") == {1, 2} and available_rounds(tmp_path, "older") == {6, 7}
+
+
+def test_a_half_written_checkpoint_left_by_a_kill_does_not_survive_the_next_save_or_load(tmp_path):
+    """kill -9 mid-write leaves the temporary of an atomic write; the next save (or a restore)
+    removes it, and it is never taken for a checkpoint."""
+    from fedcdl.runtime.checkpoint import list_checkpoints, load_latest, save_checkpoint
+
+    stale = tmp_path / ".round-000003.safetensors.k1ll3d.tmp"
+    stale.write_bytes(b"half a checkpoint")
+    assert load_latest(tmp_path) is None and not stale.exists()
+    stale.write_bytes(b"half a checkpoint")
+    save_checkpoint(tmp_path, 4, {"w": torch.zeros(2)}, {"run_id": "r"})
+    assert not stale.exists() and [p.name for p in list_checkpoints(tmp_path)] == ["round-000004.safetensors"]
+    assert [p.name for p in tmp_path.iterdir()] == ["round-000004.safetensors"]
