@@ -176,15 +176,16 @@ class SiloRole:
         return [box for box in vars(self).values() if hasattr(box, "rejected") and hasattr(box, "accepted")]
 
     def _check_secret(self, waited_s: float) -> None:
-        """Start-up: a silo that hears only frames failing their signature, or sees only tokens
-        signed with another key, has another secret than its run: it says so and stops."""
+        """Start-up: a silo that hears only frames failing their signature while its run's
+        coordinator is up with another key has another secret than its run: it says so and stops."""
         if waited_s < WRONG_SECRET_AFTER_S:
             return
         boxes = self._inboxes() + ([self._control] if getattr(self, "_control", None) is not None else [])
         bad = sum(box.rejected.get("bad_signature", 0) for box in boxes)
         good = sum(box.accepted for box in boxes)
+        # the coordinator is up under another key (a forged frame or token alone proves nothing)
         foreign = unsigned_tokens(self.bus, self.config.bus_run, self.secret)
-        if good == 0 and (bad > 0 or any("/alive/coordinator/" in t for t in foreign)):
+        if good == 0 and bad > 0 and any("/alive/coordinator/" in t for t in foreign):
             raise WrongSecret(f"{self.name}: every frame from every peer fails its signature: another secret?")
 
     def after_round(self, round_k: int) -> None:

@@ -49,3 +49,30 @@ def test_lost_records_are_counted(triangle, tmp_path):
     _measure(Run(run_dir, 2), 2, outcome)
     assert outcome.lost_records == 2  # the torn line, and round 1 of silo 0
     assert outcome.longest_wait_s == 0.5 and not outcome.survivors_finished and outcome.skipped_rounds == 1
+
+
+def test_the_expected_status_follows_the_rules(tmp_path):
+    """failed: no survivor recorded the last round; degraded: some round of some silo or of
+    the observer missing; complete: every round of every process recorded."""
+    from fedcdl.launch.chaos import Outcome, Run, expected_status
+
+    records = tmp_path / "run" / "records"
+    records.mkdir(parents=True)
+
+    def write(name: str, rows: list[dict]) -> None:
+        (records / f"{name}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    run = Run(tmp_path / "run", 2)
+    write("silo-0", [{"round": 0}, {"round": 1}])
+    write("silo-1", [{"round": 0}, {"round": 1}])
+    write("coordinator", [{"round": 0, "reported": [0, 1]}, {"round": 1, "reported": [0, 1]}])
+    assert expected_status(run, 2, Outcome("probe", 0, 2, 2)) == "complete"
+    write("coordinator", [{"round": 0, "reported": [0, 1]}, {"round": 1, "reported": []}])
+    assert expected_status(run, 2, Outcome("probe", 0, 2, 2)) == "degraded"  # the observer missed round 1
+    write("silo-0", [{"round": 0}])
+    write("silo-1", [{"round": 0}])
+    assert expected_status(run, 2, Outcome("probe", 0, 2, 2)) == "failed"
+
+
+def test_every_scenario_of_the_issue_is_in_the_registry():
+    assert {"observer-pause", "observer-kill-last", "impostor", "shared-router", "stop-kill-launcher"} <= set(SCENARIOS)
