@@ -410,20 +410,22 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
 
 
 class Watchdog:
-    """Notices a process that has stopped making progress (its records and log unchanged)
-    once some silo has finished: deadlines bound every wait of a live process, so one that
-    is silent for two deadlines plus two leases after the others are done is hung (SIGSTOP,
-    a deadlock)."""
+    """Notices a process that has stopped making progress (its records and log unchanged, and
+    no CPU time spent) once some silo has finished: deadlines bound every wait of a live
+    process, so one that is silent and idle for two deadlines plus two leases after the others
+    are done is hung (SIGSTOP, a deadlock). The CPU time keeps a process that is working
+    slowly (the coordinator drawing its plots on a machine shared with much else) from being
+    taken for hung."""
 
     def __init__(self, run_dir: RunDir, config: RunConfig, suffix: str) -> None:
         self.run_dir, self.suffix = run_dir, suffix
         self.after_s = 2.0 * (config.bus.deadline_s + config.bus.lease_ms / 1e3) + 10.0
         self.last: dict[str, tuple[float, float]] = {}  # name -> (last seen signature, when it changed)
 
-    def _signature(self, name: str) -> float:
+    def _signature(self, name: str, pid: int | None = None) -> float:
         records = self.run_dir.coordinator_records if name == "coordinator" else \
             self.run_dir.silo_records(int(name.split("-")[1])) if name.startswith("silo-") else None
-        total = 0.0
+        total = float(cpu_ticks(pid)) if pid is not None else 0.0
         for path in (records, self.run_dir.logs / f"{name}{self.suffix}.log"):
             with contextlib.suppress(OSError, TypeError):
                 info = os.stat(path)
@@ -437,13 +439,23 @@ class Watchdog:
         for name, proc in children.procs.items():
             if proc.poll() is not None or name == "forkserver":
                 continue
-            signature = self._signature(name)
+            signature = self._signature(name, proc.pid)
             previous = self.last.get(name)
             if previous is None or previous[0] != signature:
                 self.last[name] = (signature, now)
             elif finished and now - previous[1] > self.after_s:
                 out.append(name)
         return out
+
+
+def cpu_ticks(pid: int) -> int:
+    """User + system CPU time of a process, in clock ticks (Linux /proc; 0 where unreadable)."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            fields = stat.read().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])  # utime, stime: fields 14 and 15 of stat(5)
+    except (OSError, IndexError, ValueError):
+        return 0
 
 
 def _failure_facts(failed: dict[str, int], hung: set[str]) -> dict[str, dict[str, Any]]:

@@ -107,3 +107,36 @@ def test_a_child_stopped_before_its_own_handler_reports_143_without_a_traceback(
     _, raw = os.waitpid(pid, 0)
     assert exit_status(raw) == 143
     assert "Traceback" not in log.read_text()
+
+
+def test_the_watchdog_takes_a_stopped_process_for_hung_but_not_a_busy_one(tmp_path):
+    """A process that writes nothing but spends CPU (the coordinator drawing its plots on a
+    loaded machine) is working; one that is SIGSTOPped is hung."""
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    from fedcdl.launch.launcher import Children, Watchdog
+    from fedcdl.runtime.settings import RunConfig
+
+    watchdog = Watchdog(RunDir(tmp_path), RunConfig(), "")
+    watchdog.after_s = 2.0
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    stopped = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        os.kill(stopped.pid, signal.SIGSTOP)
+        children = Children()
+        children.procs = {"silo-0": SimpleNamespace(pid=0, returncode=0, poll=lambda: 0),  # one silo finished
+                          "coordinator": busy, "silo-1": stopped}
+        flagged: set[str] = set()
+        end = time.monotonic() + 8.0
+        while time.monotonic() < end and "silo-1" not in flagged:
+            flagged |= set(watchdog.hung(children))
+            time.sleep(0.25)
+        flagged |= set(watchdog.hung(children))
+    finally:
+        for proc in (busy, stopped):
+            os.kill(proc.pid, signal.SIGCONT)
+            proc.kill()
+            proc.wait()
+    assert "silo-1" in flagged and "coordinator" not in flagged, flagged
