@@ -220,7 +220,7 @@ def _scenarios() -> dict[str, Scenario]:
         Scenario("kill-launcher", {"deadline_s": 20.0}, kill_launcher),
         Scenario("observer-pause", {"deadline_s": 20.0, "lease_ms": 1000}, observer_pause, min_rounds=30),
         Scenario("observer-kill-last", {"deadline_s": 20.0, "lease_ms": 1000}, by_hand=_observer_kill_last),
-        Scenario("impostor", {"deadline_s": 20.0, "join_deadline_s": 15.0}, by_hand=_impostor),
+        Scenario("impostor", {"deadline_s": 20.0}, by_hand=_impostor),  # the default join deadline: fresh interpreters
         Scenario("shared-router", {"deadline_s": 20.0, "lease_ms": 1000}, by_hand=_shared_router, min_rounds=20),
         Scenario("stop-kill-launcher", {"deadline_s": 20.0}, stop_then_kill_launcher),
     )}

@@ -13,7 +13,7 @@ import pytest
 
 from fedcdl.launch.launcher import prepare
 from fedcdl.runtime.rundir import RunDir
-from runs_support import Launched, fedcdl, records, tiny_config, wait_for
+from runs_support import Launched, records, tiny_config, wait_for
 
 pytestmark = pytest.mark.process
 
@@ -80,7 +80,13 @@ def test_a_bad_secret_is_one_line_not_a_traceback(triangle, tmp_path):
     run_dir = RunDir(tmp_path / "run")
     prepare(run_dir, tiny_config(gml, data, rounds=1))
     run_dir.secret.write_text("not a hex key\n")
-    result = fedcdl("silo", "--run-dir", str(run_dir.root), "--id", "0", timeout=120)
+    # the silo process as the launcher's fork server runs it (`fedcdl silo` checks the run
+    # directory before, as a usage error)
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", "import sys; from fedcdl.silo.process import main; "
+                             f"sys.exit(main({str(run_dir.root)!r}, 0))"], capture_output=True, text=True, timeout=180)
     text = result.stdout + result.stderr
     assert result.returncode == 3, text
     assert f"{run_dir.secret}: not a hex key" in text and "Traceback" not in text, text
