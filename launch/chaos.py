@@ -392,7 +392,7 @@ def _shared_router(run: Run, settings: dict[str, Any], rng: random.Random, stop:
     """Two runs given the same run id start together on one router (client mode); a silo of
     the first is killed mid-run. Its neighbour there must wait the dead grace, not the
     deadline, and the second run must be complete: their keys never mix."""
-    from fedcdl.proto.zenoh_bus import free_port_range
+    from fedcdl.proto.ports import free_port_range
 
     port = free_port_range(1)
     router = subprocess.Popen([*FEDCDL, "router", "--listen", f"tcp/127.0.0.1:{port}"],
