@@ -312,15 +312,17 @@ def execute_run(config: RunConfig, run_dir: Path, progress: Callable[[int, Any],
 
 
 def code_commit() -> str | None:
-    """The commit of the code that runs (``+dirty`` with uncommitted changes); None outside a
-    git checkout (an installed wheel)."""
+    """The commit of the code that runs (``+dirty`` with uncommitted changes to the code: the
+    tables and experiment files a campaign rewrites as it goes are its output and input, not
+    code); None outside a git checkout (an installed wheel)."""
     import subprocess
 
     root = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                ":(exclude)results", ":(exclude)experiments"],
                                capture_output=True, text=True, timeout=10, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
