@@ -62,7 +62,7 @@ FLAG_OF = {"mode": "--mode", "algo": "--algo", "model": "--model", "topology": "
            "batch_size": "--batch-size", "deadline_s": "--deadline"}
 # Settings `fedcdl prepare` derives or sets itself for a container run: never carried as --set.
 NOT_CARRIED = frozenset({"run_id", "silos", "data", "topology", "bus.kind", "bus.zenoh_mode", "bus.routers",
-                         "bus.base_port"})
+                         "bus.base_port", "bus.key_nonce"})  # the nonce: each prepare draws its own
 
 
 @dataclass(frozen=True)

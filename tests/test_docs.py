@@ -87,12 +87,13 @@ def broken_links(path: Path) -> list[str]:
 
 def missing_citations(path: Path) -> list[str]:
     """Every X.md a file names must be a file of the repository, read from the file's folder,
-    from the repository's root or from docs/ (a bare ``"METHODS.md"`` in a path expression)."""
+    from the repository's root, from docs/ or from results/ (a bare ``"METHODS.md"`` in a path
+    expression)."""
     problems = []
     for number, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
         for match in MD_CITATION.finditer(line):
             cited = match.group(1)
-            found = [base.joinpath(cited).resolve() for base in (path.parent, REPO, REPO / "docs")]
+            found = [base.joinpath(cited).resolve() for base in (path.parent, REPO, REPO / "docs", REPO / "results")]
             if any(p.is_file() and REPO in p.parents for p in found):
                 continue
             problems.append(f"{_rel(path)}:{number}: cites {cited}, which the repository does not hold")
@@ -105,8 +106,10 @@ def test_every_link_in_the_readme_and_docs_resolves_inside_the_repository():
 
 
 def test_no_file_cites_a_document_the_repository_does_not_hold():
-    this = Path(__file__).resolve()  # its own hand-made cases cite what does not exist, on purpose
-    problems = [p for path in repository_files() if path != this for p in missing_citations(path)]
+    # its own hand-made cases cite what does not exist, on purpose; the results-document test
+    # cites the files of the throw-away repository it builds
+    exempt = {Path(__file__).resolve(), REPO / "tests" / "launch" / "test_results_doc.py"}
+    problems = [p for path in repository_files() if path.resolve() not in exempt for p in missing_citations(path)]
     assert not problems, "\n".join(problems)
 
 

@@ -54,7 +54,7 @@ def _memory_hashes(config, tmp_path: Path) -> dict:
 
     from fedcdl.launch.engine import run_memory
 
-    clean = dataclasses.replace(config, bus=dataclasses.replace(config.bus, kind="memory"))
+    clean = dataclasses.replace(config, processes="one", bus=dataclasses.replace(config.bus, kind="memory"))
     run_dir = RunDir(tmp_path / "clean").create()
     clean.save(run_dir.config)
     return run_memory(clean, run_dir)["backbone_hashes"]

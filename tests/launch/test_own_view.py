@@ -57,14 +57,14 @@ def _run(tmp_path, name: str, **settings) -> tuple[RunDir, dict]:
     topology = tmp_path / "triangle.gml"
     topology.write_text(triangle_gml(100.0, 200.0, 300.0))
     config = RunConfig(run_id=name, topology=str(topology), silos=3, rounds=4, eval_every=2,
-                       train=TrainConfig(batch_size=8, lr=0.02, local_steps=8)).with_overrides(**settings)
+                       train=TrainConfig(batch_size=8, lr=0.02, local_steps=8)).with_overrides(**{"bus.kind": "memory"}, **settings)
     run_dir = RunDir(tmp_path / name).create()
     config.save(run_dir.config)
     return run_dir, run_memory(config, run_dir, dataset=OffsetSilos())
 
 
 def test_a_silo_trained_alone_beats_the_fleet_model_on_its_own_frames(tmp_path):
-    run_dir, summary = _run(tmp_path, "alone", mode="dfl", algo="plain", overlay="isolated")
+    run_dir, summary = _run(tmp_path, "alone", mode="dfl", algo="plain", overlay="isolated", rounds=8)
     views = summary["views"]
     own, fleet = views["own_own"], views["fleet_own"]
     assert own["name"] == VIEW_NAMES["own_own"] == "own model on own test"

@@ -65,6 +65,9 @@ RMSE_TOL = 1e-4
 # a rounding of each other; FADNet on the MST moved some silos by 4.6e-4 and STC by 9.5e-4 of the
 # norm under ATEN_CPU_CAPABILITY=default (scalar kernels), 1e-7..1e-5 under oneDNN SSE4.1.
 CHAOTIC_TOL = {"sfl-plain-stc": 3e-3, "dfl-plain-mst-fadnet": 3e-3}
+# ... and their RMSE: a weight gap of 3e-3 of the norm moved STC's RMSE by 3.5e-3 (relative) on an
+# AMD EPYC with AVX2, so the score's bound is wider than the weights'.
+CHAOTIC_RMSE_TOL = 1e-2
 
 
 def case_config(name: str, recording: str) -> RunConfig:
@@ -158,7 +161,7 @@ def check(name: str, recording: str, runs, machine: str | None) -> None:
     gaps = {silo: fingerprint_gap(w, portable["silos"][silo]) for silo, w in result["weights"].items()}
     tol = CHAOTIC_TOL.get(name, WEIGHT_TOL)
     assert max(gaps.values()) <= tol, f"{name}: backbones off their recorded fingerprints by {gaps}"
-    assert result["rmse"] == pytest.approx(portable["rmse"], rel=tol)
+    assert result["rmse"] == pytest.approx(portable["rmse"], rel=CHAOTIC_RMSE_TOL if name in CHAOTIC_TOL else tol)
     if machine is not None:  # a CPU the recording knows: bit for bit
         exact = record["machines"][machine][name]
         assert result["backbone_hashes"] == exact["backbone_hashes"], f"{name} on {machine}"

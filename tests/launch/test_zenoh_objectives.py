@@ -39,7 +39,7 @@ def _both_buses(triangle, tmp_path, mode, algo, *extra):
     zenoh_run = fedcdl(*_args(triangle, tmp_path / "zenoh", mode, "zenoh", algo, *extra))
     assert zenoh_run.returncode == 0, zenoh_run.stdout + zenoh_run.stderr
     config = RunConfig.load(tmp_path / "zenoh" / "config.toml")
-    memory = dataclasses.replace(config, bus=dataclasses.replace(config.bus, kind="memory"))
+    memory = dataclasses.replace(config, processes="one", bus=dataclasses.replace(config.bus, kind="memory"))
     run_dir = RunDir(tmp_path / "memory").create()
     memory.save(run_dir.config)
     m = run_memory(memory, run_dir)

@@ -62,7 +62,7 @@ def test_beta_one_leaves_the_sub_network_loss_at_zero():
 def test_cdl_is_off_in_round_zero_and_the_sub_network_is_a_copy(toy):
     """With ``cdl_sub_init = "init"`` the sub-network stays the untrained copy through round 0
     (the default seeds it after round 0: tests/learn/test_cdl_readings.py)."""
-    cfg = RunConfig(algo="cdl", train=TrainConfig(batch_size=8, cdl_sub_init="init")).validate()
+    cfg = RunConfig(algo="cdl").with_overrides(batch_size=8, cdl_sub_init="init")
     learner = LocalLearner(cfg, toy(16, 32), image_size=32)
     b0 = {k: v.clone() for k, v in learner.backbone.state_dict().items()}
     s0 = {k: v.clone() for k, v in learner.sub_network.state_dict().items()}

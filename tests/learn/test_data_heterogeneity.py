@@ -15,6 +15,7 @@ import pytest
 from fedcdl.learn.data import DataError, open_dataset, synthesize
 from fedcdl.learn.data.inspect import heterogeneity_scores
 from fedcdl.learn.data.scenes import AXES, LIGHTS, WEATHERS, brightness
+from fedcdl.learn.data.synth import GENERATOR_VERSION
 
 FLEET = dict(silos=8, per_silo=48, image_size=32, test_size=64, val_fraction=0.25, seed=5)
 
@@ -41,7 +42,7 @@ def profiles(ds):
 def test_manifest_records_h_axes_and_every_silos_parameters(fleet, tmp_path):
     ds = fleet["all"]
     assert ds.manifest["heterogeneity"] == 1.0 and ds.manifest["parameters"]["axes"] == list(AXES)
-    assert not ds.iid and ds.manifest["parameters"]["generator_version"] == 2
+    assert not ds.iid and ds.manifest["parameters"]["generator_version"] == GENERATOR_VERSION == 3
     for silo, profile in enumerate(profiles(ds)):
         assert profile["silo"] == silo
         for key in ("calibration_offset", "calibration_gain", "camera_x_m", "camera_yaw_rad",

@@ -169,18 +169,17 @@ def test_run_flags_override_the_config_file_and_default_to_it(tmp_path):
 
     base = dataclasses.replace(RunConfig(), train=TrainConfig(memory_format="contiguous")).validate()
     base.save(tmp_path / "base.toml")
-    kept = run_settings(tmp_path / "base.toml", given_settings({"bus": "memory", "data": tmp_path}))
+    kept = run_settings(tmp_path / "base.toml", given_settings({"bus": "memory"}))
     assert (kept.train.precision, kept.train.memory_format) == ("fp32", "contiguous")
-    changed = run_settings(tmp_path / "base.toml", given_settings({"memory_format": "channels_last", "data": tmp_path,
-                                                                   "precision": "fp32"}))
+    changed = run_settings(tmp_path / "base.toml", given_settings({"memory_format": "channels_last", "precision": "fp32"}))
     assert changed.train.memory_format == "channels_last"
     with pytest.raises(ConfigError, match=r"\[train\] precision: 'fp16'"):
         run_settings(None, given_settings({"precision": "fp16"}))
     assert RunConfig().train.memory_format == "channels_last" and RunConfig().train.precision == "fp32"
-    result = fedcdl("run", "--precision", "fp16", "--bus", "memory", "--data", str(tmp_path), "--rounds", "1")
-    assert result.returncode == 2
-    assert "[train] precision: 'fp16' is not one of ['fp32', 'bf16']" in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    result = fedcdl("run", "--precision", "fp16", "--bus", "memory", "--rounds", "1", "--out", str(tmp_path / "run"))
+    assert result.returncode == 2  # a usage error: the option's choices refuse it, nothing created
+    assert "Invalid value for '--precision'" in result.stderr and "'fp16' is not one of" in result.stderr
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.slow  # ~40 s each; the bus is covered by test_zenoh_runs, the arithmetic by the memory runs above

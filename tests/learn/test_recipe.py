@@ -117,4 +117,5 @@ def test_run_flags_reach_the_run_config(tmp_path, gaia_tiny):
         ("reference", "default", "default", "same", 0.01)
     bad = CliRunner().invoke(app, ["run", "--bus", "memory", "--rounds", "1", "--data", str(gaia_tiny),
                                    "--out", str(tmp_path / "bad"), "--input-norm", "imagenet"])
-    assert bad.exit_code != 0 and "input_norm" in bad.output
+    assert bad.exit_code == 2 and "--input-norm" in bad.output and "'imagenet' is not one of" in bad.output
+    assert not (tmp_path / "bad").exists()  # refused before anything was created
