@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fedcdl.launch.tables import (VIEWS, Table, TableError, choose, load_table, markdown_sections,
-                                  statistics_note, table_rows)
+                                  statistics_note, table_rows, tuning_markdown)
 
 HEADLINE = "methods"  # the experiment file whose table heads the README (else the first published one)
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
@@ -75,7 +75,7 @@ def table_section(table: Table, root: Path, out: Path) -> list[str]:
     if table.tunes:
         entries, chosen = choose(table, scale, seeds, out)
         lines += [f"- code: {_commits([{'commits': c} for c in _tuning_commits(table, scale, seeds, out)])}", "",
-                  (Path(out) / f"{table.name}-{scale}.md").read_text().split("\n", 2)[2].rstrip(), ""]
+                  tuning_markdown(table, scale, seeds, out).split("\n", 2)[2].rstrip(), ""]
         return lines
     rows = table_rows(table, scale, seeds, out)
     lines += [f"- code: summaries made at {_commits(rows)}", "", statistics_note(table, seeds), ""]
@@ -166,13 +166,22 @@ def update_readme(readme: Path, block: str) -> bool:
 
 def write_results_doc(root: Path, out: Path | None = None) -> list[Path]:
     """docs/RESULTS.md and README.md's block of the repository at ``root``, from ``out``
-    (default ``root/results``); returns what it wrote."""
+    (default ``root/results``), with the results file of every published table it links to;
+    returns what it wrote."""
+    from fedcdl.launch.tables import write_table, write_tuning_table
     from fedcdl.runtime.storage import atomic_write_text
 
     root = Path(root)
     out = Path(out) if out is not None else root / "results"
     experiments = root / "experiments"
-    written = [atomic_write_text(root / "docs" / "RESULTS.md", results_markdown(experiments, out, root))]
+    written: list[Path] = []
+    for table in published_tables(experiments):
+        scale, seeds = table.published["scale"], list(table.published["seeds"])
+        if table.tunes:
+            written.append(write_tuning_table(table, scale, seeds, out))
+        else:
+            written += [p for p in write_table(table, scale, seeds, out, "png").values()]
+    written.append(atomic_write_text(root / "docs" / "RESULTS.md", results_markdown(experiments, out, root)))
     if (root / "README.md").exists() and update_readme(root / "README.md", headline_block(experiments, out)):
         written.append(root / "README.md")
     return written

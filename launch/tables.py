@@ -898,8 +898,14 @@ def validation_rmse(summary: dict[str, Any]) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def tuned_settings(row: Row, target: Row) -> dict[str, Any]:
-    """The settings a grid point sets that its target row does not have (its grid values)."""
+def tuned_settings(row: Row, target: Row, grid: list[Row] | None = None) -> dict[str, Any]:
+    """A grid point's grid values: the settings that vary among the points tuning the same row
+    (``grid``), so the description does not change once the choice is written into the target;
+    a lone point, the settings its target row does not have."""
+    varying = sorted({k for r in grid or () for k in r.settings
+                      if len({repr(p.settings.get(k)) for p in grid}) > 1})
+    if varying:
+        return {k: row.settings[k] for k in varying if k in row.settings}
     return {k: v for k, v in row.settings.items() if target.settings.get(k) != v}
 
 
@@ -921,7 +927,8 @@ def choose(table: Table, scale: str, seeds: list[int], out: Path) -> tuple[list[
             raise TableError(f"{table.path} row {row.name} tunes: {row.tunes!r} is not a row of {target.path}")
         values = [validation_rmse(s) for s in found.get(row.name, [])]
         mean, sd = mean_sd(values)
-        entries.append({"name": row.name, "tunes": row.tunes, "settings": tuned_settings(row, targets[row.tunes]),
+        grid = [r for r in table.rows if not r.is_baseline and r.tunes == row.tunes]
+        entries.append({"name": row.name, "tunes": row.tunes, "settings": tuned_settings(row, targets[row.tunes], grid),
                         "seeds": len(finite(values)), "val_rmse_mean": mean, "val_rmse_std": sd,
                         "test_rmse_mean": mean_sd([s.get("rmse") for s in found.get(row.name, [])])[0],
                         "chosen": False})
@@ -946,6 +953,11 @@ def write_tuning_table(table: Table, scale: str, seeds: list[int], out: Path) ->
     """``<out>/<tuning>-<scale>.md``: every grid point's validation score and the choice."""
     from fedcdl.runtime.storage import atomic_write_text
 
+    return atomic_write_text(out / f"{table.name}-{scale}.md", tuning_markdown(table, scale, seeds, out))
+
+
+def tuning_markdown(table: Table, scale: str, seeds: list[int], out: Path) -> str:
+    """The text of a tuning file's choice table, from the summaries under ``out``."""
     entries, chosen = choose(table, scale, seeds, out)
     lines = [f"# {table.title} — scale `{scale}`", "",
              f"Seeds {', '.join(map(str, seeds))}. Chosen by {TUNING_METRIC} (validation frames only; the test "
@@ -963,7 +975,7 @@ def write_tuning_table(table: Table, scale: str, seeds: list[int], out: Path) ->
     missing = sorted({e["tunes"] for e in entries} - set(chosen))
     if missing:
         lines += ["", f"Not chosen yet (a grid point lacks a seed): {', '.join(missing)}."]
-    return atomic_write_text(out / f"{table.name}-{scale}.md", "\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
 
 
 def write_back(target_path: Path, chosen: dict[str, dict[str, Any]]) -> list[str]:
