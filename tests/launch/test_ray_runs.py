@@ -20,16 +20,27 @@ from runs_support import ROUNDS, Launched, fedcdl, memory_twin, records, run_arg
 pytestmark = pytest.mark.process  # real fedcdl processes over real Zenoh, placed by real raylets
 
 
-def start_cluster(nodes: int, cpus_per_node: int = 4):
-    """A head node and ``nodes - 1`` workers, each its own raylet; the caller shuts it down."""
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": cpus_per_node, "include_dashboard": False})
+def start_cluster(nodes: int, workdir: Path, cpus_per_node: int = 4):
+    """A head node and ``nodes - 1`` workers, each its own raylet; the caller shuts it down.
+    The nodes' agents keep their node-local run directories under ``workdir``."""
+    import os
+
+    before = os.environ.get("FEDCDL_RAY_WORKDIR")
+    os.environ["FEDCDL_RAY_WORKDIR"] = str(workdir)  # the raylets, so their workers, inherit it
     try:
-        for _ in range(nodes - 1):
-            cluster.add_node(num_cpus=cpus_per_node)
-        cluster.wait_for_nodes()
-    except BaseException:
-        cluster.shutdown()
-        raise
+        cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": cpus_per_node, "include_dashboard": False})
+        try:
+            for _ in range(nodes - 1):
+                cluster.add_node(num_cpus=cpus_per_node)
+            cluster.wait_for_nodes()
+        except BaseException:
+            cluster.shutdown()
+            raise
+    finally:
+        if before is None:
+            del os.environ["FEDCDL_RAY_WORKDIR"]
+        else:
+            os.environ["FEDCDL_RAY_WORKDIR"] = before
     return cluster
 
 
@@ -51,7 +62,7 @@ def test_ray_run_spreads_the_silos_and_matches_the_in_memory_run(gaia_tiny, tmp_
     """11 silos of Gaia on 3 nodes: every node runs silos, the run directory is whole on the
     driver's side (each silo's records, log, backbone, checkpoint), and the backbones are the
     in-memory run's of the same seed."""
-    cluster = start_cluster(3)
+    cluster = start_cluster(3, tmp_path / "nodes")
     try:
         out = tmp_path / "ray"
         result = fedcdl(*ray_args(gaia_tiny, out, cluster.address), timeout=240)
@@ -70,6 +81,7 @@ def test_ray_run_spreads_the_silos_and_matches_the_in_memory_run(gaia_tiny, tmp_
             assert (out / "backbones" / f"silo-{i}.safetensors").exists()
             assert list((out / "checkpoints" / f"silo-{i}").glob("*.safetensors"))
         assert_no_process_left(out)
+        assert list((tmp_path / "nodes").iterdir()) == []  # every node's copy removed once its files came back
         m = memory_twin(out, tmp_path / "memory")
         assert z["backbone_hashes"] == m["backbone_hashes"]
         assert z["rmse"] == m["rmse"]
@@ -80,7 +92,7 @@ def test_ray_run_spreads_the_silos_and_matches_the_in_memory_run(gaia_tiny, tmp_
 def test_a_node_that_dies_takes_its_silos_and_the_run_goes_on_degraded(gaia_tiny, tmp_path):
     """A worker node removed mid-run (its raylet and everything on it gone): the run ends
     degraded, naming exactly that node's silos, and leaves no process behind."""
-    cluster = start_cluster(3)
+    cluster = start_cluster(3, tmp_path / "nodes")
     try:
         out = tmp_path / "ray"
         args = ray_args(gaia_tiny, out, cluster.address, "--deadline", "30")
@@ -115,7 +127,7 @@ def test_a_stopped_ray_run_leaves_no_process_and_resumes_on_the_cluster(gaia_tin
     """SIGTERM to the driver mid-run stops every process on every node and still brings the
     files back; `--resume --launcher ray` then finishes the run from the silos' checkpoints,
     on the weights of the uninterrupted in-memory run."""
-    cluster = start_cluster(2)
+    cluster = start_cluster(2, tmp_path / "nodes")
     try:
         out = tmp_path / "ray"
         args = ray_args(gaia_tiny, out, cluster.address, "--checkpoint-every", "1")
