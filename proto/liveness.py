@@ -33,16 +33,27 @@ def token_key(secret: bytes | None, run_id: str, role: str, ident: str) -> str:
 def silo_tokens(bus: Bus, run_id: str, secret: bytes | None = None) -> dict[str, str]:
     """Sender name -> token key, for the silos whose liveliness token is held; with the run's
     ``secret`` only signed tokens count, every other token is ignored."""
-    names = {}
+    return silo_token_view(bus, run_id, secret)[0]
+
+
+def silo_token_view(bus: Bus, run_id: str, secret: bytes | None = None) -> tuple[dict[str, str], set[str]]:
+    """(the signed tokens as :func:`silo_tokens` gives them, the silos whose only token fails
+    its signature): someone with another secret holds that silo's name (a run prepared twice),
+    and the silo itself is not up."""
+    names: dict[str, str] = {}
+    claimed: set[str] = set()
     for token in bus.alive(keys.alive_all(run_id)):
         parts = token.split("/")
         if secret is None:
             if len(parts) >= 2 and parts[-2] == "silo" and parts[-1].isdigit():
                 names[keys.silo_name(int(parts[-1]))] = token
-        elif len(parts) >= 3 and parts[-3] == "silo" and parts[-2].isdigit() and \
-                token == token_key(secret, run_id, "silo", parts[-2]):
-            names[keys.silo_name(int(parts[-2]))] = token
-    return names
+        elif len(parts) >= 3 and parts[-3] == "silo" and parts[-2].isdigit():
+            name = keys.silo_name(int(parts[-2]))
+            if token == token_key(secret, run_id, "silo", parts[-2]):
+                names[name] = token
+            else:
+                claimed.add(name)
+    return names, claimed - set(names)
 
 
 def alive_silos(bus: Bus, run_id: str, secret: bytes | None = None) -> set[str]:
@@ -84,7 +95,10 @@ class Liveness:
         self._declared: dict[str, int] = {}  # name -> its token's declarations heard, at the last look
 
     def __call__(self) -> set[str]:
-        tokens = silo_tokens(self.bus, self.run_id, self.secret)
+        tokens, forged = silo_token_view(self.bus, self.run_id, self.secret)
+        # a name held only under another secret counts as seen and gone: its owner is not up
+        # (an impostor's token earns no benefit of the doubt), and a real token later is a return
+        self.seen |= forged
         current = set(tokens) - set(self.out)
         # A token declared again since the last look came back even if we never saw it gone: a
         # link that broke and re-formed between two looks (what was sent meanwhile is lost, as

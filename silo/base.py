@@ -24,7 +24,7 @@ from fedcdl.proto import keys
 from fedcdl.proto.bus import Bus
 from fedcdl.proto.channel import Channel
 from fedcdl.proto.control import Roster, listen, send_status
-from fedcdl.proto.liveness import Liveness, token_key, unsigned_tokens
+from fedcdl.proto.liveness import Liveness, silo_token_view, token_key, unsigned_tokens
 from fedcdl.runtime.session import emulated_wan
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.learn import exchange
@@ -115,6 +115,7 @@ class SiloRole:
         self._closed_round = -1                # the coordinator's word: it has closed this round
         self.first_round = 0                   # the round this process starts at (a resume: later)
         self._closed = threading.Condition()
+        self._forged_peers: set[str] = set()   # peers whose name only another secret's process holds
 
     # -- lifecycle -------------------------------------------------------------------------
     def connect(self, bus: Bus) -> None:
@@ -159,6 +160,15 @@ class SiloRole:
             if roster is not None and self.name in roster.absent:
                 raise LeftOut(f"{self.name}: up after the join deadline; the roster names it absent")
             absent = roster.absent if roster is not None else frozenset()
+            if time.monotonic() - (end - timeout_s) >= WRONG_SECRET_AFTER_S:
+                # a peer whose name only another secret's process holds is not coming: not
+                # waited for (two impostor neighbours would otherwise wait for each other)
+                forged = silo_token_view(self.bus, run, self.secret)[1] & self.expected_peers()
+                if forged - absent - self._forged_peers:
+                    log.warning("%s: %s held only under another secret: not waiting for it", self.name,
+                                ", ".join(sorted(forged - absent - self._forged_peers)))
+                self._forged_peers |= forged
+                absent = absent | forged
             wanted = {token_key(self.secret, run, "coordinator", "0")}
             wanted |= {token_key(self.secret, run, "silo", str(keys.silo_id_of(s)))
                        for s in self.expected_peers() - absent}

@@ -254,3 +254,21 @@ def test_republish_sends_the_last_frames_of_each_key_oldest_first():
     assert sorted(inbox.messages(1)) == ["silo-1"] and sorted(inbox.messages(2)) == ["silo-1"]
     with pytest.raises(ValueError, match="frames"):
         sender.republish(frames=3)
+
+
+def test_a_name_held_only_under_another_secret_earns_no_benefit_of_the_doubt():
+    """silo-2's name is held by a process with another secret (the run prepared twice): silo-2
+    is not up, so it is not waited for (on a ring its neighbours would otherwise wait out every
+    deadline, or each other at start-up); the real silo-2's signed token later is a return."""
+    from fedcdl.proto.liveness import silo_token_view, token_key
+
+    hub = MemoryHub()
+    bus, impostor, real = hub.endpoint(), hub.endpoint(), hub.endpoint()
+    returns: list[set[str]] = []
+    liveness = Liveness(bus, RUN, 3, on_return=returns.append, clock=FakeClock(), secret=SECRET)
+    impostor.declare_alive(token_key(b"another secret of 32 bytes......", RUN, "silo", "2"))
+    assert silo_token_view(bus, RUN, SECRET) == ({}, {"silo-2"})
+    assert liveness() == {"silo-0", "silo-1"} and liveness.dead() == {"silo-2"}
+    real.declare_alive(token_key(SECRET, RUN, "silo", "2"))
+    assert "silo-2" in liveness() and returns == [{"silo-2"}]
+    assert silo_token_view(bus, RUN, SECRET)[1] == set()  # a signed token beside it: the name is its owner's
