@@ -107,6 +107,10 @@ def compare(args: argparse.Namespace, work: Path) -> int:
             results[launcher] = timings(out, launched)
             print(f"{launcher}: start-up {results[launcher]['startup_s']:.2f} s, mean round "
                   f"{results[launcher]['round_s']:.2f} s over {results[launcher]['rounds']} rounds", flush=True)
+            if launcher == "ray" and (out / "placement.json").exists():
+                steps = json.loads((out / "placement.json").read_text()).get("startup_s", {})
+                results["ray"]["startup_steps_s"] = steps  # where the launcher's own start-up went
+                print("ray: start-up steps " + ", ".join(f"{k} {v:.2f} s" for k, v in steps.items()), flush=True)
     finally:
         cluster.shutdown()
     same = json.loads((work / "local" / "summary.json").read_text())["backbone_hashes"] == \
