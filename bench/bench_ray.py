@@ -155,13 +155,14 @@ def scale(args: argparse.Namespace, work: Path) -> int:
         cluster.shutdown()
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     result = {"silos": args.silos, "nodes": args.nodes, "exit": code, "status": summary.get("status"),
+              "backbone_hashes": len(summary.get("backbone_hashes", {})),  # every silo's: the run directory whole
               "peak_total_pss_gb": round(peak["pss"] / GB, 2), "wall_s": round(wall_s, 1),
               "first_round_s": round(timings(out, launched)["startup_s"], 1) if silo_ends(out) else None}
     print(json.dumps(result))
     if code != 0:
         print(tail)
     print(f"ray {args.silos} silos on {args.nodes} nodes: peak PSS {result['peak_total_pss_gb']} GB, "
-          f"first round {result['first_round_s']} s")
+          f"first round {result['first_round_s']} s, {result['backbone_hashes']} backbone hashes in summary.json")
     return 0 if code == 0 else 1
 
 

@@ -52,7 +52,8 @@ STRATEGY = "SPREAD"          # Ray's placement strategy for the run's bundles
 CONNECT_TIMEOUT_S = 120.0   # joining the cluster (a dead address is retried by Ray for ever)
 PLACE_TIMEOUT_S = 120.0      # the placement group must be placed within this
 CALL_TIMEOUT_S = 60.0        # an agent that does not answer a call within this is lost (its node with it)
-COLLECT_TIMEOUT_S = 300.0    # the end: one node's files must come back within this
+COLLECT_TIMEOUT_S = 300.0    # the end: one node's archive must be packed within this
+COLLECT_CHUNK_BYTES = 16 << 20  # the archive comes back in pieces this size, one node at a time
 STREAM_CHUNK_BYTES = 4 << 20  # the most of one records file a poll sends
 NODE_LOST = "node lost"
 WORKDIR_ENV = "FEDCDL_RAY_WORKDIR"  # where agents put their node-local run directories (default: the temp dir)
@@ -62,20 +63,29 @@ KEPT_ON_DRIVER = ("config.toml", "secret", "resume.json", "records/failures.json
 def tar_bytes(root: Path, names: list[str] | None = None, skip: tuple[str, ...] = ()) -> bytes:
     """The files under ``root`` (or only ``names``, relative paths) as an uncompressed tar."""
     buffer = io.BytesIO()
-    with tarfile.open(fileobj=buffer, mode="w") as tar:
+    _tar_into(buffer, root, names, skip)
+    return buffer.getvalue()
+
+
+def _tar_into(fileobj: Any, root: Path, names: list[str] | None = None, skip: tuple[str, ...] = ()) -> None:
+    with tarfile.open(fileobj=fileobj, mode="w") as tar:
         paths = [root / n for n in names] if names is not None else sorted(p for p in root.rglob("*") if p.is_file())
         for path in paths:
             rel = path.relative_to(root).as_posix()
             if path.is_file() and not rel.startswith(skip) and rel not in skip:
                 tar.add(path, arcname=rel, recursive=False)
-    return buffer.getvalue()
 
 
 def untar_bytes(data: bytes, root: Path) -> list[str]:
     """Unpack a tar made by :func:`tar_bytes` under ``root``: plain files only, no absolute
     paths and no ``..`` (the 'data' filter); each file written whole, then renamed into place."""
+    return untar_file(io.BytesIO(data), root)
+
+
+def untar_file(fileobj: Any, root: Path) -> list[str]:
+    """:func:`untar_bytes` from an open file."""
     written = []
-    with tarfile.open(fileobj=io.BytesIO(data), mode="r") as tar:
+    with tarfile.open(fileobj=fileobj, mode="r") as tar:
         for member in tar.getmembers():
             member = tarfile.data_filter(member, str(root))
             if not member.isfile():
@@ -235,8 +245,27 @@ class NodeAgent:
         less what the driver keeps itself, as one tar."""
         return tar_bytes(self.root, skip=KEPT_ON_DRIVER + ("dataset/",))
 
+    @property
+    def _archive(self) -> Path:
+        return self.root.with_name(self.root.name + ".collect.tar")
+
+    def pack(self) -> int:
+        """:meth:`collect`'s tar written to a file beside the node's run directory (a node's
+        files can be far larger than one object should be: 200 CDL silos' checkpoints are
+        3 GB); returns its size, for :meth:`chunk` to send in pieces."""
+        with open(self._archive, "wb") as handle:
+            _tar_into(handle, self.root, skip=KEPT_ON_DRIVER + ("dataset/",))
+        return self._archive.stat().st_size
+
+    def chunk(self, offset: int, size: int) -> bytes:
+        """``size`` bytes of the packed archive from ``offset``."""
+        with open(self._archive, "rb") as handle:
+            handle.seek(offset)
+            return handle.read(size)
+
     def cleanup(self) -> None:
         shutil.rmtree(self.root, ignore_errors=True)
+        self._archive.unlink(missing_ok=True)
 
 
 @dataclasses.dataclass
@@ -579,6 +608,24 @@ def _complete_rows(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in text[:end + 1].splitlines() if line.strip()]
 
 
+def _fetch_archive(node: Node, size: int, root: Path) -> list[str]:
+    """A node's packed archive brought over piece by piece (each piece bounded by the call
+    timeout) into a temporary file on the driver, then unpacked under ``root``."""
+    import ray
+
+    with tempfile.TemporaryFile() as local:
+        for offset in range(0, size, COLLECT_CHUNK_BYTES):
+            ref = node.agent.chunk.remote(offset, COLLECT_CHUNK_BYTES)
+            ready, _ = ray.wait([ref], timeout=CALL_TIMEOUT_S)
+            if not ready:
+                raise TimeoutError(f"no answer in {CALL_TIMEOUT_S:.0f} s at byte {offset:,} of {size:,}")
+            local.write(ray.get(ref))
+        if local.tell() != size:
+            raise OSError(f"archive of {size:,} bytes arrived as {local.tell():,}")
+        local.seek(0)
+        return untar_file(local, root)
+
+
 def _wind_up(run_dir: RunDir, nodes: list[Node], group: Any) -> None:
     """Stop every process on every node still there, bring each node's files back, remove the
     node-local copies, the agents and the reservation. Bounded; a node that fails here is
@@ -588,13 +635,13 @@ def _wind_up(run_dir: RunDir, nodes: list[Node], group: Any) -> None:
     live = [n for n in nodes if not n.lost]
     with contextlib.suppress(Exception):
         ray.wait([n.agent.stop.remote() for n in live], num_returns=len(live), timeout=CALL_TIMEOUT_S)
-    refs = {n.agent.collect.remote(): n for n in live}
-    ready, _ = ray.wait(list(refs), num_returns=len(refs), timeout=COLLECT_TIMEOUT_S) if refs else ([], [])
-    for ref, node in refs.items():
+    sizes = {n.agent.pack.remote(): n for n in live}  # every node packs at once, on its own disk
+    ready, _ = ray.wait(list(sizes), num_returns=len(sizes), timeout=COLLECT_TIMEOUT_S) if sizes else ([], [])
+    for ref, node in sizes.items():  # then one node at a time, in pieces: no object larger than a piece
         try:
             if ref not in ready:
-                raise TimeoutError(f"no files in {COLLECT_TIMEOUT_S:.0f} s")
-            untar_bytes(ray.get(ref), run_dir.root)
+                raise TimeoutError(f"its archive not packed in {COLLECT_TIMEOUT_S:.0f} s")
+            _fetch_archive(node, ray.get(ref), run_dir.root)
         except Exception as err:  # noqa: BLE001 - one node's files must not cost the others'
             print(f"node {node.node_id[:8]}: its files did not come back ({type(err).__name__}: {err}); "
                   "the streamed records are kept", file=sys.stderr)

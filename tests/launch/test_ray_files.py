@@ -48,8 +48,16 @@ def test_a_node_without_the_dataset_gets_it_and_sends_back_only_what_its_process
     back = tmp_path / "back"
     names = untar_bytes(agent.collect(), back)
     assert sorted(names) == ["logs/silo-0.log", "records/silo-0.jsonl"]
+    # the same archive packed on the node's disk and sent in pieces: what the driver fetches
+    (agent.root / "checkpoints").mkdir()
+    (agent.root / "checkpoints" / "big.safetensors").write_bytes(bytes(range(256)) * 300)
+    size = agent.pack()
+    pieces = b"".join(agent.chunk(offset, 1000) for offset in range(0, size, 1000))
+    assert len(pieces) == size and sorted(untar_bytes(pieces, tmp_path / "pieces")) == \
+        ["checkpoints/big.safetensors", "logs/silo-0.log", "records/silo-0.jsonl"]
+    assert (tmp_path / "pieces" / "checkpoints" / "big.safetensors").read_bytes() == bytes(range(256)) * 300
     agent.cleanup()
-    assert not agent.root.exists()
+    assert not agent.root.exists() and list((tmp_path / "node").iterdir()) == []  # the archive too
 
 
 def test_a_resumed_node_streams_only_what_the_driver_lacks(tmp_path, monkeypatch):
