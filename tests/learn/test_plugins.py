@@ -1,5 +1,5 @@
-"""A method from another installed package: a tiny plug-in distribution is built and installed
-(pip, into a folder of this test) with a ``fedcdl.methods`` entry point; a fresh ``fedcdl``
+"""A method from another installed package: a tiny plug-in distribution is built into a wheel and
+installed (into a folder of this test) with a ``fedcdl.methods`` entry point; a fresh ``fedcdl``
 process with that folder on its path lists it in ``run --help``, takes its flag and runs it over
 the memory bus. No file of the tree is edited; without the entry-point lookup the method is
 unknown and the run is refused."""
@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -47,8 +48,8 @@ PLUGIN = textwrap.dedent('''
 
 @pytest.fixture(scope="module")
 def plugin_path(tmp_path_factory) -> Path:
-    """The plug-in built from its source tree and installed by pip into a folder (its own
-    dist-info with the entry point), as any package would be."""
+    """The plug-in built from its source tree into a wheel and installed into a folder (its
+    own dist-info with the entry point), as any package would be."""
     source = tmp_path_factory.mktemp("plugin-src")
     (source / "fedcdl_scaled").mkdir()
     (source / "fedcdl_scaled" / "__init__.py").write_text(PLUGIN)
@@ -68,10 +69,16 @@ def plugin_path(tmp_path_factory) -> Path:
         packages = ["fedcdl_scaled"]
     '''))
     target = tmp_path_factory.mktemp("plugin-site")
-    done = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                           "--no-index", "--target", str(target), str(source)],
-                          capture_output=True, text=True, timeout=180)
+    # built into a wheel by setuptools' own build backend (what pip runs), then installed as pip
+    # installs a pure-Python wheel: unpacked into the target folder (no pip needed: .ci/run's
+    # venv has none)
+    wheels = tmp_path_factory.mktemp("plugin-wheel")
+    done = subprocess.run([sys.executable, "-c", f"from setuptools import build_meta; "
+                           f"print(build_meta.build_wheel({str(wheels)!r}))"],
+                          cwd=source, capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stdout + done.stderr
+    with zipfile.ZipFile(wheels / done.stdout.strip().splitlines()[-1]) as wheel:
+        wheel.extractall(target)
     assert list(target.glob("fedcdl_scaled-0.1.dist-info/entry_points.txt"))
     return target
 
