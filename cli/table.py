@@ -25,6 +25,8 @@ def table(
     tune: bool = typer.Option(False, "--tune", help="a tuning file: choose each tuned row's grid point on validation "
                               "frames and write it into the file it tunes [default: off]"),
     plot_format: str = typer.Option("png", help="png | svg | pdf"),
+    jobs: int = typer.Option(1, min=1, help="table processes sharing out the rows (one row a process at a time): "
+                             "the file's rows run this many at once, e.g. one per core [default: 1]"),
 ) -> None:
     """Run every row of an experiment file (finished rows are kept) and write <out>/<table>-<scale>.md/.csv/.png."""
     import dataclasses
@@ -85,24 +87,93 @@ def table(
                                     status=f"RMSE {summary.get('rmse') or float('nan'):.4f}  {wall_s:.0f} s")
                     progress.stop_task(current["task"])
                 current["task"] = None
+                progress.console.print(f"  {run.row.name} s{run.seed}: run here, RMSE "
+                                       f"{summary.get('rmse') or float('nan'):.4f} in {wall_s:.0f} s")
             progress.advance(overall)
 
         def on_busy(run, holder):
             progress.console.print(f"  [yellow]{run.row.name} s{run.seed}: being run by {holder}, left to it[/]")
             progress.advance(overall)
 
+        workers: list = []
         try:
+            if jobs > 1:
+                workers = _start_workers(spec, file, scale, seeds, out, data, data_iid, only, jobs - 1)
             with progress:
                 run_table(spec, scale, seed_list, out, default_cache_dir(), data, data_iid,
                           on_start=on_start, on_round=on_round, on_done=on_done, on_busy=on_busy)
+            failed = _wait_workers(workers)
         except (TableError, ValueError, RuntimeError, FileNotFoundError) as err:
+            _stop_workers(workers)
             write_table(full, scale, seed_list, out, plot_format)
             raise fail(str(err), 1) from None
+        except BaseException:
+            _stop_workers(workers)
+            raise
+        if failed:
+            write_table(full, scale, seed_list, out, plot_format)
+            raise fail("table worker(s) failed: " + "; ".join(failed), 1)
     try:
         written = _write_all(full, file, scale, seed_list, out, plot_format, report_only, tune)
     except TableError as err:
         raise fail(str(err)) from None
     console.print("wrote " + ", ".join(str(p) for p in written))
+
+
+def _start_workers(spec, file: Path, scale: str, seeds: str, out: Path, data: Optional[Path],
+                   data_iid: Optional[Path], only: str, count: int) -> list:
+    """``count`` more ``fedcdl table`` processes on the same rows (they share them out through
+    the rows' lock files), after every row's dataset is built here once (two processes must not
+    build one cache at the same time). Each one's output goes to a log beside the rows."""
+    import subprocess
+    import sys
+
+    from fedcdl.launch.data import default_cache_dir
+    from fedcdl.launch.tables import ensure_dataset
+
+    for row in spec.rows:
+        if not row.is_baseline:
+            ensure_dataset(spec, row, scale, default_cache_dir(), data, data_iid)
+    folder = out / spec.name / scale
+    folder.mkdir(parents=True, exist_ok=True)
+    command = [sys.executable, "-m", "fedcdl", "table", str(file), "--scale", scale, "--seeds", seeds, "--out", str(out)]
+    command += (["--only", only] if only else []) + (["--data", str(data)] if data else []) + \
+        (["--data-iid", str(data_iid)] if data_iid else [])
+    workers = []
+    for k in range(count):
+        log_path = folder / f".worker-{k + 1}.log"
+        with open(log_path, "wb") as log_file:
+            proc = subprocess.Popen(command, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        workers.append((proc, log_path))
+        console.print(f"  [dim]worker {k + 1}: pid {proc.pid}, output in {log_path}[/]")
+    return workers
+
+
+def _wait_workers(workers: list) -> list[str]:
+    """Wait for the workers (each ends once no row is left to take: its own rows are bounded
+    runs); returns what each failed one said."""
+    failed = []
+    for proc, log_path in workers:
+        if proc.poll() is None:
+            console.print(f"  [dim]waiting for worker pid {proc.pid} to finish its row ({log_path})[/]")
+        if proc.wait() != 0:
+            failed.append(f"pid {proc.pid} exited {proc.returncode} (see {log_path})")
+    return failed
+
+
+def _stop_workers(workers: list) -> None:
+    """Stop the workers this process started (by PID), bounded."""
+    import subprocess
+
+    for proc, _ in workers:
+        if proc.poll() is None:
+            proc.terminate()
+    for proc, _ in workers:
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def _write_all(table, file: Path, scale: str, seeds: list[int], out: Path, plot_format: str, report_only: bool,

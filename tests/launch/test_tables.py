@@ -319,3 +319,32 @@ def test_learning_curves_sit_on_one_step_axis_and_panel_by_scheme(tmp_path):
     assert series["dronet-h0-u1"]["steps"] == [11, 110] and series["dronet-h1-u5"]["steps"] == [55, 550]
     assert series["dronet-h1-u5"]["values"].shape == (3, 2)
     assert series["dronet-h1-u5"]["final"] == pytest.approx(0.21)  # whole-test-set RMSE, curve on a subset
+
+
+def test_jobs_share_out_the_rows_and_give_the_one_process_result(tmp_path):
+    """`fedcdl table --jobs 2`: a second table process takes rows the first is not running;
+    every row runs once, in one of the two, and the results are the one-process run's."""
+    import os
+    import subprocess
+    import sys
+
+    path = _write(tmp_path / "mini.toml", MINI)
+    env = {**os.environ, "FEDCDL_CACHE": str(tmp_path / "cache"), "COLUMNS": "200"}
+    outputs = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        done = subprocess.run([sys.executable, "-m", "fedcdl", "table", str(path), "--scale", "smoke", "--seeds", "0",
+                               "--out", str(out), "--jobs", str(jobs)], capture_output=True, text=True, env=env,
+                              timeout=600)
+        assert done.returncode == 0, done.stdout + done.stderr
+        outputs[jobs] = done.stdout
+    rows = ("cll-dronet", "sfl-star", "dfl-cdl")
+    worker_log = (tmp_path / "jobs2" / "mini" / "smoke" / ".worker-1.log").read_text()
+    ran_here = {r for r in rows if f"{r} s0: run here" in outputs[2]}
+    ran_there = {r for r in rows if f"{r} s0: run here" in worker_log}
+    assert ran_here | ran_there == set(rows) and not ran_here & ran_there, (outputs[2], worker_log)
+    assert ran_there, "the worker ran no row"
+    for row in rows:
+        one = json.loads((tmp_path / "jobs1" / "mini" / "smoke" / f"{row}-s0" / "summary.json").read_text())
+        two = json.loads((tmp_path / "jobs2" / "mini" / "smoke" / f"{row}-s0" / "summary.json").read_text())
+        assert one["backbone_hashes"] == two["backbone_hashes"] and one["rmse"] == two["rmse"], row
