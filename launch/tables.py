@@ -313,8 +313,9 @@ def execute_run(config: RunConfig, run_dir: Path, progress: Callable[[int, Any],
 
 def code_commit() -> str | None:
     """The commit of the code that runs (``+dirty`` with uncommitted changes to the code: the
-    tables and experiment files a campaign rewrites as it goes are its output and input, not
-    code); None outside a git checkout (an installed wheel)."""
+    tables and experiment files a campaign rewrites as it goes, and the README block and
+    docs/RESULTS.md its reports regenerate, are its output and input, not code); None outside
+    a git checkout (an installed wheel)."""
     import subprocess
 
     root = Path(__file__).resolve().parents[1]
@@ -322,7 +323,8 @@ def code_commit() -> str | None:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
         dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", ".",
-                                ":(exclude)results", ":(exclude)experiments"],
+                                ":(exclude)results", ":(exclude)experiments", ":(exclude)README.md",
+                                ":(exclude)docs/RESULTS.md"],
                                capture_output=True, text=True, timeout=10, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
