@@ -958,6 +958,13 @@ def write_tuning_table(table: Table, scale: str, seeds: list[int], out: Path) ->
     return atomic_write_text(out / f"{table.name}-{scale}.md", tuning_markdown(table, scale, seeds, out))
 
 
+def _shown_path(path: Path) -> str:
+    """An experiment file as a command in a results file names it: relative to the repository
+    (``experiments/NAME.toml``) when it lives in one, so no machine's folder is written down."""
+    path = Path(path)
+    return f"experiments/{path.name}" if path.parent.name == "experiments" else str(path)
+
+
 def tuning_markdown(table: Table, scale: str, seeds: list[int], out: Path) -> str:
     """The text of a tuning file's choice table, from the summaries under ``out``."""
     entries, chosen = choose(table, scale, seeds, out)
@@ -965,7 +972,7 @@ def tuning_markdown(table: Table, scale: str, seeds: list[int], out: Path) -> st
              f"Seeds {', '.join(map(str, seeds))}. Chosen by {TUNING_METRIC} (validation frames only; the test "
              f"columns are never read by the choice): the lowest mean over seeds among the grid points with every "
              f"seed. Tunes {table.tunes}; the chosen values are written into its rows by "
-             f"`fedcdl table {table.path} --tune`.", ""]
+             f"`fedcdl table {_shown_path(table.path)} --tune`.", ""]
     if table.note:
         lines += [table.note, ""]
     lines += ["| tuned row | grid point | seeds | validation RMSE (mean ± sd) | chosen | test RMSE, for the record |",

@@ -214,6 +214,7 @@ def test_tuning_chooses_on_validation_frames_and_writes_the_choice_back(repo):
     md = (repo / "results" / "tuning-smoke.md").read_text()
     assert "| better | cdl_lambda = 8.0 | 2 | 0.2500 ± 0.0000 | **chosen** |" in md
     assert "validation frames only" in md
+    assert "`fedcdl table experiments/tuning.toml --tune`" in md and str(repo) not in md  # no machine's folder
     # once written back, a second --tune changes nothing
     again = CliRunner().invoke(app, ["table", str(tuning_path), "--report-only", "--tune",
                                      "--out", str(repo / "results")])
