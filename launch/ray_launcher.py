@@ -240,19 +240,15 @@ class NodeAgent:
         if self.children is not None:
             self.children.stop_all()
 
-    def collect(self) -> bytes:
-        """Everything this node's processes wrote (records, logs, backbones, checkpoints, plots),
-        less what the driver keeps itself, as one tar."""
-        return tar_bytes(self.root, skip=KEPT_ON_DRIVER + ("dataset/",))
-
     @property
     def _archive(self) -> Path:
         return self.root.with_name(self.root.name + ".collect.tar")
 
     def pack(self) -> int:
-        """:meth:`collect`'s tar written to a file beside the node's run directory (a node's
-        files can be far larger than one object should be: 200 CDL silos' checkpoints are
-        3 GB); returns its size, for :meth:`chunk` to send in pieces."""
+        """Everything this node's processes wrote (records, logs, backbones, checkpoints, plots),
+        less what the driver keeps itself, as one tar in a file beside the node's run directory
+        (a node's files can be far larger than one object should be: 200 CDL silos' checkpoints
+        are 3 GB); returns its size, for :meth:`chunk` to send in pieces."""
         with open(self._archive, "wb") as handle:
             _tar_into(handle, self.root, skip=KEPT_ON_DRIVER + ("dataset/",))
         return self._archive.stat().st_size

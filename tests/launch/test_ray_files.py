@@ -45,10 +45,10 @@ def test_a_node_without_the_dataset_gets_it_and_sends_back_only_what_its_process
     (agent.root / "logs" / "silo-0.log").write_text("trained\n")
     assert agent.poll()["appends"] == {"records/silo-0.jsonl": (0, b'{"round": 0}\n')}
     assert agent.poll()["appends"] == {}  # streamed once
-    back = tmp_path / "back"
-    names = untar_bytes(agent.collect(), back)
+    # packed on the node's disk and sent in pieces, as the driver fetches it
+    size = agent.pack()
+    names = untar_bytes(b"".join(agent.chunk(offset, 100) for offset in range(0, size, 100)), tmp_path / "back")
     assert sorted(names) == ["logs/silo-0.log", "records/silo-0.jsonl"]
-    # the same archive packed on the node's disk and sent in pieces: what the driver fetches
     (agent.root / "checkpoints").mkdir()
     (agent.root / "checkpoints" / "big.safetensors").write_bytes(bytes(range(256)) * 300)
     size = agent.pack()
