@@ -197,5 +197,6 @@ def _write_all(table, file: Path, scale: str, seeds: list[int], out: Path, plot_
     console.print(Path(written[-1] if table.tunes else paths["md"]).read_text())
     root = repository_root(file)
     if report_only and root is not None and out.resolve() == (root / "results").resolve():
-        written += write_results_doc(root, out)
+        published = table.published.get("scale") == scale and list(table.published.get("seeds", [])) == seeds
+        written += write_results_doc(root, out, frozenset({table.name}) if published else frozenset())
     return written

@@ -164,10 +164,11 @@ def update_readme(readme: Path, block: str) -> bool:
     return True
 
 
-def write_results_doc(root: Path, out: Path | None = None) -> list[Path]:
+def write_results_doc(root: Path, out: Path | None = None, written_already: frozenset[str] = frozenset()) -> list[Path]:
     """docs/RESULTS.md and README.md's block of the repository at ``root``, from ``out``
-    (default ``root/results``), with the results file of every published table it links to;
-    returns what it wrote."""
+    (default ``root/results``), with the results file of every published table it links to
+    (but the tables named in ``written_already``, whose files the caller just wrote); returns
+    what it wrote."""
     from fedcdl.launch.tables import write_table, write_tuning_table
     from fedcdl.runtime.storage import atomic_write_text
 
@@ -176,6 +177,8 @@ def write_results_doc(root: Path, out: Path | None = None) -> list[Path]:
     experiments = root / "experiments"
     written: list[Path] = []
     for table in published_tables(experiments):
+        if table.name in written_already:
+            continue
         scale, seeds = table.published["scale"], list(table.published["seeds"])
         if table.tunes:
             written.append(write_tuning_table(table, scale, seeds, out))
