@@ -15,26 +15,33 @@ methods = [  # name, method label, scheme, settings
      {"mode": "dfl", "algo": "cdl", "cdl_on": "projection", "cdl_divergence": "softmax"}),
     ("cdl-expert", "CDL, local-expert sub-network", "DFL ring", {"mode": "dfl", "algo": "cdl", "cdl_sub": "expert"}),
     ("cdl-snapshot", "CDL, pre-mix snapshot sub-network", "DFL ring", {"mode": "dfl", "algo": "cdl", "cdl_sub": "snapshot"}),
-    ("moon-dfl", "MOON", "DFL ring", {"mode": "dfl", "algo": "moon"}),
-    ("tracking", "Gradient tracking (DSGT)", "DFL ring", {"mode": "dfl", "algo": "tracking"}),
+    ("cdl-tuned", "CDL (Eq. 10, eval targets, lambda 2)", "DFL ring",
+     {"mode": "dfl", "algo": "cdl", "cdl_lambda": 2.0, "cdl_weight": "one", "cdl_target_mode": "eval"}),
+    ("moon-dfl", "MOON", "DFL ring", {"mode": "dfl", "algo": "moon", "moon_mu": 0.1}),
+    ("tracking", "Gradient tracking (DSGT)", "DFL ring", {"mode": "dfl", "algo": "tracking", "optimizer": "sgd", "lr": 0.03}),
     ("fedavg", "FedAvg", "SFL", {"mode": "sfl", "algo": "plain"}),
-    ("fedprox", "FedProx", "SFL", {"mode": "sfl", "algo": "fedprox"}),
-    ("moon-sfl", "MOON", "SFL", {"mode": "sfl", "algo": "moon"}),
-    ("scaffold", "SCAFFOLD", "SFL", {"mode": "sfl", "algo": "scaffold"}),
-]
+    ("fedprox", "FedProx", "SFL", {"mode": "sfl", "algo": "fedprox", "fedprox_mu": 0.01}),
+    ("moon-sfl", "MOON", "SFL", {"mode": "sfl", "algo": "moon", "moon_mu": 0.1}),
+    ("scaffold", "SCAFFOLD", "SFL", {"mode": "sfl", "algo": "scaffold", "optimizer": "sgd", "lr": 0.03}),
+    ("fedbn", "FedBN", "SFL", {"mode": "sfl", "algo": "fedbn"}),
+    ("ditto", "Ditto", "SFL", {"mode": "sfl", "algo": "ditto"}),
+    ("fedadam", "FedAdam", "SFL", {"mode": "sfl", "algo": "fedadam"}),
+]  # the tuned values of experiments/tuning.toml (results/tuning-small.md) where it chose one
 out = ['''# Issue 15: CDL's readings and the field's methods against client drift, on the heterogeneity
 # dial. Every method at H in {0, 1} (0: frames dealt IID; 1: the strongest preset) and u in {1, 5}
-# local steps, Gaia, 3 seeds; the table shows RMSE / MAE mean +- std over seeds, the per-silo
+# local steps on the same compute (100 steps a silo at `small`), Gaia, 5 seeds, every row against
+# DroNet at the same H and u; the table shows RMSE / MAE mean +- std over seeds, the per-silo
 # spread and bytes on the wire per round. Written by experiments/make_noniid_methods.py: edit the
 # methods there, not the rows here.
 #
 #   fedcdl table experiments/noniid_methods.toml --scale smoke
-#   fedcdl table experiments/noniid_methods.toml --scale small --seeds 0,1,2
+#   fedcdl table experiments/noniid_methods.toml --scale small --seeds 0,1,2,3,4
 
 [table]
 name = "noniid_methods"
 title = "Non-IID methods on the heterogeneity dial (Gaia)"
-published = { scale = "small", seeds = [0, 1, 2] }
+margin = 0.005          # the equivalence margin of every verdict, RMSE
+published = { scale = "small", seeds = [0, 1, 2, 3, 4] }
 algo = "plain"
 topology = "gaia"
 overlay = "ring"
@@ -46,13 +53,14 @@ rounds = 6
 batch_size = 8
 eval_every = 3
 
-[scale.small]          # the issue's scale: one core a run, u = 1: ~1 min (DroNet) to ~2.5 (CDL); u = 5: ~4.5 to ~8
+[scale.small]          # the campaign on a shared 2-core machine: 32 px, 120 frames a silo, 100 steps a silo
 data_preset = "small"
-image_size = 64
+image_size = 32
+per_silo = 120
+test_size = 550
 rounds = 100
-batch_size = 32
-eval_every = 10
-deadline_s = 300.0
+batch_size = 8
+eval_every = 20
 
 [scale.paper]
 data_preset = "gaia"
@@ -81,5 +89,5 @@ scheme = "{scheme}, H = {h:g}, u = {u}"
 heterogeneity = {h}
 local_steps = {u}
 {body}
-''')
+{"small = { rounds = 20, eval_every = 10 }" + chr(10) if u == 5 else ""}{"" if name == "dronet" else f'compare = "dronet-h{h:g}-u{u}"' + chr(10)}''')
 (Path(__file__).resolve().parent / "noniid_methods.toml").write_text("".join(out))

@@ -68,10 +68,13 @@ def test_table2_has_the_papers_rows_and_buses():
     runs = {name: table.base(row) for name, row in rows.items() if not row.is_baseline}
     assert {c.model for c in runs.values() if c.mode == "cll"} == {"inception_v3", "mobilenet_v2", "vgg16", "dronet"}
     sfl = {(c.algo, c.train.codec) for c in runs.values() if c.mode == "sfl"}
-    assert sfl == {("plain", "raw"), ("fedprox", "raw"), ("plain", "stc"), ("cdl", "raw")}
+    assert sfl == {("plain", "raw"), ("fedprox", "raw"), ("plain", "stc"), ("cdl", "raw"), ("fedbn", "raw"),
+                   ("ditto", "raw")}
     dfl = {(c.algo, c.model, c.overlay) for c in runs.values() if c.mode == "dfl"}
     assert dfl == {("plain", "dronet", "matcha"), ("plain", "dronet", "mbst"), ("plain", "fadnet", "ring"),
-                   ("cdl", "dronet", "ring")}
+                   ("cdl", "dronet", "ring"), ("plain", "dronet", "ring")}
+    assert all(table.baseline_of(row).name == "dfl-dronet" for name, row in rows.items()
+               if not row.is_baseline and name != "dfl-dronet")
     assert runs["sfl-fedavg"].bus.kind == "zenoh" and runs["dfl-cdl"].bus.kind == "zenoh"
     assert settings_of(runs["sfl-fedprox"]).mu == pytest.approx(0.01)
     smoke = {name: table.scale(row, "smoke") for name, row in rows.items()}
@@ -285,7 +288,7 @@ def test_rows_that_differ_only_in_heterogeneity_form_one_dial_series(tmp_path):
             "fedavg": {0.0: [0.15], 1.0: [0.2, 0.21]}}
     found = {}
     for row in table.rows:
-        if row.is_baseline or row.settings.get("local_steps") != 5:
+        if row.is_baseline or row.settings.get("local_steps") != 5 or row.name.split("-")[0] not in rmse:
             continue
         values = rmse[row.name.split("-")[0]].get(row.heterogeneity, [])
         found[row.name] = [{"rmse": v, "rmse_curve": [[0, v]], "per_silo_rmse": [v]} for v in values]
