@@ -29,10 +29,23 @@ def scores(predictions: np.ndarray, labels: np.ndarray) -> Scores:
     return Scores(float(np.sqrt(np.mean(err**2))), float(np.mean(np.abs(err))), int(err.size))
 
 
+EVAL_PIXELS = 32 * 200 * 200  # one evaluation batch holds as many pixels as a training batch at 200 px
+EVAL_BATCH_MAX = 1024
+
+
+def eval_batch_size(images: np.ndarray) -> int:
+    """Frames an evaluation batch takes: a training batch's worth of pixels (32 frames at 200 px,
+    312 at 64 px). A process that keeps freed memory stays at its largest batch's activations,
+    and at 256 frames of 200 px that was 0.6 GB more per evaluating process, for no speed."""
+    pixels = int(np.prod(images.shape[1:])) if getattr(images, "ndim", 0) > 1 else 1
+    return max(1, min(EVAL_BATCH_MAX, EVAL_PIXELS // max(1, pixels)))
+
+
 @torch.no_grad()
-def predict(model: nn.Module, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
+def predict(model: nn.Module, images: np.ndarray, batch_size: int | None = None) -> np.ndarray:
     """Steering for every image, in eval mode (BN running statistics, no dropout), fp32,
-    batches in the model's memory format."""
+    batches in the model's memory format (of :func:`eval_batch_size` frames unless given)."""
+    batch_size = batch_size or eval_batch_size(images)
     layout = memory_format_of(model)  # precision hook
     was_training = model.training
     model.eval()
@@ -46,7 +59,7 @@ def predict(model: nn.Module, images: np.ndarray, batch_size: int = 256) -> np.n
     return out
 
 
-def evaluate(model: nn.Module, split, batch_size: int = 256) -> Scores:
+def evaluate(model: nn.Module, split, batch_size: int | None = None) -> Scores:
     return scores(predict(model, split.images, batch_size), split.labels)
 
 
