@@ -9,6 +9,7 @@ own, outside the repository, made once with
     /work/flower-venv/bin/pip install "torch==2.13.0"              # the CPU wheel first: a bare torch pulls CUDA
     /work/flower-venv/bin/pip install "flwr[simulation]==1.42.0"   # Ray comes with it
     /work/flower-venv/bin/pip install tomli-w opencv-python-headless   # what learn.learner / learn.data import
+    /work/flower-venv/bin/pip install --no-deps -e .                    # fedcdl itself, for its model, step and data
 
 The Flower side imports fedcdl's model, step and data (learn.learner, learn.data, learn.evaluate,
 runtime.settings: none of them touches Zenoh, proto/ or the coordinator), so both frameworks run
@@ -282,14 +283,21 @@ def fedcdl_env() -> dict:
 
 
 def run_fedcdl(data: str, rounds: int, out: Path, timeout_s: float, extra: list[str] | None = None) -> dict:
+    """One fedcdl run; leading ``KEY=VALUE`` words of ``extra`` (upper-case keys) go to its environment."""
     from bench_overhead import round_ends_ns, silo_records
 
     if out.exists():
         shutil.rmtree(out)
     cmd = [sys.executable, "-m", "fedcdl", "run", "--mode", "sfl", "--algo", "plain", "--bus", "zenoh",
            "--topology", "gaia", "--rounds", str(rounds), "--batch-size", "32", "--local-steps", "1",
-           "--eval-every", str(rounds), "--data", data, "--out", str(out)] + list(extra or [])
-    watched = watch(cmd, fedcdl_env(), out.parent / "bench_flower.fedcdl.log", timeout_s)
+           "--eval-every", str(rounds), "--data", data, "--out", str(out)]
+    env = fedcdl_env()
+    words = list(extra or [])
+    while words and "=" in words[0] and words[0].split("=", 1)[0].isupper():
+        key, value = words.pop(0).split("=", 1)
+        env[key] = value
+    cmd += words
+    watched = watch(cmd, env, out.parent / f"bench_flower.{out.name}.log", timeout_s)
     if watched["exit"] != 0:
         raise RuntimeError(f"fedcdl run failed (exit {watched['exit']}), see {watched['log']}")
     rows = silo_records(out)
@@ -308,8 +316,12 @@ def run_flower(python: str, data: str, rounds: int, seed: int, out_dir: Path, ti
     result_path = out_dir / "bench_flower.flower-side.json"
     result_path.unlink(missing_ok=True)
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(BENCH), str(ROOT)])
+    env["PYTHONPATH"] = str(BENCH)  # not the source tree: its fedcdl/ is the bare name, the roles come installed
     env.pop("VIRTUAL_ENV", None)
+    probe = subprocess.run([python, "-c", "import fedcdl.learn.learner"], env=env, capture_output=True, text=True)
+    if probe.returncode != 0:
+        raise RuntimeError(f"{python} cannot import fedcdl.learn.learner: install fedcdl into it with "
+                           f"`{Path(python).parent / 'pip'} install --no-deps -e {ROOT}` (this file's docstring)")
     env["RAY_DEDUP_LOGS"] = "0"
     cmd = [python, str(Path(__file__).resolve()), "--flower-side", str(result_path), "--data", data,
            "--rounds", str(rounds), "--seed", str(seed), "--flower-allocator", allocator]
@@ -377,6 +389,9 @@ def main() -> int:
     parser.add_argument("--fedcdl-extra", default="",
                         help="extra arguments for fedcdl run, space separated (e.g. '--set max_concurrent_compute=2'); "
                              "the default measures fedcdl's defaults")
+    parser.add_argument("--variant", action="append", default=[], metavar="NAME=ARGS",
+                        help="another fedcdl run in the same sitting, right after the default one (e.g. "
+                             "'cap2=--set max_concurrent_compute=2'); its round and memory against Flower's are printed too")
     parser.add_argument("--flower-allocator", choices=ALLOCATORS, default="system",
                         help="Flower's workers with the system allocator's defaults (Flower's own) or with "
                              "fedcdl's kept freed memory (runtime/allocator.py), to see what that setting is worth there")
@@ -416,6 +431,12 @@ def main() -> int:
     print("fedcdl ...", flush=True)
     f = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run", args.timeout,
                    args.fedcdl_extra.split())
+    variants = {}
+    for spec in args.variant:
+        name, _, extra = spec.partition("=")
+        print(f"fedcdl, variant {name} ...", flush=True)
+        variants[name] = (extra, run_fedcdl(args.data, args.rounds, args.out_dir / f"bench_flower-fedcdl-{name}", args.timeout,
+                                            extra.split()))
     loads["after_fedcdl"] = load_average()
     print("Flower ...", flush=True)
     w = run_flower(args.flower_python, args.data, args.rounds, args.seed, args.out_dir, args.timeout,
@@ -441,6 +462,13 @@ def main() -> int:
     fed = framework_summary(f, ideals_s["kept"], args.first, ideals_s)
     flo = framework_summary(w, ideals_s[args.flower_allocator], args.first, ideals_s)
     ratio = fed["round_ms_mean"] / flo["round_ms_mean"]
+    memory = fed["peak_pss_gb"] / flo["peak_pss_gb"]
+    var = {name: {**framework_summary(v, ideals_s["kept"], args.first, ideals_s), "extra": extra}
+           for name, (extra, v) in variants.items()}
+    for v in var.values():
+        v["round_ratio_fedcdl_over_flower"] = round(v["round_ms_mean"] / flo["round_ms_mean"], 3)
+        v["memory_ratio_fedcdl_over_flower"] = round(v["peak_pss_gb"] / flo["peak_pss_gb"], 3)
+        v["round_vs_default"] = round(v["round_ms_mean"] / fed["round_ms_mean"], 3)
     stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor())
@@ -457,7 +485,9 @@ def main() -> int:
                    "client_means_ms": {k: None if v is None else round(v * 1e3, 1)
                                        for k, v in w["client_means_s"].items()}},
         "round_ratio_fedcdl_over_flower": round(ratio, 3),
+        "memory_ratio_fedcdl_over_flower": round(memory, 3), "variants": var,
         "targets": {"round_ratio_max": 0.90, "round_ratio_met": ratio <= 0.90,
+                    "memory_ratio_max": 1.00, "memory_ratio_met": memory <= 1.00,
                     # the issue's measure: both against the same ideal (so: the shorter round)
                     "overhead_below_flower": fed["overhead_vs_ideal_kept"] < flo["overhead_vs_ideal_kept"],
                     # each against the ideal with its own allocator: the framework work around the step
@@ -487,9 +517,13 @@ def main() -> int:
     print(f"  fedcdl silo means per round: " + ", ".join(f"{k} {v} ms" for k, v in result["fedcdl"]["silo_parts_ms"].items()))
     print(f"  Flower client means (its rounds 2..R = fedcdl rounds 1..R-1): " + ", ".join(f"{k} {v} ms" for k, v in
                                                             result["flower"]["client_means_ms"].items()))
+    for name, v in var.items():
+        print(f"  variant {name} ({v['extra']}): round {v['round_ms_mean']:.1f} ms (p50 {v['round_ms_p50']:.1f}), "
+              f"{v['round_vs_default']:.3f}x the default's, {v['round_ratio_fedcdl_over_flower']:.2f}x Flower's; peak PSS "
+              f"{v['peak_pss_gb']:.2f} GB, {v['memory_ratio_fedcdl_over_flower']:.2f}x Flower's; final RMSE {v['final_rmse']:.4f}")
     print(f"  results: {path}")
     print(f"round fedcdl {fed['round_ms_mean']:.0f} ms flower {flo['round_ms_mean']:.0f} ms ratio {ratio:.2f}x "
-          f"(target <= 0.90x); overhead vs the kept ideal fedcdl {fed['overhead_vs_ideal_kept']:.2f}x flower "
+          f"(target <= 0.90x); memory fedcdl/flower {memory:.2f}x (target <= 1.00x); overhead vs the kept ideal fedcdl {fed['overhead_vs_ideal_kept']:.2f}x flower "
           f"{flo['overhead_vs_ideal_kept']:.2f}x, vs its own allocator's fedcdl {fed['overhead_vs_ideal']:.2f}x "
           f"flower {flo['overhead_vs_ideal']:.2f}x")
     return 0
