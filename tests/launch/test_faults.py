@@ -153,13 +153,16 @@ def test_a_silo_killed_during_start_up_is_absent_and_the_run_finishes(triangle, 
     """The issue's stall: a silo SIGKILLed right after launch, before it joins. Its peers no
     longer sit in start-up for 10 minutes: the run finishes with it absent."""
     gml, data = triangle
-    out = tmp_path / "run"
-    with _launched(_plain_triangle(gml, data, out, 3, "--deadline", "30", "--set", "bus.join_deadline_s=600")) \
-            as launcher:
-        wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
-        os.kill(json.loads((out / "pids.json").read_text())["silo-2"], signal.SIGKILL)
-        output, _ = launcher.communicate(timeout=240)
-    summary = json.loads((out / "summary.json").read_text())
+    for attempt in range(3):  # the kill races the fork server: a forked silo can join within ~0.1 s
+        out = tmp_path / f"run-{attempt}"
+        with _launched(_plain_triangle(gml, data, out, 3, "--deadline", "30", "--set", "bus.join_deadline_s=600")) \
+                as launcher:
+            wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
+            os.kill(json.loads((out / "pids.json").read_text())["silo-2"], signal.SIGKILL)
+            output, _ = launcher.communicate(timeout=240)
+        summary = json.loads((out / "summary.json").read_text())
+        if summary["absent"]:  # killed before it joined: the case under test
+            break
     assert launcher.returncode == 1 and "silo-2" in output, output
     assert summary["absent"] == [2] and summary["processes"]["silo-2"] == "killed (signal 9)"
     assert summary["status"] == "degraded" and summary["rounds_completed"] == {"0": 3, "1": 3}
