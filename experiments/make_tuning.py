@@ -14,11 +14,13 @@ from fedcdl.launch.tables import load_table
 GRIDS = {  # row of methods.toml -> the settings each grid point sets (one key varied, or a pair)
     "dronet": [{"lr": v} for v in (3e-4, 1e-3, 3e-3)],
     "fedprox": [{"fedprox_mu": v} for v in (0.001, 0.01, 0.1)],
-    "moon-dfl": [{"moon_mu": v} for v in (0.1, 1.0, 5.0)],
+    "moon-dfl": [{"moon_mu": v} for v in (0.01, 0.03, 0.1, 1.0, 5.0)],  # 0.1 was the lowest first: it won
     "cdl": [{"cdl_lambda": v} for v in (0.5, 2.0, 8.0)],
     "scaffold": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)],
     "tracking": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)],
-}
+    "fedadam": [{"method.fedadam.server_lr": v} for v in (0.001, 0.01, 0.1)],
+}  # FedAvg and FedBN have no setting of their own; Ditto's lambda acts on the personal models, which
+#    the fleet model's validation score (the criterion) does not see, so it keeps its default
 here = Path(__file__).parent
 methods = load_table(here / "methods.toml")
 rows = {r.name: r for r in methods.rows}
@@ -41,7 +43,7 @@ tunes = "experiments/methods.toml"
 for name, points in GRIDS.items():
     base = rows[name]
     for point in points:
-        label = "-".join(f"{k}{v}" for k, v in point.items() if k != "optimizer")
+        label = "-".join(f"{k.rsplit('.', 1)[-1]}{v}" for k, v in point.items() if k != "optimizer")
         settings = {**base.settings, **point}
         entry = {"name": f"{name}-{label}", "method": base.method, "scheme": base.scheme, "tunes": name,
                  "heterogeneity": base.heterogeneity, **settings}
