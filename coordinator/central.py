@@ -55,17 +55,18 @@ class CentralLearner:
     def after_round(self, round_k: int) -> None:
         pass
 
-    def save_own_test_scores(self, run_dir: Any, own_test_splits: list[Any]) -> None:
+    def save_own_test_scores(self, run_dir: Any, own_test_splits: list[Any], val_splits: list[Any] | None = None) -> None:
         """The per-silo view of centralized learning: its one model (and sub-network) is every
         silo's own model, scored on each silo's own test frames (records/own-test-<i>.json)."""
         from fedcdl.runtime.storage import atomic_write_json
-        from fedcdl.learn.evaluate import own_test_scores
+        from fedcdl.learn.evaluate import own_scores
 
         models = self.learner.objective.own_models(self.learner)
+        vals = val_splits or []
         for silo, split in enumerate(own_test_splits):
             if split is not None and len(split.labels):
-                atomic_write_json(run_dir.own_test_scores(silo), {"silo": silo, "frames": int(len(split.labels)),
-                                                                  "models": own_test_scores(models, split)})
+                atomic_write_json(run_dir.own_test_scores(silo),
+                                  own_scores(silo, models, split, vals[silo] if silo < len(vals) else None))
 
     def finish(self, rounds: int) -> None:
         pass

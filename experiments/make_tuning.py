@@ -19,8 +19,9 @@ GRIDS = {  # row of methods.toml -> the settings each grid point sets (one key v
     "scaffold": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)],
     "tracking": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)],
     "fedadam": [{"method.fedadam.server_lr": v} for v in (0.001, 0.01, 0.1)],
-}  # FedAvg and FedBN have no setting of their own; Ditto's lambda acts on the personal models, which
-#    the fleet model's validation score (the criterion) does not see, so it keeps its default
+    "ditto": [{"method.ditto.lam": v} for v in (0.01, 0.1, 1.0)],
+}  # FedAvg and FedBN have no setting of their own
+CRITERIA = {"ditto": "own"}  # Ditto's lambda acts on the personal models: scored by each silo's own model
 here = Path(__file__).parent
 methods = load_table(here / "methods.toml")
 rows = {r.name: r for r in methods.rows}
@@ -28,7 +29,8 @@ text = Path(here / "methods.toml").read_text()
 scales = text[text.index("[scale.smoke]"):text.index("[[row]]")]
 out = ['''# The tuning grid of experiments/methods.toml: for each method a small grid of its own
 # hyperparameters, at that file's settings (Gaia, H = 1, u = 5), chosen on validation frames only
-# (the fleet model on each silo's validation frames, mean over silos), never on test frames.
+# (the fleet model on each silo's validation frames, mean over silos; for a personalised method,
+# criterion = "own", each silo's own model on its own validation frames), never on test frames.
 # Written by experiments/make_tuning.py: edit the grids there.
 #
 #   fedcdl table experiments/tuning.toml --scale small --seeds 0,1
@@ -46,6 +48,7 @@ for name, points in GRIDS.items():
         label = "-".join(f"{k.rsplit('.', 1)[-1]}{v}" for k, v in point.items() if k != "optimizer")
         settings = {**base.settings, **point}
         entry = {"name": f"{name}-{label}", "method": base.method, "scheme": base.scheme, "tunes": name,
+                 **({"criterion": CRITERIA[name]} if name in CRITERIA else {}),
                  "heterogeneity": base.heterogeneity, **settings}
         out.append("[[row]]\n" + tomli_w.dumps({k: v for k, v in entry.items() if v is not None}))
 Path(here / "tuning.toml").write_text("\n".join(out))

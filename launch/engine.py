@@ -56,10 +56,12 @@ def build_roles(config: RunConfig, dataset: Any, silo_record: Callable[[int, Any
     overlay = build_run_overlay(config, exchanged_float_count(model, config.algo))
     silos = []
     own_tests = own_test_splits_of(dataset, config.silos)
+    vals = val_splits_of(dataset, config.silos)
     for i in range(config.silos):
         on_record = None if silo_record is None else (lambda rec, i=i: silo_record(i, rec))
         silo = silo_role(config.mode)(config, i, dataset.train(i), image_size, secret, overlay, on_record=on_record)
         silo.own_test = own_tests[i] if i < len(own_tests) else None
+        silo.own_val = vals[i] if i < len(vals) else None
         silo.connect(open_bus(bus, "silo", silo.silo_id, hub=hub))
         silos.append(silo)
     coordinator = coordinator_role(config.mode)(
@@ -120,7 +122,7 @@ def run_cll(config: RunConfig, run_dir: RunDir, progress: Progress | None = None
         central = CentralLearner(config, dataset, val_splits, on_record=lambda rec: coord_writer.write(rec.as_row()),
                                  on_step_row=silo_writer.write, own_test_splits=own_tests)
         drive([], central, config.rounds, progress=progress)
-    central.save_own_test_scores(run_dir, own_tests)
+    central.save_own_test_scores(run_dir, own_tests, val_splits)
     state = central.global_state
     write_run_facts(run_dir, config, central.learner.backbone, dataset, time.perf_counter() - started,
                     {"0": state_hash(state)}, state)

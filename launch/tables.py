@@ -55,7 +55,7 @@ DATA_VARIANTS = ("noniid", "iid")
 BASELINES = ("random", "constant")
 DATA_KEYS = {"data_preset": str, "image_size": int, "per_silo": int, "test_size": int}
 ROW_KEYS = {"name", "method", "scheme", "data", "heterogeneity", "baseline", "paper_params", "reported", "compare",
-            "tunes"}
+            "tunes", "criterion"}
 TABLE_KEYS = {"name", "title", "note", "margin", "compare", "published", "tunes"}
 MARGIN_DEFAULT = 0.005  # RMSE: the equivalence margin of a file that states none
 SETTING_ALIASES = {"mu": "fedprox_mu", "bus": "bus.kind"}
@@ -112,6 +112,7 @@ class Row:
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)  # per scale: data keys and settings
     compare: str | None = None  # the row this one is compared with (None: the table's; "": none)
     tunes: str = ""             # a tuning file's row: the row of the tuned file it is a grid point of
+    criterion: str = "fleet"    # a grid point's validation score: "fleet" (the fleet model) or "own" (each silo's own)
 
     @property
     def is_baseline(self) -> bool:
@@ -194,6 +195,8 @@ def load_table(path: str | Path) -> Table:
             if row.data == "iid" and h != 0:
                 raise TableError(f"{where} heterogeneity: data = \"iid\" is heterogeneity 0, got {h!r}")
             row = dataclasses.replace(row, heterogeneity=float(h))
+        if row.criterion not in TUNING_CRITERIA:
+            raise TableError(f"{where} criterion: {row.criterion!r} is not one of {list(TUNING_CRITERIA)}")
         if row.baseline and row.baseline not in BASELINES:
             raise TableError(f"{where} baseline: {row.baseline!r} is not one of {list(BASELINES)}")
         rows.append(row)
@@ -889,13 +892,21 @@ def parse_seeds(text: str) -> list[int]:
 
 # --------------------------------------------------------------------------- tuning
 
-TUNING_METRIC = "fleet model on each silo's validation frames, RMSE, mean over silos"
-"""What a tuning file chooses by: validation frames only, never a test frame."""
+TUNING_CRITERIA = {  # a grid point's criterion -> what it reads (validation frames only, never test)
+    "fleet": "the fleet model on each silo's validation frames, RMSE, mean over silos",
+    "own": "each silo's own final model on its own validation frames, RMSE, mean over silos",
+}
+TUNING_METRIC = TUNING_CRITERIA["fleet"]
 
 
-def validation_rmse(summary: dict[str, Any]) -> float | None:
-    """The tuning criterion of one run (TUNING_METRIC): the mean over silos of the fleet model's
-    RMSE on each silo's validation frames, from its last evaluation."""
+def validation_rmse(summary: dict[str, Any], criterion: str = "fleet") -> float | None:
+    """The tuning score of one run (TUNING_CRITERIA): ``fleet``, the mean over silos of the fleet
+    model's RMSE on each silo's validation frames from its last evaluation; ``own``, the mean of
+    each silo's own final model on its own validation frames (a personalised method's model,
+    which the fleet model's score never sees)."""
+    if criterion == "own":
+        value = ((summary.get("views") or {}).get("own_val") or {}).get("rmse")
+        return float(value) if isinstance(value, (int, float)) and np.isfinite(value) else None
     values = finite(summary.get("per_silo_rmse") or [])
     return float(np.mean(values)) if values else None
 
@@ -927,11 +938,12 @@ def choose(table: Table, scale: str, seeds: list[int], out: Path) -> tuple[list[
             continue
         if row.tunes not in targets:
             raise TableError(f"{table.path} row {row.name} tunes: {row.tunes!r} is not a row of {target.path}")
-        values = [validation_rmse(s) for s in found.get(row.name, [])]
+        values = [validation_rmse(s, row.criterion) for s in found.get(row.name, [])]
         mean, sd = mean_sd(values)
         grid = [r for r in table.rows if not r.is_baseline and r.tunes == row.tunes]
         entries.append({"name": row.name, "tunes": row.tunes, "settings": tuned_settings(row, targets[row.tunes], grid),
                         "seeds": len(finite(values)), "val_rmse_mean": mean, "val_rmse_std": sd,
+                        "criterion": row.criterion,
                         "test_rmse_mean": mean_sd([s.get("rmse") for s in found.get(row.name, [])])[0],
                         "chosen": False})
     chosen: dict[str, dict] = {}
@@ -969,7 +981,10 @@ def tuning_markdown(table: Table, scale: str, seeds: list[int], out: Path) -> st
     """The text of a tuning file's choice table, from the summaries under ``out``."""
     entries, chosen = choose(table, scale, seeds, out)
     lines = [f"# {table.title} — scale `{scale}`", "",
-             f"Seeds {', '.join(map(str, seeds))}. Chosen by {TUNING_METRIC} (validation frames only; the test "
+             f"Seeds {', '.join(map(str, seeds))}. Chosen by {TUNING_METRIC}"
+             + ("".join(f", or where a row says so, {TUNING_CRITERIA[c]} ({c})" for c in
+                        sorted({r.criterion for r in table.rows} - {"fleet"})))
+             + f" (validation frames only; the test "
              f"columns are never read by the choice): the lowest mean over seeds among the grid points with every "
              f"seed. Tunes {table.tunes}; the chosen values are written into its rows by "
              f"`fedcdl table {_shown_path(table.path)} --tune`.", ""]
@@ -979,6 +994,7 @@ def tuning_markdown(table: Table, scale: str, seeds: list[int], out: Path) -> st
               "|---|---|---:|---:|---|---:|"]
     for e in entries:
         point = ", ".join(f"{k} = {v!r}" for k, v in sorted(e["settings"].items())) or "(the row's own settings)"
+        point += " (own model)" if e["criterion"] == "own" else ""
         lines.append(f"| {e['tunes']} | {point} | {e['seeds']} | {_pm(e['val_rmse_mean'], e['val_rmse_std'], e['seeds'])}"
                      f" | {'**chosen**' if e['chosen'] else ''} | {_num(e['test_rmse_mean'], 4)} |")
     missing = sorted({e["tunes"] for e in entries} - set(chosen))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -66,6 +67,15 @@ def evaluate(model: nn.Module, split, batch_size: int | None = None) -> Scores:
 def own_test_scores(models: Mapping[str, nn.Module], split) -> dict[str, dict[str, float]]:
     """Each of a silo's final models (name -> module) on the silo's own test frames."""
     return {name: evaluate(model, split).as_dict() for name, model in models.items() if model is not None}
+
+
+def own_scores(silo: int, models: Mapping[str, nn.Module], test, val=None) -> dict[str, Any]:
+    """records/own-test-<i>.json: a silo's final models on its own test frames and, under "val",
+    on its own validation frames (what tuning a personalised method may read; tables show test)."""
+    out: dict[str, Any] = {"silo": silo, "frames": int(len(test.labels)), "models": own_test_scores(models, test)}
+    if val is not None and len(val.labels):
+        out["val"] = {"frames": int(len(val.labels)), "models": own_test_scores(models, val)}
+    return out
 
 
 def random_baseline(train_labels: np.ndarray, test_labels: np.ndarray, seed: int = 0) -> Scores:

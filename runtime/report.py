@@ -227,6 +227,7 @@ VIEW_NAMES = {
     "fleet_own": "fleet model on own test",            # the global model on each silo's own test frames
     "own_own": "own model on own test",                # each silo's own final model on its own test frames
     "sub_own": "own sub-network on own test",          # CDL: each silo's sub-network on its own test frames
+    "own_val": "own model on own validation",          # each silo's own final model on its validation frames (tuning)
 }
 """The evaluation views every summary carries (``summary["views"][key]["name"]`` is the name)."""
 
@@ -281,6 +282,11 @@ def evaluation_views(summary: dict[str, Any], fleet_own: dict[str, Any],
             views[key] = silo_view(VIEW_NAMES[key], [(per.get(i) or {}).get("rmse") for i in range(silos)],
                                    [(per.get(i) or {}).get("mae") for i in range(silos)])
             views[key]["frames"] = {str(i): facts.get("frames") for i, facts in sorted(own.items())}
+    per = {i: (facts.get("val") or {}).get("models", {}).get("model") for i, facts in own.items()}
+    if any(v for v in per.values()):
+        views["own_val"] = silo_view(VIEW_NAMES["own_val"], [(per.get(i) or {}).get("rmse") for i in range(silos)],
+                                     [(per.get(i) or {}).get("mae") for i in range(silos)])
+        views["own_val"]["frames"] = {str(i): (facts.get("val") or {}).get("frames") for i, facts in sorted(own.items())}
     return views
 
 

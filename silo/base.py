@@ -105,6 +105,7 @@ class SiloRole:
         self.checkpoints = checkpoints  # folder of this silo's checkpoints; None: never checkpoint
         self.learner = LocalLearner(config, train_split, image_size, silo_id)
         self.own_test: SplitLike | None = None  # this silo's own test frames (the per-silo view); None: none
+        self.own_val: SplitLike | None = None   # its own validation frames: the tuning criterion of personal models
         self.extra_specs = exchange.extra_specs(config.algo, self.learner.backbone)  # beside the backbone
         self.robustness = robustness_of(config)
         self.compute_slots: Any = None  # runtime.slots.ComputeSlots when the run caps concurrent compute
@@ -356,11 +357,10 @@ class SiloRole:
         touches no weight, BN statistic, optimiser or RNG state, so it changes no training."""
         if self.own_test is None or len(self.own_test.labels) == 0:
             return None
-        from fedcdl.learn.evaluate import own_test_scores
+        from fedcdl.learn.evaluate import own_scores
 
         models = self.learner.objective.own_models(self.learner)
-        return {"silo": self.silo_id, "frames": int(len(self.own_test.labels)),
-                "models": own_test_scores(models, self.own_test)}
+        return own_scores(self.silo_id, models, self.own_test, self.own_val)
 
     def save_own_test_scores(self, path: str | Path) -> Path | None:
         """Write :meth:`score_own_test` to ``path`` (records/own-test-<i>.json); None: nothing to score."""

@@ -84,6 +84,7 @@ def _start(run_dir: Path, silo_id: int, resume: bool, overlay: object = None):
     role = silo_role(config.mode)(config, silo_id, dataset.train(silo_id), dataset.image_size, secret, overlay,
                                   checkpoints=layout.checkpoints(f"silo-{silo_id}"))
     role.own_test = dataset.own_test(silo_id)  # scored once after the last round (the per-silo view)
+    role.own_val = dataset.val(silo_id)
     if config.max_concurrent_compute:
         from fedcdl.runtime.slots import ComputeSlots
 

@@ -130,3 +130,18 @@ def test_personalised_methods_are_scored_by_their_own_model(tmp_path, algo):
     _, summary = _run(tmp_path, algo, mode="sfl", algo=algo, rounds=2)
     own, fleet = summary["views"]["own_own"], summary["views"]["fleet_own"]
     assert own["silos"] == 3 and own["per_silo_rmse"] != pytest.approx(fleet["per_silo_rmse"], rel=1e-5)
+
+
+def test_each_silo_scores_its_own_model_on_its_validation_frames_for_tuning(tmp_path):
+    """The tuning criterion of a personalised method (criterion = "own"): each silo's own final
+    model on its own validation frames, beside (never instead of) the fleet model's score."""
+    from fedcdl.launch.tables import validation_rmse
+
+    _, summary = _run(tmp_path, "val", mode="dfl", algo="plain", overlay="isolated", rounds=8)
+    val, own = summary["views"]["own_val"], summary["views"]["own_own"]
+    assert val["name"] == VIEW_NAMES["own_val"] == "own model on own validation" and val["silos"] == 3
+    assert val["frames"] == {"0": 32, "1": 32, "2": 32}  # the validation frames, not the 16 test frames
+    assert val["per_silo_rmse"] != own["per_silo_rmse"]
+    assert validation_rmse(summary, "own") == pytest.approx(val["rmse"])
+    assert validation_rmse(summary, "fleet") == pytest.approx(float(np.mean(summary["per_silo_rmse"])))
+    assert validation_rmse(summary, "own") < validation_rmse(summary, "fleet")  # alone, each fits its constant
