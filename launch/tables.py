@@ -1030,7 +1030,9 @@ def write_back(target_path: Path, chosen: dict[str, dict[str, Any]]) -> list[str
         for key, value in sorted(settings.items()):
             text = tomli_w.dumps({key: value}).strip()
             start, end = row_block(name)
-            at = next((k for k in range(start + 1, end) if re.match(rf"\s*{re.escape(key)}\s*=", lines[k])), None)
+            spelled = text.split("=", 1)[0].strip()  # the key as TOML writes it ("a.b.c" quoted)
+            at = next((k for k in range(start + 1, end)
+                       if re.match(rf"\s*(?:{re.escape(key)}|{re.escape(spelled)})\s*=", lines[k])), None)
             if at is None:
                 lines.insert(end, text)
             elif lines[at].strip() != text:

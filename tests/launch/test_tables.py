@@ -351,3 +351,18 @@ def test_jobs_share_out_the_rows_and_give_the_one_process_result(tmp_path):
         one = json.loads((tmp_path / "jobs1" / "mini" / "smoke" / f"{row}-s0" / "summary.json").read_text())
         two = json.loads((tmp_path / "jobs2" / "mini" / "smoke" / f"{row}-s0" / "summary.json").read_text())
         assert one["backbone_hashes"] == two["backbone_hashes"] and one["rmse"] == two["rmse"], row
+
+
+def test_a_tuned_method_setting_is_written_back_once(tmp_path):
+    """A method's own setting is a quoted dotted key ("method.fedadam.server_lr"): a second
+    --tune finds the line it wrote and changes nothing (it once appended a duplicate key)."""
+    from fedcdl.launch.tables import write_back
+
+    path = _write(tmp_path / "t.toml", '[table]\nname = "t"\n\n[scale.smoke]\nrounds = 1\n\n'
+                                       '[[row]]\nname = "fedadam"\nmethod = "FedAdam"\nmode = "sfl"\nalgo = "fedadam"\n')
+    chosen = {"fedadam": {"method.fedadam.server_lr": 0.01}}
+    assert write_back(path, chosen) == ['fedadam: "method.fedadam.server_lr" = 0.01']
+    assert write_back(path, chosen) == []
+    assert write_back(path, {"fedadam": {"method.fedadam.server_lr": 0.1}}) == ['fedadam: "method.fedadam.server_lr" = 0.1']
+    assert path.read_text().count("server_lr") == 1
+    assert load_table(path).rows[0].settings["method.fedadam.server_lr"] == 0.1
