@@ -17,15 +17,15 @@ methods = [  # name, method label, scheme, settings
     ("cdl-snapshot", "CDL, pre-mix snapshot sub-network", "DFL ring", {"mode": "dfl", "algo": "cdl", "cdl_sub": "snapshot"}),
     ("cdl-tuned", "CDL (Eq. 10, eval targets, lambda 2)", "DFL ring",
      {"mode": "dfl", "algo": "cdl", "cdl_lambda": 2.0, "cdl_weight": "one", "cdl_target_mode": "eval"}),
-    ("moon-dfl", "MOON", "DFL ring", {"mode": "dfl", "algo": "moon", "moon_mu": 0.1}),
+    ("moon-dfl", "MOON", "DFL ring", {"mode": "dfl", "algo": "moon", "moon_mu": 0.03}),
     ("tracking", "Gradient tracking (DSGT)", "DFL ring", {"mode": "dfl", "algo": "tracking", "optimizer": "sgd", "lr": 0.03}),
     ("fedavg", "FedAvg", "SFL", {"mode": "sfl", "algo": "plain"}),
     ("fedprox", "FedProx", "SFL", {"mode": "sfl", "algo": "fedprox", "fedprox_mu": 0.01}),
-    ("moon-sfl", "MOON", "SFL", {"mode": "sfl", "algo": "moon", "moon_mu": 0.1}),
+    ("moon-sfl", "MOON", "SFL", {"mode": "sfl", "algo": "moon", "moon_mu": 0.03}),
     ("scaffold", "SCAFFOLD", "SFL", {"mode": "sfl", "algo": "scaffold", "optimizer": "sgd", "lr": 0.03}),
     ("fedbn", "FedBN", "SFL", {"mode": "sfl", "algo": "fedbn"}),
-    ("ditto", "Ditto", "SFL", {"mode": "sfl", "algo": "ditto"}),
-    ("fedadam", "FedAdam", "SFL", {"mode": "sfl", "algo": "fedadam"}),
+    ("ditto", "Ditto", "SFL", {"mode": "sfl", "algo": "ditto", "method.ditto.lam": 0.01}),
+    ("fedadam", "FedAdam", "SFL", {"mode": "sfl", "algo": "fedadam", "method.fedadam.server_lr": 0.01}),
 ]  # the tuned values of experiments/tuning.toml (results/tuning-small.md) where it chose one
 out = ['''# Issue 15: CDL's readings and the field's methods against client drift, on the heterogeneity
 # dial. Every method at H in {0, 1} (0: frames dealt IID; 1: the strongest preset) and u in {1, 5}
@@ -80,7 +80,7 @@ baseline = "constant"
 for h in (0.0, 1.0):
     for u in (1, 5):
         for name, label, scheme, settings in methods:
-            body = "\n".join(f"{k} = {v!r}".replace("'", '"') for k, v in settings.items())
+            body = "\n".join((f'"{k}"' if "." in k else k) + f" = {v!r}".replace("'", '"') for k, v in settings.items())
             out.append(f'''
 [[row]]
 name = "{name}-h{h:g}-u{u}"
