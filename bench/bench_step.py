@@ -12,7 +12,8 @@ in turn, one step each, so a busy machine slows them alike; the table shows the 
 speedups against fp32 contiguous (the layout fedcdl used before channels_last became the
 default), from wall time and from the thread's CPU time (steadier on a shared machine). ``--compile`` adds torch.compile variants (fp32 and bf16, channels_last); their
 first step, which compiles, is reported on its own. The last line is
-``step speedup channels_last X.XXx bf16 Y.YYx`` for DroNet (bf16 = bf16 + channels_last),
+``step speedup channels_last X.XXx bf16 Y.YYx [compile Z.ZZx]`` for DroNet (bf16 = bf16 + channels_last;
+compile = ``[train] compile`` against the default fp32 channels_last step, wall),
 or for the first model measured when DroNet is not among them.
 
 ``--allocators R`` adds the C allocator's share: R pairs of fresh processes, alternating, each
@@ -60,7 +61,6 @@ class Variant:
 
 def build_variants(model: str, args: argparse.Namespace, specs) -> list[Variant]:
     import numpy as np
-    import torch
 
     from fedcdl.runtime.settings import RunConfig, TrainConfig
     from fedcdl.learn.learner import ArraySplit, LocalLearner
@@ -74,10 +74,9 @@ def build_variants(model: str, args: argparse.Namespace, specs) -> list[Variant]
                      train=TrainConfig(batch_size=args.batch_size))
     variants = []
     for label, precision, memory_format, compiled in specs:
-        config = replace(base, train=replace(base.train, precision=precision, memory_format=memory_format)).validate()
+        config = replace(base, train=replace(base.train, precision=precision, memory_format=memory_format,
+                                             compile=compiled)).validate()  # [train] compile, as a run sets it
         learner = LocalLearner(config, split, size, silo_id=0)
-        if compiled:
-            learner.backbone = torch.compile(learner.backbone)
         variants.append(Variant(label, learner))
     return variants
 
@@ -223,13 +222,16 @@ def main() -> None:
         if headline is None or model == "dronet":
             by_label = {v.label: statistics.median(v.wall_s) for v in variants}
             bf16 = by_label.get("bf16 channels_last")
-            headline = (model, base / by_label["fp32 channels_last"], None if bf16 is None else base / bf16)
+            compiled = by_label.get("fp32 channels_last compile")  # [train] compile against the default step
+            headline = (model, base / by_label["fp32 channels_last"], None if bf16 is None else base / bf16,
+                        None if compiled is None else by_label["fp32 channels_last"] / compiled)
         del variants
     if args.allocators > 0:
         print(f"allocator speedup kept {allocators(args):.2f}x")
-    model, channels_last, bf16 = headline
+    model, channels_last, bf16, compiled = headline
     note = "" if model == "dronet" else f" ({model})"
-    print(f"step speedup channels_last {channels_last:.2f}x bf16 {'n/a' if bf16 is None else f'{bf16:.2f}x'}{note}")
+    print(f"step speedup channels_last {channels_last:.2f}x bf16 {'n/a' if bf16 is None else f'{bf16:.2f}x'}"
+          + ("" if compiled is None else f" compile {compiled:.2f}x") + note)
 
 
 if __name__ == "__main__":

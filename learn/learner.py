@@ -58,13 +58,23 @@ def configure_torch() -> None:
 def deterministic_kernels() -> None:
     """torch.use_deterministic_algorithms(True) without its import of torch._inductor (and with it
     torch._dynamo), a flag only torch.compile reads: about 2.8 s of CPU saved in each process (the
-    silos' optimisers, learn/optim.py, do not import it either). fedcdl never compiles; should it,
-    set inductor's flag there."""
+    silos' optimisers, learn/optim.py, do not import it either). ``[train] compile`` sets it
+    (:func:`compile_modules`)."""
     setter = getattr(torch._C, "_set_deterministic_algorithms", None)
     if setter is None:  # a torch without the private setter: the public call, whatever it costs
         torch.use_deterministic_algorithms(True)
     else:
         setter(True, warn_only=False)
+
+
+def compile_modules(*modules: nn.Module | None) -> None:
+    """``[train] compile``: torch.compile each module's forward in place (its parameters, state
+    dict and optimiser stay the same objects). The public deterministic switch is set first:
+    it also sets inductor's flag, which :func:`deterministic_kernels` leaves alone."""
+    torch.use_deterministic_algorithms(True)
+    for module in modules:
+        if module is not None:
+            module.compile()
 
 
 def model_recipe(train: TrainConfig) -> Recipe:
@@ -171,6 +181,8 @@ class LocalLearner:
         self._batch_format = precision.memory_format_of(
             precision.prepare_model(self.backbone, self.train_cfg.memory_format))
         self.sub_network = copy.deepcopy(self.backbone) if objective.siamese else None
+        if self.train_cfg.compile:
+            compile_modules(self.backbone, self.sub_network)
         self.backbone_opt = self._optimiser(self.backbone)
         self.sub_opt = self._optimiser(self.sub_network) \
             if self.sub_network is not None and objective.trains_sub_network(settings_of(config, self.algo)) else None

@@ -56,6 +56,7 @@ class TrainConfig:
     clip_radius: float = 0.0          # clip: a fixed L2 radius instead (0: the adaptive one)
     precision: str = "fp32"           # fp32 | bf16 (autocast forward; weights, loss, Adam, wire stay fp32)
     memory_format: str = "channels_last"  # channels_last | contiguous (convolutional models and batches)
+    compile: bool = False             # torch.compile the models' forward (docs/PERFORMANCE.md section 5: slower here)
     # How DroNet/FADNet are built (learn.models.dronet.Recipe; docs/REFERENCE.md has the evidence)
     input_norm: str = "unit"          # unit: x/255 | reference: ReLU((x/255 - 0.5)/0.5), as aioz-ai/CDL
     conv_init: str = "default"        # default: PyTorch's U(+-1/sqrt(fan_in)), the reference's | kaiming: He-normal, zero bias
@@ -71,6 +72,8 @@ class TrainConfig:
         _choice(self, "regression_loss", ("mse", "mae"))
         _choice(self, "precision", PRECISIONS)
         _choice(self, "memory_format", MEMORY_FORMATS)
+        if not isinstance(self.compile, bool):
+            raise ConfigError(f"[train] compile: expected true or false, got {self.compile!r}")
         _choice(self, "input_norm", ("unit", "reference"))
         _choice(self, "conv_init", ("kaiming", "default"))
         _choice(self, "head_init", ("zero", "default"))
