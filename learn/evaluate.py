@@ -38,8 +38,8 @@ def eval_batch_size(images: np.ndarray) -> int:
     """Frames an evaluation batch takes: a training batch's worth of pixels (32 frames at 200 px,
     312 at 64 px). A process that keeps freed memory stays at its largest batch's activations,
     and at 256 frames of 200 px that was 0.6 GB more per evaluating process, for no speed."""
-    pixels = int(np.prod(images.shape[1:])) if getattr(images, "ndim", 0) > 1 else 1
-    return max(1, min(EVAL_BATCH_MAX, EVAL_PIXELS // max(1, pixels)))
+    pixels = max(1, int(np.prod(images.shape[1:])))
+    return max(1, min(EVAL_BATCH_MAX, EVAL_PIXELS // pixels))
 
 
 @torch.no_grad()

@@ -276,17 +276,14 @@ def evaluation_views(summary: dict[str, Any], fleet_own: dict[str, Any],
     if fleet_own.get("fleet_own_test_rmse") is not None:
         views["fleet_own"] = silo_view(VIEW_NAMES["fleet_own"], fleet_own["fleet_own_test_rmse"],
                                        fleet_own.get("fleet_own_test_mae") or [])
-    for key, model in (("own_own", "model"), ("sub_own", "sub_network")):
-        per = {i: facts.get("models", {}).get(model) for i, facts in own.items()}
+    for key, model, frames in (("own_own", "model", "test"), ("sub_own", "sub_network", "test"),
+                               ("own_val", "model", "val")):
+        scored = {i: facts if frames == "test" else facts.get(frames) or {} for i, facts in own.items()}
+        per = {i: s.get("models", {}).get(model) for i, s in scored.items()}
         if any(v for v in per.values()):
             views[key] = silo_view(VIEW_NAMES[key], [(per.get(i) or {}).get("rmse") for i in range(silos)],
                                    [(per.get(i) or {}).get("mae") for i in range(silos)])
-            views[key]["frames"] = {str(i): facts.get("frames") for i, facts in sorted(own.items())}
-    per = {i: (facts.get("val") or {}).get("models", {}).get("model") for i, facts in own.items()}
-    if any(v for v in per.values()):
-        views["own_val"] = silo_view(VIEW_NAMES["own_val"], [(per.get(i) or {}).get("rmse") for i in range(silos)],
-                                     [(per.get(i) or {}).get("mae") for i in range(silos)])
-        views["own_val"]["frames"] = {str(i): (facts.get("val") or {}).get("frames") for i, facts in sorted(own.items())}
+            views[key]["frames"] = {str(i): s.get("frames") for i, s in sorted(scored.items())}
     return views
 
 
