@@ -5,7 +5,7 @@
     pids.json              role / silo id -> PID (Zenoh runs)
     records/silo-<i>.jsonl one row per round per silo (timings, bytes, heard / missed)
     records/coordinator.jsonl  cycle times and evaluations per round
-    records/own-test-<i>.json  silo i's own final models scored on its own test frames
+    records/own-test-<i>.json  silo i's own final models scored on its own test (and validation) frames
     records/run.json       run facts (parameter count, baselines, final hashes, wall time)
     backbones/silo-<i>.safetensors, backbones/global.safetensors   final weights
     checkpoints/<role>/    periodic checkpoints
