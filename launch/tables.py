@@ -654,6 +654,10 @@ def markdown_sections(table: Table, scale: str, seeds: list[int], rows: list[dic
                if e["rmse_mean"] is None]
     if missing:
         lines += ["", f"Not run yet: {', '.join(missing)}."]
+    short = [e["method"] + (f" ({e['scheme']})" if e["scheme"] != "-" else "") + f": {e['seeds']} of {len(seeds)}"
+             for e in rows if e["rmse_mean"] is not None and e["params_ours"] is not None and 0 < e["seeds"] < len(seeds)]
+    if short:
+        lines += ["", f"Short of seeds {', '.join(map(str, seeds))} (still to run): {'; '.join(short)}."]
     stale = [f"{e['name']} (seeds {', '.join(map(str, e['stale_seeds']))})" for e in rows if e.get("stale_seeds")]
     if stale:
         lines += ["", f"Finished under other settings than the file's now, so not counted: {'; '.join(stale)}."]

@@ -185,6 +185,16 @@ def test_a_run_the_file_no_longer_describes_is_not_counted(repo):
     assert "so not counted: better (seeds 0, 1, 2)" in md and "Not run yet: CDL (DFL)" in md
 
 
+def test_a_row_short_of_the_published_seeds_says_so(repo):
+    import shutil
+
+    shutil.rmtree(repo / "results" / "demo" / "smoke" / "same-s2")
+    _report_only(repo)
+    md = (repo / "results" / "demo-smoke.md").read_text()
+    assert "Short of seeds 0, 1, 2 (still to run): FedAvg (SFL): 2 of 3." in md
+    assert "better" not in md.split("Short of seeds")[1].split("\n")[0]  # whole rows are not listed
+
+
 def test_plots_in_every_format(repo):
     table = load_table(repo / "experiments" / "demo.toml")
     for fmt in ("svg", "pdf"):
