@@ -614,7 +614,8 @@ def markdown_sections(table: Table, scale: str, seeds: list[int], rows: list[dic
     n_of = lambda e: 1 if e["params_ours"] is None else e["seeds"]  # noqa: E731  (a baseline: no spread)
 
     def label(e: dict[str, Any]) -> str:
-        note = "" if e["seeds"] in (0, len(seeds)) or e["params_ours"] is None else f" [{e['seeds']} seeds]"
+        n = e["seeds"]
+        note = "" if n in (0, len(seeds)) or e["params_ours"] is None else f" [{n} seed{'' if n == 1 else 's'}]"
         return e["method"] + note
 
     def base(e: dict[str, Any]) -> str:
