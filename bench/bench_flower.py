@@ -297,7 +297,7 @@ def run_fedcdl(data: str, rounds: int, out: Path, timeout_s: float, extra: list[
         key, value = words.pop(0).split("=", 1)
         env[key] = value
     cmd += words
-    watched = watch(cmd, env, out.parent / f"bench_flower.{out.name}.log", timeout_s)
+    watched = watch(cmd, env, out.parent / f"bench_flower.{out.name.removeprefix('bench_flower-')}.log", timeout_s)
     if watched["exit"] != 0:
         raise RuntimeError(f"fedcdl run failed (exit {watched['exit']}), see {watched['log']}")
     rows = silo_records(out)
@@ -435,8 +435,8 @@ def main() -> int:
     for spec in args.variant:
         name, _, extra = spec.partition("=")
         print(f"fedcdl, variant {name} ...", flush=True)
-        variants[name] = (extra, run_fedcdl(args.data, args.rounds, args.out_dir / f"bench_flower-fedcdl-{name}", args.timeout,
-                                            extra.split()))
+        variants[name] = (extra, run_fedcdl(args.data, args.rounds, args.out_dir / f"bench_flower-fedcdl-{name}",
+                                            args.timeout, extra.split()))
     loads["after_fedcdl"] = load_average()
     print("Flower ...", flush=True)
     w = run_flower(args.flower_python, args.data, args.rounds, args.seed, args.out_dir, args.timeout,
@@ -523,7 +523,8 @@ def main() -> int:
               f"{v['peak_pss_gb']:.2f} GB, {v['memory_ratio_fedcdl_over_flower']:.2f}x Flower's; final RMSE {v['final_rmse']:.4f}")
     print(f"  results: {path}")
     print(f"round fedcdl {fed['round_ms_mean']:.0f} ms flower {flo['round_ms_mean']:.0f} ms ratio {ratio:.2f}x "
-          f"(target <= 0.90x); memory fedcdl/flower {memory:.2f}x (target <= 1.00x); overhead vs the kept ideal fedcdl {fed['overhead_vs_ideal_kept']:.2f}x flower "
+          f"(target <= 0.90x); memory fedcdl/flower {memory:.2f}x (target <= 1.00x); "
+          f"overhead vs the kept ideal fedcdl {fed['overhead_vs_ideal_kept']:.2f}x flower "
           f"{flo['overhead_vs_ideal_kept']:.2f}x, vs its own allocator's fedcdl {fed['overhead_vs_ideal']:.2f}x "
           f"flower {flo['overhead_vs_ideal']:.2f}x")
     return 0
