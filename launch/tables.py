@@ -575,8 +575,6 @@ def table_rows(table: Table, scale: str, seeds: list[int], out: Path) -> list[di
                     diff = paired(_by_seed(summaries, view, "rmse"), _by_seed(baseline_summaries, view, "rmse"),
                                   table.margin)
                     entry.update({f"{view}_{k}": v for k, v in diff.as_dict().items()})
-                    if not diff.n:  # the baseline has no such view (a sub-network): nothing was compared
-                        entry[f"{view}_verdict"] = ""
         rows.append(entry)
     return rows
 

@@ -11,8 +11,11 @@ mean and the 95 % Student-t interval mean +- t(0.975, n - 1) sd(d) / sqrt(n). Lo
 - equivalent: the whole interval lies inside [-m, +m];
 - better: otherwise, the whole interval lies below 0;
 - worse: otherwise, the whole interval lies above 0;
-- inconclusive: anything else (the interval crosses 0 and leaves the margin), or fewer than
-  two paired seeds.
+- inconclusive: anything else (the interval crosses 0 and leaves the margin), or one paired
+  seed only.
+
+No paired seed at all (the baseline lacks the metric: a CDL sub-network against DroNet) is no
+comparison, and gets no verdict ("").
 """
 
 from __future__ import annotations
@@ -79,7 +82,7 @@ def paired(row: dict[int, float | None], baseline: dict[int, float | None], marg
     diffs = [float(row[s]) - float(baseline[s]) for s in seeds]
     n = len(diffs)
     if n == 0:
-        return Paired(None, None, 0, None, None, "inconclusive")
+        return Paired(None, None, 0, None, None, "")
     mean, sd = mean_sd(diffs)
     if n < 2:
         return Paired(mean, sd, n, None, None, "inconclusive")

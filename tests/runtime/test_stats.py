@@ -38,4 +38,5 @@ def test_verdicts_against_the_margin(low, high, expected):
 def test_one_paired_seed_is_inconclusive():
     result = paired({0: 0.1}, {0: 0.3}, 0.005)
     assert result.n == 1 and result.mean == pytest.approx(-0.2) and result.verdict == "inconclusive"
-    assert paired({0: 0.1}, {1: 0.3}, 0.005).n == 0
+    nothing = paired({0: 0.1}, {1: 0.3}, 0.005)
+    assert nothing.n == 0 and nothing.verdict == ""  # no pair, no comparison
