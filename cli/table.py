@@ -26,7 +26,7 @@ def table(
                               "frames and write it into the file it tunes [default: off]"),
     plot_format: str = typer.Option("png", help="png | svg | pdf"),
     jobs: int = typer.Option(1, min=1, help="table processes sharing out the rows (one row a process at a time): "
-                             "the file's rows run this many at once, e.g. one per core [default: 1]"),
+                             "the file's rows run this many at once, e.g. one per core"),
 ) -> None:
     """Run every row of an experiment file (finished rows are kept) and write <out>/<table>-<scale>.md/.csv/.png."""
     import dataclasses

@@ -14,10 +14,17 @@ from fedcdl.launch.tables import load_table
 GRIDS = {  # row of methods.toml -> the settings each grid point sets (one key varied, or a pair)
     "dronet": [{"lr": v} for v in (3e-4, 1e-3, 3e-3)],
     "fedprox": [{"fedprox_mu": v} for v in (0.001, 0.01, 0.1)],
-    "moon-dfl": [{"moon_mu": v} for v in (0.01, 0.03, 0.1, 1.0, 5.0)],  # 0.1 was the lowest first: it won
-    "cdl": [{"cdl_lambda": v} for v in (0.5, 2.0, 8.0)],
-    "scaffold": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)],
-    "tracking": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)],
+    "moon-dfl": [{"moon_mu": v} for v in (0.01, 0.03, 0.1, 1.0, 5.0)]  # 0.1 was the lowest first: it won
+    + [{"moon_mu": 0.03, "moon_tau": v} for v in (0.1, 1.0)],  # tau around its default 0.5, at the chosen mu
+    "cdl": [{"cdl_lambda": v} for v in (0.5, 2.0, 8.0)]  # beta 0.5 constant: then beta at the chosen lambda
+    + [{"cdl_lambda": 2.0, "beta": v} for v in (0.1, 0.9)]
+    + [{"label": "beta0.9to0.1", "cdl_lambda": 2.0, "beta_schedule": "linear", "beta": 0.9, "beta_final": 0.1}],
+    # plain SGD (the analysed setting), then heavy-ball momentum 0.9 (how they are usually run;
+    # its effective step is 10x, so its grid sits lower)
+    "scaffold": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)]
+    + [{"optimizer": "sgd", "momentum": 0.9, "lr": v} for v in (0.003, 0.01, 0.03)],
+    "tracking": [{"optimizer": "sgd", "lr": v} for v in (0.01, 0.03, 0.1)]
+    + [{"optimizer": "sgd", "momentum": 0.9, "lr": v} for v in (0.003, 0.01, 0.03)],
     "fedadam": [{"method.fedadam.server_lr": v} for v in (0.001, 0.01, 0.1)],
     "ditto": [{"method.ditto.lam": v} for v in (0.01, 0.1, 1.0)],
 }  # FedAvg and FedBN have no setting of their own
@@ -45,7 +52,9 @@ tunes = "experiments/methods.toml"
 for name, points in GRIDS.items():
     base = rows[name]
     for point in points:
-        label = "-".join(f"{k.rsplit('.', 1)[-1]}{v}" for k, v in point.items() if k != "optimizer")
+        point = dict(point)  # a "label" names a point whose keys would make too long a run id
+        label = point.pop("label", None) or "-".join(f"{k.rsplit('.', 1)[-1]}{v}" for k, v in point.items()
+                                                    if k != "optimizer")
         settings = {**base.settings, **point}
         entry = {"name": f"{name}-{label}", "method": base.method, "scheme": base.scheme, "tunes": name,
                  **({"criterion": CRITERIA[name]} if name in CRITERIA else {}),

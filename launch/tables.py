@@ -359,6 +359,9 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
     from fedcdl.runtime.slots import release_lock, try_lock
 
     runs = plan(table, scale, seeds, out)
+    for run in runs:  # every row's settings checked before the first run: a bad row fails now, not hours in
+        row_config(table, run.row, scale, run.seed,
+                   ensure_dataset(table, run.row, scale, cache_dir, data, data_iid, build=False))
     for index, run in enumerate(runs):
         run.lock_path.parent.mkdir(parents=True, exist_ok=True)
         lock = try_lock(run.lock_path, note=f"pid {os.getpid()}")

@@ -103,9 +103,10 @@ class ScaffoldServer:
 class DriftCorrected(Plain):
     """Local steps on g + correction (correction frozen over the round), and the round's local
     gradient estimate: the mean raw gradient of the K steps. With ``[train] optimizer = "sgd"``
-    it is the paper's (x - y) / (K lr) - correction, which equals that mean for plain SGD; with
-    Adam the weights moved by Adam's normalised steps, so the mean of the raw gradients is taken
-    directly (what (x - y) / (K lr) - correction would be under SGD)."""
+    and no momentum it is the paper's (x - y) / (K lr) - correction, which equals that mean for
+    plain SGD; with Adam, or SGD with momentum, the weights moved by other steps than the
+    gradients', so the mean of the raw gradients is taken directly (what (x - y) / (K lr) -
+    correction would be under plain SGD)."""
 
     def __init__(self, learner):
         super().__init__(learner)
@@ -135,8 +136,13 @@ class DriftCorrected(Plain):
                 total.add_(p.grad)
                 p.grad.add_(correction)
 
+    @property
+    def plain_sgd(self) -> bool:
+        """Plain SGD: the weights moved by exactly lr x the corrected gradients."""
+        return self.train_cfg.optimizer == "sgd" and not self.train_cfg.momentum
+
     def local_gradient_estimate(self, learner, steps: int) -> list:
-        if self.train_cfg.optimizer == "sgd":
+        if self.plain_sgd:
             return [local_gradient_estimate(x, p.detach(), c, steps, self.train_cfg.lr)
                     for x, p, c in zip(self.start, learner.backbone.parameters(), self.correction, strict=True)]
         return [total / steps for total in self.gradient_sum]

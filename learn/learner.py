@@ -193,11 +193,12 @@ class LocalLearner:
         self.steps_done = 0
 
     def _optimiser(self, module: nn.Module) -> optim.Optimizer:
-        """Adam (the paper's), or plain SGD (``[train] optimizer = "sgd"``: no momentum, SCAFFOLD's
-        and DSGT's own setting); learn/optim.py, torch.optim's arithmetic without its start-up."""
+        """Adam (the paper's), or SGD (``[train] optimizer = "sgd"``, ``momentum`` 0 by default:
+        SCAFFOLD's and DSGT's analysed setting); learn/optim.py, torch.optim's arithmetic without
+        its start-up."""
         cfg = self.train_cfg
         if cfg.optimizer == "sgd":
-            return optim.SGD(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+            return optim.SGD(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, momentum=cfg.momentum)
         return optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     @contextlib.contextmanager

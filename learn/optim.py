@@ -112,19 +112,38 @@ class Adam(_Optimizer):
 
 
 class SGD(_Optimizer):
-    """Plain SGD, no momentum (SCAFFOLD's and DSGT's setting); L2 weight decay on the gradient."""
+    """SGD, plain (SCAFFOLD's and DSGT's analysed setting) or with heavy-ball momentum
+    (``momentum`` > 0, no dampening, no Nesterov: torch.optim.SGD's defaults, the setting these
+    methods usually run with); L2 weight decay on the gradient. The momentum buffer is the
+    silo's own state, kept across rounds like Adam's moments."""
 
     kind = "sgd"
-    fixed = SGD_GROUP
+
+    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float, weight_decay: float = 0.0,
+                 momentum: float = 0.0) -> None:
+        super().__init__(params, lr, weight_decay)
+        if not 0.0 <= momentum < 1.0:
+            raise ValueError(f"sgd: momentum must lie in [0, 1), got {momentum!r}")
+        self.fixed = {**SGD_GROUP, "momentum": momentum if momentum else 0}
 
     @torch.no_grad()
     def step(self) -> None:
-        for param in self.params:
+        momentum = self.fixed["momentum"]
+        for i, param in enumerate(self.params):
             if param.grad is None:
                 continue
             grad = param.grad
             if self.weight_decay != 0:
                 grad = grad.add(param, alpha=self.weight_decay)
+            if momentum != 0:
+                slots = self.state.get(i)
+                if slots is None:
+                    buf = torch.clone(grad).detach()
+                    self.state[i] = {"momentum_buffer": buf}
+                else:
+                    buf = slots["momentum_buffer"]
+                    buf.mul_(momentum).add_(grad)
+                grad = buf
             param.add_(grad, alpha=-self.lr)
 
 

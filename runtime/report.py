@@ -203,6 +203,7 @@ def finalize(run_dir: RunDir | str | Path, plots: bool = True, plot_format: str 
         "per_silo_rmse_range": last_scored.get("per_silo_rmse_range"),
         "codec": config.train.codec,
         "optimizer": config.train.optimizer,  # adam | sgd (SCAFFOLD / tracking's literal setting)
+        "momentum": config.train.momentum,  # sgd's heavy-ball momentum (0: plain SGD)
         "bytes_per_round": bytes_per_round(coord_rows, silo_rows),
         "objective_settings": objective_settings(config),
     }

@@ -64,7 +64,8 @@ class TrainConfig:
     conv_padding: str = "symmetric"   # symmetric | same: TensorFlow 'same' (odd pixel at the bottom/right)
     label_step: float = 0.0           # round training labels to multiples of this (aioz-ai/CDL: 0.01); 0: off
     # Methods against client drift (SCAFFOLD, gradient tracking: docs/METHODS.md)
-    optimizer: str = "adam"           # adam (the paper's) | sgd: plain SGD, no momentum (SCAFFOLD's, DSGT's own)
+    optimizer: str = "adam"           # adam (the paper's) | sgd: SGD (SCAFFOLD's, DSGT's own)
+    momentum: float = 0.0             # sgd only: heavy-ball momentum in [0, 1); 0: plain SGD, the analysed setting
 
     def validate(self) -> None:
         _positive(self, "batch_size", "local_steps", "lr")
@@ -80,6 +81,11 @@ class TrainConfig:
         _choice(self, "conv_padding", ("symmetric", "same"))
         _non_negative(self, "label_step")
         _choice(self, "optimizer", OPTIMIZERS)
+        if not (isinstance(self.momentum, (int, float)) and 0.0 <= self.momentum < 1.0):
+            raise ConfigError(f"[train] momentum: must be a number in [0, 1), got {self.momentum!r}")
+        if self.momentum and self.optimizer != "sgd":
+            raise ConfigError(f"[train] momentum = {self.momentum!r} applies to optimizer = \"sgd\" only "
+                              f"(this run's optimizer is {self.optimizer!r}, whose moments are fixed)")
         if not 0.0 <= self.trim_fraction < 0.5:
             raise ConfigError(f"[train] trim_fraction: must lie in [0, 0.5), got {self.trim_fraction!r}")
         _bounded(self, "clip_factor", 0.0, 1e6, low_open=True)
@@ -196,8 +202,11 @@ class RunConfig:
             raise ConfigError(f"[run] min_silos: {self.min_silos} is more than the run's {self.silos} silos")
         if not 0.0 < self.matcha_budget <= 1.0:
             raise ConfigError(f"[run] matcha_budget: must lie in (0, 1], got {self.matcha_budget!r}")
-        if not self.run_id or not all(c.isalnum() or c in "_.-" for c in self.run_id):
+        if not self.run_id or not all(c.isascii() and (c.isalnum() or c in "_.-") for c in self.run_id):
             raise ConfigError(f"[run] run_id: use letters, digits, '_', '.', '-', got {self.run_id!r}")
+        if len(self.bus_run) > 64:  # the wire's limit on the name a frame carries (proto/wire.py)
+            raise ConfigError(f"[run] run_id: {self.run_id!r} is {len(self.run_id)} characters; the bus carries at "
+                              f"most 64{' with its key nonce' if self.bus.key_nonce else ''}: shorten it")
         _choice(self, "processes", PROCESS_MODELS, section="run")
         self.train.validate()
         self.bus.validate()

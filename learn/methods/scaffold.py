@@ -29,7 +29,7 @@ class Scaffold(DriftCorrected):
 
     def end_round(self, learner, round_k):
         steps = self.steps
-        if self.train_cfg.optimizer == "sgd":  # the paper's option II, literally
+        if self.plain_sgd:  # the paper's option II, literally
             new = [scaffold_client_control(ci, c, x, p.detach(), steps, self.train_cfg.lr)
                    for ci, c, x, p in zip(self.client_control, self.server_control, self.start,
                                           learner.backbone.parameters(), strict=True)]

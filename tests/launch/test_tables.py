@@ -90,6 +90,11 @@ def test_bad_experiment_files_name_the_problem(tmp_path):
     bad.write_text('[[row]]\nname = "x"\nmethod = "X"\ncolour = "red"\n')
     with pytest.raises(TableError, match="row 0 \\(x\\): unknown setting 'colour'"):
         load_table(bad)
+    bad.write_text('[table]\nname = "t"\n[scale.smoke]\nrounds = 1\n[[row]]\nname = "x"\nmethod = "X"\n[[row]]\nname = "' + "y" * 60
+                   + '"\nmethod = "Y"\n')
+    with pytest.raises(TableError, match=r"row y+ .*run_id: 't-smoke-y+-s0' is 71 characters"):
+        run_table(load_table(bad), "smoke", [0], tmp_path / "out", tmp_path / "cache")
+    assert not (tmp_path / "out").exists()  # checked before the first row ran
     bad.write_text('[table]\nrounds = "many"\n')
     with pytest.raises(TableError, match=r"\[table\] \[run\] rounds: expected int"):
         load_table(bad)

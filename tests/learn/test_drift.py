@@ -22,15 +22,15 @@ from fedcdl.learn.methods.tracking import GradientTracking
 class ScalarLearner:
     """What an objective sees of a learner, for one weight w and the loss (w x - label)^2."""
 
-    def __init__(self, w: float, optimizer: str = "sgd", lr: float = 0.1) -> None:
-        self.train_cfg = TrainConfig(optimizer=optimizer, lr=lr, weight_decay=0.0)
+    def __init__(self, w: float, optimizer: str = "sgd", lr: float = 0.1, momentum: float = 0.0) -> None:
+        self.train_cfg = TrainConfig(optimizer=optimizer, lr=lr, weight_decay=0.0, momentum=momentum)
         self.config = SimpleNamespace(rounds=10, method={})
         self.backbone = nn.Linear(1, 1, bias=False)
         with torch.no_grad():
             self.backbone.weight.fill_(w)
         self.sub_network = self.sub_opt = None
-        cls = torch.optim.SGD if optimizer == "sgd" else torch.optim.Adam
-        self.backbone_opt = cls(self.backbone.parameters(), lr=lr)
+        self.backbone_opt = torch.optim.SGD(self.backbone.parameters(), lr=lr, momentum=momentum) \
+            if optimizer == "sgd" else torch.optim.Adam(self.backbone.parameters(), lr=lr)
 
     def forward(self, module, images):
         return module(images).squeeze(1)
@@ -99,6 +99,17 @@ def test_scaffold_with_adam_takes_the_mean_raw_gradient_as_c_i():
     scaffold.incoming({CONTROL_W: np.array([[0.5]], np.float32)})
     run_round(scaffold, learner, 1, 2, 0.0)
     assert float(scaffold.outgoing()[CONTROL_W].reshape(())) == pytest.approx(1.9, abs=1e-5)
+
+
+def test_scaffold_with_sgd_momentum_takes_the_mean_raw_gradient_as_c_i():
+    """Momentum 0.9, lr 0.1, c = 0.5: w 1 -> 1 - 0.1 (2 + 0.5) = 0.75; buffer 0.9 x 2.5 + (1.5 + 0.5)
+    = 4.25, w -> 0.325. Raw gradients 2 and 1.5: c_i+ = 1.75, not option II's (1 - 0.325) / 0.2 - 0.5."""
+    learner = ScalarLearner(1.0, momentum=0.9)
+    scaffold = Scaffold(learner)
+    scaffold.incoming({CONTROL_W: np.array([[0.5]], np.float32)})
+    run_round(scaffold, learner, 1, 2, 0.0)
+    assert learner.w == pytest.approx(0.325, abs=1e-6)
+    assert float(scaffold.outgoing()[CONTROL_W].reshape(())) == pytest.approx(1.75, abs=1e-5)
 
 
 def test_scaffold_server_sends_c_and_updates_it_from_the_silos_deltas():

@@ -38,6 +38,8 @@ def _same(a: nn.Module, b: nn.Module) -> bool:
     (optim.Adam, torch.optim.Adam, {"lr": 3e-2, "weight_decay": 1e-2}),
     (optim.SGD, torch.optim.SGD, {"lr": 5e-2}),
     (optim.SGD, torch.optim.SGD, {"lr": 5e-2, "weight_decay": 1e-3}),
+    (optim.SGD, torch.optim.SGD, {"lr": 2e-2, "momentum": 0.9}),
+    (optim.SGD, torch.optim.SGD, {"lr": 2e-2, "momentum": 0.5, "weight_decay": 1e-3}),
 ])
 def test_the_updates_are_torch_optims_bit_for_bit(ours, theirs, kwargs):
     a, b = _net(0), _net(0)
@@ -97,3 +99,20 @@ def test_a_silo_trains_without_importing_torch_dynamo():
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["False", "4"], out.stdout + out.stderr
+
+
+def test_sgd_momentum_resumes_from_its_buffer_and_rejects_another_momentum():
+    a, b = _net(0), _net(0)
+    opt_a = optim.SGD(a.parameters(), lr=2e-2, momentum=0.9)
+    _steps(a, opt_a, 5, seed=1)
+    _steps(a, opt_a, 5, seed=2)
+    opt_b = optim.SGD(b.parameters(), lr=2e-2, momentum=0.9)
+    _steps(b, opt_b, 5, seed=1)
+    resumed = optim.SGD(b.parameters(), lr=2e-2, momentum=0.9)
+    resumed.load_state_dict(opt_b.state_dict())
+    _steps(b, resumed, 5, seed=2)
+    assert _same(a, b)  # the buffer came back: a fresh one would have moved b differently
+    with pytest.raises(ValueError, match="momentum"):
+        optim.SGD(_net(0).parameters(), lr=1e-2, momentum=0.0).load_state_dict(opt_a.state_dict())
+    with pytest.raises(ValueError, match="momentum"):
+        optim.SGD(_net(0).parameters(), lr=1e-2, momentum=1.0)

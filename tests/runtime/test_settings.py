@@ -16,6 +16,8 @@ def test_round_trip(tmp_path):
     ({"run": {"rounds": "ten"}}, "[run] rounds: expected int"),
     ({"bus": {"kind": "zenoh", "zenoh_mode": "client"}}, "[bus] routers"),
     ({"extra": {}}, "unknown section"),
+    ({"train": {"optimizer": "sgd", "momentum": 1.0}}, "[train] momentum: must be a number in [0, 1)"),
+    ({"train": {"momentum": 0.9}}, "[train] momentum = 0.9 applies to optimizer = \"sgd\" only"),
 ])
 def test_bad_values_name_the_key(data, needle):
     with pytest.raises(ConfigError) as err:
