@@ -4,6 +4,8 @@
 """
 from pathlib import Path
 
+from fedcdl.launch.tables import load_table
+
 methods = [  # name, method label, scheme, settings
     ("dronet", "DroNet", "DFL ring", {"mode": "dfl", "algo": "plain"}),
     ("fadnet", "FADNet", "DFL ring", {"mode": "dfl", "algo": "plain", "model": "fadnet"}),
@@ -15,18 +17,26 @@ methods = [  # name, method label, scheme, settings
      {"mode": "dfl", "algo": "cdl", "cdl_on": "projection", "cdl_divergence": "softmax"}),
     ("cdl-expert", "CDL, local-expert sub-network", "DFL ring", {"mode": "dfl", "algo": "cdl", "cdl_sub": "expert"}),
     ("cdl-snapshot", "CDL, pre-mix snapshot sub-network", "DFL ring", {"mode": "dfl", "algo": "cdl", "cdl_sub": "snapshot"}),
-    ("cdl-tuned", "CDL (Eq. 10, eval targets, lambda 2)", "DFL ring",
-     {"mode": "dfl", "algo": "cdl", "cdl_lambda": 2.0, "cdl_weight": "one", "cdl_target_mode": "eval"}),
-    ("moon-dfl", "MOON", "DFL ring", {"mode": "dfl", "algo": "moon", "moon_mu": 0.03}),
-    ("tracking", "Gradient tracking (DSGT)", "DFL ring", {"mode": "dfl", "algo": "tracking", "optimizer": "sgd", "lr": 0.03}),
+    ("cdl-tuned", "CDL (Eq. 10, eval targets, lambda 2)", "DFL ring", {"mode": "dfl", "algo": "cdl"}),
+    ("moon-dfl", "MOON", "DFL ring", {"mode": "dfl", "algo": "moon"}),
+    ("tracking", "Gradient tracking (DSGT)", "DFL ring", {"mode": "dfl", "algo": "tracking"}),
     ("fedavg", "FedAvg", "SFL", {"mode": "sfl", "algo": "plain"}),
-    ("fedprox", "FedProx", "SFL", {"mode": "sfl", "algo": "fedprox", "fedprox_mu": 0.01}),
-    ("moon-sfl", "MOON", "SFL", {"mode": "sfl", "algo": "moon", "moon_mu": 0.03}),
-    ("scaffold", "SCAFFOLD", "SFL", {"mode": "sfl", "algo": "scaffold", "optimizer": "sgd", "lr": 0.03}),
+    ("fedprox", "FedProx", "SFL", {"mode": "sfl", "algo": "fedprox"}),
+    ("moon-sfl", "MOON", "SFL", {"mode": "sfl", "algo": "moon"}),
+    ("scaffold", "SCAFFOLD", "SFL", {"mode": "sfl", "algo": "scaffold"}),
     ("fedbn", "FedBN", "SFL", {"mode": "sfl", "algo": "fedbn"}),
-    ("ditto", "Ditto", "SFL", {"mode": "sfl", "algo": "ditto", "method.ditto.lam": 0.01}),
-    ("fedadam", "FedAdam", "SFL", {"mode": "sfl", "algo": "fedadam", "method.fedadam.server_lr": 0.01}),
-]  # the tuned values of experiments/tuning.toml (results/tuning-small.md) where it chose one
+    ("ditto", "Ditto", "SFL", {"mode": "sfl", "algo": "ditto"}),
+    ("fedadam", "FedAdam", "SFL", {"mode": "sfl", "algo": "fedadam"}),
+]
+# Each tuned method takes its row of experiments/methods.toml, which --tune writes the tuning
+# file's choices into (experiments/tuning.toml, results/tuning-small.md): one source of the values.
+TUNED_FROM = {"dronet": "dronet", "cdl-tuned": "cdl", "moon-dfl": "moon-dfl", "moon-sfl": "moon-dfl",
+              "tracking": "tracking", "fedavg": "fedavg", "fedprox": "fedprox", "scaffold": "scaffold",
+              "fedbn": "fedbn", "ditto": "ditto", "fedadam": "fedadam"}
+tuned = {row.name: row.settings for row in load_table(Path(__file__).resolve().parent / "methods.toml").rows}
+methods = [(name, label, scheme, {**settings, **{k: v for k, v in tuned[TUNED_FROM[name]].items()
+                                                 if k not in ("heterogeneity", "mode", "algo")}}
+            if name in TUNED_FROM else settings) for name, label, scheme, settings in methods]
 out = ['''# Issue 15: CDL's readings and the field's methods against client drift, on the heterogeneity
 # dial. Every method at H in {0, 1} (0: frames dealt IID; 1: the strongest preset) and u in {1, 5}
 # local steps on the same compute (100 steps a silo at `small`), Gaia, 5 seeds, every row against
