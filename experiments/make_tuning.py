@@ -12,7 +12,8 @@ import tomli_w
 from fedcdl.launch.tables import load_table
 
 GRIDS = {  # row of methods.toml -> the settings each grid point sets (one key varied, or a pair)
-    "dronet": [{"lr": v} for v in (3e-4, 1e-3, 3e-3)],
+    "dronet": [{"lr": v} for v in (3e-4, 1e-3, 3e-3)]  # Adam (the paper's), then SGD with momentum
+    + [{"optimizer": "sgd", "momentum": 0.9, "lr": v} for v in (0.003, 0.01, 0.03)],
     "fedprox": [{"fedprox_mu": v} for v in (0.001, 0.01, 0.1)],
     "moon-dfl": [{"moon_mu": v} for v in (0.01, 0.03, 0.1, 1.0, 5.0)]  # 0.1 was the lowest first: it won
     + [{"moon_mu": 0.03, "moon_tau": v} for v in (0.1, 1.0)],  # tau around its default 0.5, at the chosen mu
