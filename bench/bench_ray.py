@@ -1,13 +1,14 @@
 """The Ray launcher against the local one: the same run, started by each.
 
-    python bench/bench_ray.py [--rounds 5] [--nodes 3] [--data DIR]
+    python bench/bench_ray.py [--rounds 40] [--nodes 3] [--data DIR]
     python bench/bench_ray.py --scale [--silos 200] [--nodes 4] [--rounds 2]
 
 Default: the 11-silo Gaia ring run (CDL-DFL, 64 px synthetic frames) with ``--launcher local``
 and with ``--launcher ray`` on a ``--nodes``-node ``ray.cluster_utils.Cluster`` on this host
 (started before either run, so neither pays for it). From each run's own records: start-up,
 launch to round 0 done by every silo (the silos' ``end_ns``), and the mean round, the time
-between successive rounds' last silo. Last line:
+between successive rounds' last silo, with the CPU seconds a round of the run's own processes,
+the launcher and Ray's (sampled 4 times a second). Last line:
 ``ray start-up X.XXx local, round Y.YYx local`` (goal: <= 2.0x and <= 1.10x).
 
 ``--scale``: one ``random:N`` run at 64 px on the Ray cluster, sampling once a second the PSS
@@ -74,6 +75,71 @@ def run_fedcdl(args: list[str], out: Path, timeout_s: float) -> tuple[int, int, 
     return done.returncode, launched, (done.stdout + done.stderr)[-3000:]
 
 
+def category(cmdline: str) -> str | None:
+    """Whose CPU a process's is: the run's own processes (the fork servers and the silos and
+    coordinator forked from them keep the server's command line), the launcher (the driver),
+    or Ray (GCS, raylets, the node agents' workers, its helpers); None: not this bench's."""
+    if "fedcdl.launch.forkserver" in cmdline or "fedcdl silo" in cmdline or "fedcdl coordinator" in cmdline:
+        return "run"
+    if "fedcdl run" in cmdline:
+        return "launcher"
+    if "/ray/" in cmdline or "raylet" in cmdline or "gcs_server" in cmdline or "default_worker" in cmdline:
+        return "ray"
+    return None
+
+
+class CpuSampler:
+    """CPU seconds used so far by each category of process, sampled every ``every_s``; the
+    per-round CPU of each is read off the samples between two instants."""
+
+    def __init__(self, every_s: float = 0.25) -> None:
+        self.every_s = every_s
+        self.samples: list[tuple[int, dict[str, float]]] = []  # (time_ns, category -> CPU s so far)
+        self._seen: dict[int, tuple[str, float]] = {}  # pid -> (category, CPU s last seen): exits keep theirs
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        me = os.getpid()
+        while not self._stop.wait(self.every_s):
+            for proc in psutil.process_iter(["cmdline"]):
+                if proc.pid == me:
+                    continue
+                try:
+                    kind = category(" ".join(proc.info["cmdline"] or []))
+                    if kind is not None:
+                        times = proc.cpu_times()
+                        self._seen[proc.pid] = (kind, times.user + times.system)
+                except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+                    pass
+            totals: dict[str, float] = {}
+            for kind, cpu in self._seen.values():
+                totals[kind] = totals.get(kind, 0.0) + cpu
+            self.samples.append((time.time_ns(), totals))
+
+    def __enter__(self) -> "CpuSampler":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def between(self, start_ns: int, end_ns: int) -> dict[str, float]:
+        """CPU s each category used between two instants (the nearest samples)."""
+        def at(t: int) -> dict[str, float]:
+            return min(self.samples, key=lambda s: abs(s[0] - t))[1] if self.samples else {}
+        a, b = at(start_ns), at(end_ns)
+        return {k: round(b.get(k, 0.0) - a.get(k, 0.0), 3) for k in sorted(set(a) | set(b))}
+
+
+def round_window(run_dir: Path) -> tuple[int, int, int]:
+    """(first measured round's end, last round's end, rounds between), ns: the mean round's span."""
+    ends = silo_ends(run_dir)
+    last = [max(ends[k]) for k in sorted(ends)]
+    return last[0], last[-1], len(last) - 1
+
+
 def tree_pss(root: psutil.Process) -> int:
     total = 0
     for proc in [root, *root.children(recursive=True)]:
@@ -100,13 +166,18 @@ def compare(args: argparse.Namespace, work: Path) -> int:
         for launcher in ("local", "ray"):
             extra = ["--launcher", "ray", "--ray-address", cluster.address] if launcher == "ray" else []
             out = work / launcher
-            code, launched, tail = run_fedcdl(common + extra, out, args.timeout)
+            with CpuSampler() as cpu:
+                code, launched, tail = run_fedcdl(common + extra, out, args.timeout)
             if code != 0:
                 print(f"{launcher}: exit {code}\n{tail}")
                 return 1
             results[launcher] = timings(out, launched)
+            start_ns, end_ns, spans = round_window(out)
+            per_round = {k: round(v / spans, 4) for k, v in cpu.between(start_ns, end_ns).items()} if spans else {}
+            results[launcher]["cpu_s_per_round"] = per_round  # where the round's CPU went, by whose process
             print(f"{launcher}: start-up {results[launcher]['startup_s']:.2f} s, mean round "
-                  f"{results[launcher]['round_s']:.2f} s over {results[launcher]['rounds']} rounds", flush=True)
+                  f"{results[launcher]['round_s']:.3f} s over {results[launcher]['rounds']} rounds; CPU s a round: "
+                  + ", ".join(f"{k} {v:.3f}" for k, v in per_round.items()), flush=True)
             if launcher == "ray" and (out / "placement.json").exists():
                 steps = json.loads((out / "placement.json").read_text()).get("startup_s", {})
                 results["ray"]["startup_steps_s"] = steps  # where the launcher's own start-up went
@@ -168,7 +239,7 @@ def scale(args: argparse.Namespace, work: Path) -> int:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=40, help="rounds a run [default: 40: fewer do not resolve 10 %%; --scale 2]")
     parser.add_argument("--nodes", type=int, default=None, help="Ray nodes [default: 3, --scale 4]")
     parser.add_argument("--cpus-per-node", type=int, default=4, help="each node's CPUs, as Ray counts them")
     parser.add_argument("--image-size", type=int, default=64)
@@ -177,7 +248,7 @@ def main() -> int:
     parser.add_argument("--silos", type=int, default=200, help="--scale: silos")
     parser.add_argument("--timeout", type=float, default=1800.0, help="longest a run may take, s")
     args = parser.parse_args()
-    if args.scale and args.rounds == 5:
+    if args.scale and args.rounds == 40:
         args.rounds = 2
     args.nodes = args.nodes or (4 if args.scale else 3)
     with tempfile.TemporaryDirectory(prefix="bench-ray-") as work:

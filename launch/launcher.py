@@ -41,6 +41,20 @@ def die_with_parent() -> None:
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
+def child_setup(nice: int | None = None) -> Callable[[], None]:
+    """preexec_fn: :func:`die_with_parent`, and with ``nice`` that niceness (a Ray worker runs
+    at 15 and its children would inherit it: the silos then yield to everything else on the
+    node). Lowering it needs the privilege to; without it the child keeps its parent's."""
+    if nice is None:
+        return die_with_parent
+
+    def setup() -> None:
+        die_with_parent()
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+    return setup
+
+
 FEDCDL = [sys.executable, "-m", "fedcdl"]  # the `fedcdl` console script, in this interpreter
 
 
@@ -166,9 +180,10 @@ def fresh_log(path: Path) -> Path:
 class Children:
     """The processes of one run, by name (``coordinator``, ``silo-<i>``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, nice: int | None = None) -> None:
         self.procs: dict[str, subprocess.Popen] = {}
         self._logs: list[Any] = []
+        self._setup = child_setup(nice)  # every process started here: dies with us, at this niceness
 
     def _log(self, path: Path) -> Any:
         log = open(fresh_log(path), "ab")
@@ -178,7 +193,7 @@ class Children:
     def start(self, name: str, cmd: list[str], log_path: Path, env: dict[str, str]) -> subprocess.Popen:
         log = self._log(log_path)
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                env=env, preexec_fn=die_with_parent)
+                                env=env, preexec_fn=self._setup)
         self.procs[name] = proc
         return proc
 
@@ -202,7 +217,7 @@ class Children:
         expected = len(ids) + (1 if coordinator else 0)
         server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log,
                                   stdin=subprocess.PIPE if hold else subprocess.DEVNULL,
-                                  env=env, preexec_fn=die_with_parent)
+                                  env=env, preexec_fn=self._setup)
         self.procs["forkserver"] = server
         started = threading.Event()
         ready = threading.Event()

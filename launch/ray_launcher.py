@@ -160,10 +160,11 @@ class NodeAgent:
             config.save(self.layout.config)
 
     def start(self, silo_ids: list[int], coordinator: bool, resume: bool, suffix: str, tag: str,
-              cpus: int) -> dict[str, int]:
+              cpus: int, nice: int | None = None) -> dict[str, int]:
         """Start this node's processes (the coordinator first, if it is here); their pids.
         ``tag`` names this node's fork server log (every node has one); ``cpus``: the node's
-        CPUs as Ray counts them. Many silos a CPU (Exodus on a few nodes): as on one machine,
+        CPUs as Ray counts them; ``nice``: the niceness they run at (the driver's: Ray starts
+        its workers, this agent among them, at 15, which the silos would inherit). Many silos a CPU (Exodus on a few nodes): as on one machine,
         at most ``cpus`` of them compute at once (unless the run sets its own cap), without
         Zenoh shared memory, with glibc handing freed memory back."""
         from fedcdl.launch.launcher import Children, child_command, child_environment, forking_wanted
@@ -181,7 +182,7 @@ class NodeAgent:
         if crowded:
             env.setdefault("MALLOC_MMAP_THRESHOLD_", str(2**20))
             env.setdefault("MALLOC_ARENA_MAX", "2")
-        self.children = Children()
+        self.children = Children(nice=nice)
         count = len(silo_ids) + (1 if coordinator else 0)
         if forking_wanted(count):
             self.children.start_forked(silo_ids, self.root, self.layout.logs / f"forkserver-{tag}{suffix}.log", env,
@@ -202,6 +203,16 @@ class NodeAgent:
             self.children.release_forked()
             self.held = False
         return {name: pid for name, pid in self.children.pids().items() if name != "forkserver"}
+
+    def niceness(self) -> dict[str, int | None]:
+        """The niceness each of this node's processes runs at (None: it is gone)."""
+        out: dict[str, int | None] = {}
+        for name, pid in self.children.pids().items():
+            try:
+                out[name] = os.getpriority(os.PRIO_PROCESS, pid)
+            except OSError:
+                out[name] = None
+        return out
 
     def poll(self, failures: dict[str, Any] | None = None) -> dict[str, Any]:
         """How this node's processes are (exited ones with their status, the running ones) and
@@ -380,15 +391,17 @@ def assign_endpoints(config: RunConfig, nodes: list[Node]) -> RunConfig:
 
 
 def write_placement(run_dir: RunDir, config: RunConfig, nodes: list[Node], share: float,
-                    pids: dict[str, dict[str, int]], startup_s: dict[str, float]) -> Path:
-    """placement.json: which process ran on which node, with its endpoint and pid, and how
-    long each start-up step took (s)."""
+                    pids: dict[str, dict[str, int]], startup_s: dict[str, float],
+                    nice: dict[str, int | None] | None = None) -> Path:
+    """placement.json: which process ran on which node, with its endpoint, pid and niceness,
+    and how long each start-up step took (s)."""
     processes = {}
     for node in nodes:
         for name in node.names:
             index = 0 if name == "coordinator" else 1 + int(name.split("-")[1])
             processes[name] = {"node_id": node.node_id, "ip": node.facts["ip"], "hostname": node.facts["hostname"],
-                               "endpoint": config.bus.endpoints[index], "pid": pids.get(node.node_id, {}).get(name)}
+                               "endpoint": config.bus.endpoints[index], "pid": pids.get(node.node_id, {}).get(name),
+                               "nice": (nice or {}).get(name)}
     return atomic_write_json(run_dir.root / "placement.json", {
         "launcher": "ray", "strategy": STRATEGY, "cpu_per_process": share, "startup_s": startup_s,
         "nodes": {n.node_id: {"ip": n.facts["ip"], "hostname": n.facts["hostname"], "agent_pid": n.facts["agent_pid"],
@@ -503,12 +516,18 @@ def launch_ray(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any]
         ship(run_dir, config, nodes, resume, say)
         step("ship")
         ray.get([n.agent.start.remote(n.silo_ids, "coordinator" in n.names, resume, suffix, n.node_id[:8],
-                                      int(n.facts["cpus"])) for n in nodes], timeout=COLLECT_TIMEOUT_S)
+                                      int(n.facts["cpus"]), os.nice(0)) for n in nodes], timeout=COLLECT_TIMEOUT_S)
         step("warm")  # every node's fork server has imported torch and built the overlay
         pids = dict(zip((n.node_id for n in nodes),
                         ray.get([n.agent.release.remote() for n in nodes], timeout=COLLECT_TIMEOUT_S)))
         step("start")  # every process forked, all nodes within about one call of each other
-        write_placement(run_dir, config, nodes, share, pids, startup_s)
+        nice = {name: value for node_nice in ray.get([n.agent.niceness.remote() for n in nodes], timeout=CALL_TIMEOUT_S)
+                for name, value in node_nice.items()}
+        higher = sorted(name for name, value in nice.items() if value is not None and value > os.nice(0))
+        if higher:
+            say(f"[yellow]{len(higher)} processes run at niceness {max(nice[n] for n in higher)} (Ray's workers'), "
+                f"not this launcher's {os.nice(0)}: lowering it needs the privilege to[/]")
+        write_placement(run_dir, config, nodes, share, pids, startup_s, nice)
         atomic_write_json(run_dir.pids, {"launcher": os.getpid(),
                                          **{name: pid for node_pids in pids.values() for name, pid in node_pids.items()},
                                          **{f"agent-{n.facts['hostname']}-{n.node_id[:8]}": n.facts["agent_pid"]

@@ -8,6 +8,7 @@ driver's side is checked as a user would read it: placement.json, summary.json, 
 from __future__ import annotations
 
 import json
+import os
 import signal
 from pathlib import Path
 
@@ -72,6 +73,9 @@ def test_ray_run_spreads_the_silos_and_matches_the_in_memory_run(gaia_tiny, tmp_
         assert len(silo_nodes) >= 3 and placement["strategy"] == "SPREAD"
         assert set(placement["processes"]) == {"coordinator", *(f"silo-{i}" for i in range(11))}
         assert len(list((out / "logs").glob("forkserver-*.log"))) == len(placement["nodes"])  # one a node
+        # at the launcher's niceness, not the 15 of Ray's workers (root may lower it; others keep 15 and are told)
+        nice = {fact["nice"] for fact in placement["processes"].values()}
+        assert nice == {os.nice(0)} if os.geteuid() == 0 else nice <= {os.nice(0), 15}, nice
         z = summary_of(out)
         assert z["status"] == "complete" and z["failed"] == {}
         assert len(z["backbone_hashes"]) == 11 and len(set(z["backbone_hashes"].values())) == 11
