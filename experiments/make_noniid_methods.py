@@ -33,10 +33,11 @@ methods = [  # name, method label, scheme, settings
 TUNED_FROM = {"dronet": "dronet", "cdl-tuned": "cdl", "moon-dfl": "moon-dfl", "moon-sfl": "moon-dfl",
               "tracking": "tracking", "fedavg": "fedavg", "fedprox": "fedprox", "scaffold": "scaffold",
               "fedbn": "fedbn", "ditto": "ditto", "fedadam": "fedadam"}
-tuned = {row.name: row.settings for row in load_table(Path(__file__).resolve().parent / "methods.toml").rows}
-methods = [(name, label, scheme, {**settings, **{k: v for k, v in tuned[TUNED_FROM[name]].items()
-                                                 if k not in ("heterogeneity", "mode", "algo")}}
-            if name in TUNED_FROM else settings) for name, label, scheme, settings in methods]
+tuned = {row.name: row for row in load_table(Path(__file__).resolve().parent / "methods.toml").rows}
+methods = [(name, tuned[TUNED_FROM[name]].method, scheme,  # the label too: it names the tuned values
+            {**settings, **{k: v for k, v in tuned[TUNED_FROM[name]].settings.items()
+                            if k not in ("heterogeneity", "mode", "algo")}})
+           if name in TUNED_FROM else (name, label, scheme, settings) for name, label, scheme, settings in methods]
 out = ['''# Issue 15: CDL's readings and the field's methods against client drift, on the heterogeneity
 # dial. Every method at H in {0, 1} (0: frames dealt IID; 1: the strongest preset) and u in {1, 5}
 # local steps on the same compute (100 steps a silo at `small`), Gaia, 5 seeds, every row against
