@@ -325,6 +325,11 @@ class SiloRole:
             tensors = encode(tensors)
         tensors = exchange.join(tensors, self.learner.objective.outgoing())
         prepare_s = self.clock() - start
+        if self.liveness is not None:
+            # a look at the tokens first: a neighbour whose link broke and re-formed while we
+            # trained gets our last frames again (_peers_returned) before this one, in order, and
+            # so does not take this round's frame as proof that the round it missed is lost
+            self.liveness()
         sent = self.channel.send(keys.weights(self.config.bus_run, self.name), "weights", round_k, tensors,
                                  samples=self.learner.samples, codec=codec)
         record.t_encode = prepare_s + sent.t_encode
