@@ -164,9 +164,10 @@ class NodeAgent:
         """Start this node's processes (the coordinator first, if it is here); their pids.
         ``tag`` names this node's fork server log (every node has one); ``cpus``: the node's
         CPUs as Ray counts them; ``nice``: the niceness they run at (the driver's: Ray starts
-        its workers, this agent among them, at 15, which the silos would inherit). Many silos a CPU (Exodus on a few nodes): as on one machine,
-        at most ``cpus`` of them compute at once (unless the run sets its own cap), without
-        Zenoh shared memory, with glibc handing freed memory back."""
+        its workers, this agent among them, at 15, which the silos would inherit). Many silos
+        a CPU (Exodus on a few nodes): as on one machine, at most ``cpus`` of them compute at
+        once (unless the run sets its own cap), without Zenoh shared memory, with glibc
+        handing freed memory back."""
         from fedcdl.launch.launcher import Children, child_command, child_environment, forking_wanted
 
         config = RunConfig.load(self.layout.config)

@@ -124,7 +124,7 @@ class SGD(_Optimizer):
         super().__init__(params, lr, weight_decay)
         if not 0.0 <= momentum < 1.0:
             raise ValueError(f"sgd: momentum must lie in [0, 1), got {momentum!r}")
-        self.fixed = {**SGD_GROUP, "momentum": momentum if momentum else 0}
+        self.fixed = {**SGD_GROUP, "momentum": momentum or 0}  # 0 as torch.optim writes it: old checkpoints load
 
     @torch.no_grad()
     def step(self) -> None:
