@@ -52,12 +52,12 @@ tunes = "experiments/methods.toml"
        + 'published = { scale = "small", seeds = [0, 1] }\n', scales]
 for name, points in GRIDS.items():
     base = rows[name]
+    varied = {k for p in points for k in p if k != "label"}  # the grid's keys: a point sets its own, else the default
     for point in points:
         point = dict(point)  # a "label" names a point whose keys would make too long a run id
         label = point.pop("label", None) or "-".join(f"{k.rsplit('.', 1)[-1]}{v}" for k, v in point.items()
                                                     if k != "optimizer")
-        varied = {k for p in points for k in p if k != "label"}  # the grid's keys: a point sets its own,
-        settings = {**{k: v for k, v in base.settings.items() if k not in varied}, **point}  # else the default
+        settings = {**{k: v for k, v in base.settings.items() if k not in varied}, **point}
         # the method's bare name: what a point sets is its own column of the tuning table
         entry = {"name": f"{name}-{label}", "method": base.method.split(" (")[0], "scheme": base.scheme, "tunes": name,
                  **({"criterion": CRITERIA[name]} if name in CRITERIA else {}),

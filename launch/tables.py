@@ -360,8 +360,8 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
 
     runs = plan(table, scale, seeds, out)
     for run in runs:  # every row's settings checked before the first run: a bad row fails now, not hours in
-        row_config(table, run.row, scale, run.seed,
-                   ensure_dataset(table, run.row, scale, cache_dir, data, data_iid, build=False))
+        run.config = row_config(table, run.row, scale, run.seed,
+                                ensure_dataset(table, run.row, scale, cache_dir, data, data_iid, build=False))
     for index, run in enumerate(runs):
         run.lock_path.parent.mkdir(parents=True, exist_ok=True)
         lock = try_lock(run.lock_path, note=f"pid {os.getpid()}")
@@ -373,9 +373,7 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
             continue
         try:
             if run.done:
-                wanted = row_config(table, run.row, scale, run.seed,
-                                    ensure_dataset(table, run.row, scale, cache_dir, data, data_iid, build=False))
-                stale = stale_reason(run.run_dir, wanted)
+                stale = stale_reason(run.run_dir, run.config)
                 if stale is None:
                     if on_done is not None:
                         on_done(run, None, 0.0)
@@ -384,8 +382,7 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
                 run.run_dir.rename(aside)  # kept, not deleted: it was a real run, just not this one
                 log.warning("%s: finished under other settings (%s), moved to %s and run again",
                             run.row.name, stale, aside)
-            path = ensure_dataset(table, run.row, scale, cache_dir, data, data_iid)
-            run.config = row_config(table, run.row, scale, run.seed, path)
+            ensure_dataset(table, run.row, scale, cache_dir, data, data_iid)  # built here, at the path run.config names
             if on_start is not None:
                 on_start(run, index, len(runs))
             started = time.perf_counter()
