@@ -25,6 +25,7 @@ from fedcdl.proto.liveness import Liveness, alive_silos, token_key
 from fedcdl.runtime.session import emulated_wan
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.learn.evaluate import evaluate_state, predict, scores
+from fedcdl.runtime.allocator import release_freed_memory
 from fedcdl.learn.learner import ArraySplit, init_model, model_recipe, state_arrays
 from fedcdl.learn.precision import prepare_model
 
@@ -137,6 +138,9 @@ class Evaluator:
         score_per_silo(self.model, self.val_splits, record)
         if record.round >= self.config.rounds - 1 and any(s is not None for s in self.own_test_splits):
             score_own_tests(self.model, self.own_test_splits, record)
+        # scoring is rare: give its activations back rather than hold them through the training
+        # rounds between (with freed memory kept, ~100 MB at 200 px)
+        release_freed_memory()
         record.t_eval = clock() - start
 
 

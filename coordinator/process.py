@@ -72,12 +72,12 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
     secret = layout.read_secret()
     dataset = open_dataset(config.data)
     writer = None
-    bus = open_bus(config.bus, "coordinator")
+    floats = exchanged_float_count(init_model(config.model, dataset.image_size, 0), config.algo)
+    bus = open_bus(config.bus, "coordinator", message_bytes=4 * floats)
     try:
         overlay = None
         if config.mode == "sfl":  # the star, for --emulate-wan
-            overlay = build_run_overlay(config, exchanged_float_count(init_model(config.model, dataset.image_size, 0),
-                                                                      config.algo))
+            overlay = build_run_overlay(config, floats)
         coordinator = coordinator_role(config.mode)(config, bus, dataset.image_size, secret, dataset.test(),
                                                      overlay=overlay, val_splits=val_splits_of(dataset, config.silos),
                                                      own_test_splits=own_test_splits_of(dataset, config.silos),

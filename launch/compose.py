@@ -47,7 +47,7 @@ ROUTER_KINDS = ("zenohd", "fedcdl")    # the official router image, or `fedcdl r
 NETWORKS = ("bridge", "host")          # the compose project's network, or the host's (loopback endpoints)
 RUNS_MOUNT = "/runs"
 DATA_MOUNT = "/data"
-SHM_SIZE = "256m"                      # > the 64 MiB Zenoh shared-memory pool of each process
+SHM_SIZE = "256m"                      # > a process's Zenoh shared-memory pool (four messages; 64 MiB if unknown)
 COMPOSE_MODES = ("sfl", "dfl")         # cll is one process: nothing to compose
 PROCESS_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 

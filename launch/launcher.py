@@ -305,9 +305,9 @@ def prepare(run_dir: RunDir, config: RunConfig) -> RunConfig:
     config = dataclasses.replace(config, bus=bus).validate()
     if big_run(config):
         # many silos per core: N steps at a time (peak memory N steps' working sets, not 80), and
-        # no 64 MB Zenoh shared-memory pool in each of 80 processes (5 GB of /dev/shm for 1.26 MB
-        # messages over loopback). Not for 11 silos on 2 cores: there the queue's tail idles a
-        # core for about what time-slicing costs (docs/PERFORMANCE.md section 7).
+        # no Zenoh shared-memory pool in each of 80 processes (every peer maps every pool it
+        # receives from: /dev/shm and page tables grow with the pairs). Not for 11 silos on 2
+        # cores: there the queue's tail idles a core for about what time-slicing costs (docs/PERFORMANCE.md section 7).
         if not config.max_concurrent_compute:
             config = dataclasses.replace(config, max_concurrent_compute=usable_cores())
         config = dataclasses.replace(config, bus=dataclasses.replace(config.bus, shared_memory=False))

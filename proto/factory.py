@@ -14,28 +14,31 @@ from typing import Any
 from fedcdl.proto.bus import Bus
 
 
-def _memory(bus: Any, role: str, silo_id: int | None, sources: list[int] | None, hub: Any) -> Bus:
+def _memory(bus: Any, role: str, silo_id: int | None, sources: list[int] | None, hub: Any,
+            message_bytes: int) -> Bus:
     if hub is None:
         raise ValueError("[bus] kind memory: its endpoints share one hub, in the process that runs every role")
     return hub.endpoint()
 
 
-def _zenoh(bus: Any, role: str, silo_id: int | None, sources: list[int] | None, hub: Any) -> Bus:
+def _zenoh(bus: Any, role: str, silo_id: int | None, sources: list[int] | None, hub: Any,
+           message_bytes: int) -> Bus:
     from fedcdl.proto.zenoh_bus import ZenohBus, session_config
 
-    return ZenohBus(session_config(bus, role, silo_id, sources))
+    return ZenohBus(session_config(bus, role, silo_id, sources, message_bytes))
 
 
 BUSES: dict[str, Callable[..., Bus]] = {"memory": _memory, "zenoh": _zenoh}
 
 
 def open_bus(bus: Any, role: str, silo_id: int | None = None, sources: list[int] | None = None,
-             hub: Any = None) -> Bus:
+             hub: Any = None, message_bytes: int = 0) -> Bus:
     """The bus of one role of a run: ``bus`` its ``[bus]`` settings, ``role`` "silo" or
-    "coordinator", ``sources`` the silos it receives from directly, ``hub`` the memory hub."""
+    "coordinator", ``sources`` the silos it receives from directly, ``hub`` the memory hub,
+    ``message_bytes`` the size of the run's weight messages (0: unknown)."""
     if bus.kind not in BUSES:
         raise ValueError(f"[bus] kind: {bus.kind!r} is not one of {sorted(BUSES)}")
-    return BUSES[bus.kind](bus, role, silo_id, sources, hub)
+    return BUSES[bus.kind](bus, role, silo_id, sources, hub, message_bytes)
 
 
 def new_hub() -> Any:

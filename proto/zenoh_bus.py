@@ -115,8 +115,29 @@ class ZenohConfig:
 CONNECT_WAIT_MS = 2_000    # a session waits this long for its first links at open; the rest come in the background
 
 
-def session_config(bus, role: str, silo_id: int | None = None, sources: list[int] | None = None) -> ZenohConfig:
-    """The Zenoh session settings of one process of a run, from its ``[bus]`` settings.
+SHM_POOL_MESSAGES = 4        # weight messages a process's shared-memory pool holds at once
+SHM_POOL_MIN_BYTES = 4 * 2**20
+SHM_MESSAGE_SLACK_BYTES = 64 * 2**10  # a frame's header and tensor names beside its floats
+
+
+def shm_pool_bytes(bus, message_bytes: int = 0) -> int:
+    """The shared-memory pool of one process: ``[bus] shm_pool_mb`` when set, else room for
+    :data:`SHM_POOL_MESSAGES` of the run's weight messages (``message_bytes`` each; unknown:
+    the 64 MiB default). Zenoh touches its whole pool and every peer on the host maps it, so a
+    64 MiB pool for 1.26 MB messages was most of a silo's memory after its activations; a message
+    that finds the pool full goes over TCP instead."""
+    if bus.shm_pool_mb:
+        return int(bus.shm_pool_mb * 2**20)
+    if message_bytes <= 0:
+        return ZenohConfig.shm_pool_bytes
+    pool = SHM_POOL_MESSAGES * (message_bytes + SHM_MESSAGE_SLACK_BYTES)
+    return max(SHM_POOL_MIN_BYTES, -(-pool // 2**20) * 2**20)
+
+
+def session_config(bus, role: str, silo_id: int | None = None, sources: list[int] | None = None,
+                   message_bytes: int = 0) -> ZenohConfig:
+    """The Zenoh session settings of one process of a run, from its ``[bus]`` settings;
+    ``message_bytes``: the size of the run's weight messages (sizes the shared-memory pool).
 
     Peer mode: the coordinator listens on ``base_port``, silo i on ``base_port + 1 + i``;
     silo i connects to the coordinator and to each in-neighbour (peers do not relay, so the
@@ -124,7 +145,8 @@ def session_config(bus, role: str, silo_id: int | None = None, sources: list[int
     """
     # connecting never blocks start-up: a peer that is not up yet (or never comes) is retried in
     # the background, and the join deadline decides who is in the run
-    common = {"shared_memory": bus.shared_memory, "lease_ms": bus.lease_ms, "connect_timeout_ms": CONNECT_WAIT_MS,
+    common = {"shared_memory": bus.shared_memory, "shm_pool_bytes": shm_pool_bytes(bus, message_bytes),
+              "lease_ms": bus.lease_ms, "connect_timeout_ms": CONNECT_WAIT_MS,
               "connect_blocking": False}
     if bus.zenoh_mode == "client":
         return ZenohConfig(mode="client", connect=tuple(bus.routers), **common)

@@ -118,6 +118,7 @@ class BusConfig:
     # 0..N-1 (the Ray launcher writes them); empty: host + base_port as above
     endpoints: tuple[str, ...] = ()
     shared_memory: bool = True
+    shm_pool_mb: float = 0.0          # Zenoh shared-memory pool of each process; 0: four weight messages, >= 4 MiB
     deadline_s: float = 120.0         # longest wait for a round's messages
     join_deadline_s: float = 0.0      # start-up: a silo not up by then is absent for the run; 0: 60 s + 2 s a silo
     min_fraction: float = 1.0         # SFL: fraction of silos that must arrive before aggregating
@@ -139,6 +140,7 @@ class BusConfig:
         _bounded(self, "wan_extra_latency_ms", 0.0, 60_000.0)
         if not MIN_LEASE_MS <= self.lease_ms <= MAX_LEASE_MS:
             raise ConfigError(f"[bus] lease_ms: must lie in [{MIN_LEASE_MS}, {MAX_LEASE_MS}], got {self.lease_ms!r}")
+        _bounded(self, "shm_pool_mb", 0.0, 4096.0)
         if not 0.0 <= self.wan_loss < 1.0:
             raise ConfigError(f"[bus] wan_loss: must lie in [0, 1), got {self.wan_loss!r}")
         if (self.wan_loss or self.wan_extra_latency_ms) and not self.emulate_wan:

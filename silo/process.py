@@ -97,7 +97,8 @@ def _start(run_dir: Path, silo_id: int, resume: bool, overlay: object = None):
         truncate_records(layout.silo_records(silo_id), start_round)
     phase("learner")
     role.first_round = start_round
-    bus = open_bus(config.bus, "silo", silo_id, role.sources())
+    message_bytes = 4 * exchanged_float_count(role.learner.backbone, config.algo)
+    bus = open_bus(config.bus, "silo", silo_id, role.sources(), message_bytes=message_bytes)
     try:
         role.connect(bus)
         phase("session")

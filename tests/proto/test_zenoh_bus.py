@@ -18,7 +18,9 @@ import zenoh
 from fedcdl.proto import keys
 from fedcdl.proto.inbox import Inbox
 from fedcdl.proto.wire import FrameEncoder, Message, encode, expected_shapes_of
-from fedcdl.proto.zenoh_bus import ZenohBus, ZenohConfig, free_tcp_port, loopback, run_router
+from fedcdl.proto.zenoh_bus import (ZenohBus, ZenohConfig, free_tcp_port, loopback, run_router, session_config,
+                                   shm_pool_bytes)
+from fedcdl.runtime.settings import BusConfig, ConfigError
 from wire_support import SECRET, resnet8_tensors
 
 RUN = "ztest"
@@ -246,7 +248,26 @@ def _reusing_publisher(config: ZenohConfig, rounds: int, done) -> None:
         bus.close()
 
 
-def test_publish_copies_so_a_reused_encoder_buffer_is_safe():
+def test_shared_memory_pool_is_sized_from_the_run_s_messages():
+    """Four weight messages (with slack for the header), at least 4 MiB; ``[bus] shm_pool_mb``
+    overrides; an unknown message size keeps the 64 MiB default. The size reaches Zenoh."""
+    bus = BusConfig(base_port=7000)
+    assert shm_pool_bytes(bus, 1_262_000) == 6 * 2**20         # DroNet: 4 x (1.26 MB + 64 KiB)
+    assert shm_pool_bytes(bus, 10_000) == 4 * 2**20
+    assert shm_pool_bytes(bus, 25 * 2**20) == 101 * 2**20
+    assert shm_pool_bytes(bus) == 64 * 2**20
+    assert shm_pool_bytes(BusConfig(shm_pool_mb=12.0), 1_262_000) == 12 * 2**20
+    config = session_config(bus, "silo", 0, [1], message_bytes=1_262_000)
+    assert config.shm_pool_bytes == 6 * 2**20
+    assert config.to_zenoh().get_json("transport/shared_memory/transport_optimization/pool_size") == str(6 * 2**20)
+    with pytest.raises(ConfigError):
+        BusConfig(shm_pool_mb=-1.0).validate()
+
+
+@pytest.mark.parametrize("pool_bytes", [64 * 2**20, 2 * 2**20], ids=["pool-64MiB", "pool-holds-one-frame"])
+def test_publish_copies_so_a_reused_encoder_buffer_is_safe(pool_bytes):
+    """Also with a shared-memory pool that holds one 1.26 MB frame at a time: the frames that find
+    it full still arrive, intact (Zenoh sends them over the link)."""
     rounds = 4
     port = free_tcp_port()
     done = CTX.Event()
@@ -256,7 +277,8 @@ def test_publish_copies_so_a_reused_encoder_buffer_is_safe():
         box = Inbox(SECRET, RUN, "weights", expected_shapes=expected_shapes_of(resnet8_tensors()),
                     window_rounds=rounds)
         bus.subscribe(keys.weights_all(RUN), box.on_message)
-        child = CTX.Process(target=_reusing_publisher, args=(ZenohConfig(connect=(loopback(port),)), rounds, done))
+        child = CTX.Process(target=_reusing_publisher, args=(ZenohConfig(connect=(loopback(port),), shm_pool_bytes=pool_bytes),
+                                                                   rounds, done))
         child.start()
         end = time.monotonic() + 20
         while box.accepted + sum(box.rejected.values()) < rounds and time.monotonic() < end:
