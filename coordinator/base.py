@@ -122,6 +122,10 @@ class Evaluator:
         self.subset = curve_subset(test_split, config.eval_frames)
         self.val_splits = val_splits
         self.own_test_splits = own_test_splits or []
+        # a coordinator process of its own scores rarely: it gives the scoring's activations back
+        # rather than hold them through the training rounds between (~100 MB at 200 px with freed
+        # memory kept). Not in the one-process engine, whose silos would fault theirs back in.
+        self.release_after_scoring = False
 
     def is_eval_round(self, round_k: int) -> bool:
         return round_k % self.config.eval_every == 0 or round_k == self.config.rounds - 1
@@ -138,9 +142,8 @@ class Evaluator:
         score_per_silo(self.model, self.val_splits, record)
         if record.round >= self.config.rounds - 1 and any(s is not None for s in self.own_test_splits):
             score_own_tests(self.model, self.own_test_splits, record)
-        # scoring is rare: give its activations back rather than hold them through the training
-        # rounds between (with freed memory kept, ~100 MB at 200 px)
-        release_freed_memory()
+        if self.release_after_scoring:
+            release_freed_memory()
         record.t_eval = clock() - start
 
 

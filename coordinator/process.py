@@ -82,6 +82,7 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
                                                      overlay=overlay, val_splits=val_splits_of(dataset, config.silos),
                                                      own_test_splits=own_test_splits_of(dataset, config.silos),
                                                      checkpoints=layout.checkpoints("coordinator"))
+        coordinator.evaluator.release_after_scoring = True
         start_round = 0
         if resume and config.mode == "sfl":
             start_round = coordinator.restore(layout.checkpoints("coordinator"), layout.resume_round_limit(config.run_id))
