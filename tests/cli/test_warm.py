@@ -8,12 +8,14 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
 
 from fedcdl.launch.warm import WarmFedcdl
 from fedcdl.proto.zenoh_bus import free_tcp_port
+from fedcdl.runtime.session import STOP_GRACE_S
 
 
 @pytest.fixture(scope="module")
@@ -82,9 +84,11 @@ time.sleep(120)
         assert not _gone(server) and not _gone(child)
         harness.kill()
         harness.wait(10)
-        for _ in range(200):  # bounded: the kernel signals them at once
-            if _gone(server) and _gone(child):
-                break
+        # bounded: the kernel signals them at once, and a process spends at most STOP_GRACE_S in
+        # its finally blocks; the rest is slack for a loaded machine (10 s was once too little
+        # under the suite plus a results campaign on 2 cores)
+        end = time.monotonic() + STOP_GRACE_S + 26.0
+        while time.monotonic() < end and not (_gone(server) and _gone(child)):
             threading.Event().wait(0.05)
         assert _gone(server) and _gone(child), (line, (tmp_path / "router.log").read_text())
     finally:
