@@ -16,7 +16,7 @@ runtime.settings: none of them touches Zenoh, proto/ or the coordinator), so bot
 the same ResNet-8 (DroNet) at 200x200, the same :class:`learn.learner.LocalLearner` step (algo
 ``plain``, Adam 1e-3, batch 32, u = 1) on the same silo train splits; only the framework differs.
 
-Six phases, one after the other in this one run, all on the same machine:
+The phases, one after the other in this one run, all on the same machine:
 
 1. plain A, twice: the same 11 clients' steps with no framework (bench_overhead.plain, algo
    ``plain``): one process per core, each owning every ``workers``-th client's LocalLearner, one
@@ -25,7 +25,10 @@ Six phases, one after the other in this one run, all on the same machine:
    memory kept for the next step (``runtime.allocator.keep_freed_memory``, what every fedcdl
    process that steps does) and once with the system allocator's defaults (what any other
    PyTorch process does, Flower's workers included): glibc's defaults fault a step's large
-   activations back in every step.
+   activations back in every step. Then (``--per-silo-ideal``, on by default) the same steps in
+   one plain process a silo, 11 processes time-sliced on the cores as fedcdl's silos are, memory
+   kept: what a process per silo costs before any framework (its round: the last process to
+   finish). Every worker builds its learners first and they start together (a barrier).
 2. fedcdl: ``fedcdl run --mode sfl --algo plain --bus zenoh --topology gaia --rounds R
    --batch-size 32 --local-steps 1 --eval-every R`` (11 silo processes + the coordinator, fedcdl's
    defaults otherwise). Round k ends when the last silo has published its round-k update.
@@ -41,7 +44,7 @@ Six phases, one after the other in this one run, all on the same machine:
    It runs under ``--flower-python`` as a child (``--flower-side``), its stamps back as JSON.
    ``--flower-allocator kept`` gives Flower's workers fedcdl's allocator setting (default
    ``system``: Flower as it comes).
-4. plain B, twice: as 1, in the reverse order.
+4. plain B: as 1, in the reverse order.
 
 Round time: each round's end minus the previous one's, over rounds 2..R-1 (fedcdl numbering;
 ``--first``): round 0 holds the start, and fedcdl's round 1 also waits for its coordinator's
@@ -395,6 +398,9 @@ def main() -> int:
     parser.add_argument("--flower-allocator", choices=ALLOCATORS, default="system",
                         help="Flower's workers with the system allocator's defaults (Flower's own) or with "
                              "fedcdl's kept freed memory (runtime/allocator.py), to see what that setting is worth there")
+    parser.add_argument("--per-silo-ideal", action=argparse.BooleanOptionalAction, default=True,
+                        help="also time one plain-PyTorch process a silo, time-sliced like fedcdl's silos "
+                             "(what a process per silo costs before any framework)")
     parser.add_argument("--flower-side", type=Path, default=None, metavar="RESULT_JSON",
                         help="internal: run only the Flower simulation (under --flower-python), stamps to RESULT_JSON")
     args = parser.parse_args()
@@ -426,8 +432,18 @@ def main() -> int:
         ideals[allocator].append(plain(args.data, args.rounds, args.workers, SILOS, algo="plain", allocator=allocator))
         phases.append(f"{name}, {allocator}")
 
+    # and one plain-PyTorch process a silo, time-sliced as fedcdl's silos are (memory kept): what a
+    # process per silo costs before any framework (its round: the last process to finish)
+    per_silo_ideal: list[dict] = []
+
+    def per_silo_phase(name: str) -> None:
+        if args.per_silo_ideal:
+            print(f"plain {name}, one process a silo ... (load {load_average()})", flush=True)
+            per_silo_ideal.append(plain(args.data, args.rounds, SILOS, SILOS, algo="plain", allocator="kept"))
+
     ideal_phase("A", "kept")
     ideal_phase("A", "system")
+    per_silo_phase("A")
     print("fedcdl ...", flush=True)
     f = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run", args.timeout,
                    args.fedcdl_extra.split())
@@ -442,6 +458,7 @@ def main() -> int:
     w = run_flower(args.flower_python, args.data, args.rounds, args.seed, args.out_dir, args.timeout,
                    args.flower_allocator)
     loads["after_flower"] = load_average()
+    per_silo_phase("B")
     ideal_phase("B", "system")
     ideal_phase("B", "kept")
     loads["end"] = load_average()
@@ -458,6 +475,12 @@ def main() -> int:
                 "mean_s": mean}
 
     ideal = {name: ideal_of(runs) for name, runs in ideals.items()}
+    per_silo = None
+    if per_silo_ideal:
+        rounds_s = [x for run in per_silo_ideal for x in run["slowest"]]
+        per_silo = {"round_ms_mean": round(statistics.mean(rounds_s) * 1e3, 1),
+                    "A_ms": round(statistics.mean(per_silo_ideal[0]["slowest"]) * 1e3, 1),
+                    "B_ms": round(statistics.mean(per_silo_ideal[-1]["slowest"]) * 1e3, 1)}
     ideals_s = {name: i.pop("mean_s") for name, i in ideal.items()}
     fed = framework_summary(f, ideals_s["kept"], args.first, ideals_s)
     flo = framework_summary(w, ideals_s[args.flower_allocator], args.first, ideals_s)
@@ -477,7 +500,7 @@ def main() -> int:
         "command": "python bench/bench_flower.py " + " ".join(sys.argv[1:]),
         "setup": f"FedAvg, {SILOS} clients, DroNet (ResNet-8) 200x200, plain step, Adam 1e-3, batch 32, u=1, "
                  f"{args.rounds} rounds (rounds {args.first}..{args.rounds - 1} measured), data {args.data}",
-        "ideal": ideal, "phases": phases, "flower_allocator": args.flower_allocator,
+        "ideal": ideal, "ideal_one_process_a_silo": per_silo, "phases": phases, "flower_allocator": args.flower_allocator,
         "fedcdl": {**fed, "command": f["command"], "coordinator_eval_s": [round(x, 2) for x in f["coordinator_eval_s"]], "silo_parts_ms": {k: round(v * 1e3, 1)
                                                                     for k, v in f["silo_parts_s"].items()}},
         "flower": {**flo, "flwr": w["flwr"], "ray": w["ray"], "imported_s": round(w["imported_s"], 2),
@@ -500,6 +523,10 @@ def main() -> int:
     for name, i in ideal.items():
         print(f"  ideal, memory {name:6} (plain PyTorch, {args.workers} workers, balanced)  {i['round_ms_mean']:8.1f} ms a "
               f"round (A {i['A_ms']}, B {i['B_ms']}; one step {i['step_ms_mean']} ms, {i['cpu_s_per_round']:.2f} CPU s a round)")
+    if per_silo:
+        print(f"  ideal, one process a silo ({SILOS} plain-PyTorch processes time-sliced, memory kept)  "
+              f"{per_silo['round_ms_mean']:8.1f} ms a round (A {per_silo['A_ms']}, B {per_silo['B_ms']}; the last to "
+              f"finish); the {args.workers}-worker ideal's slowest worker {ideal['kept']['slowest_worker_ms']} ms")
     print(f"  (fedcdl's silos keep freed memory; Flower's workers: {args.flower_allocator}; each overhead is against "
           "the ideal with its own allocator)")
     for name, s in (("fedcdl over Zenoh", fed), (f"Flower {w['flwr']} sim", flo)):
@@ -526,7 +553,9 @@ def main() -> int:
           f"(target <= 0.90x); memory fedcdl/flower {memory:.2f}x (target <= 1.00x); "
           f"overhead vs the kept ideal fedcdl {fed['overhead_vs_ideal_kept']:.2f}x flower "
           f"{flo['overhead_vs_ideal_kept']:.2f}x, vs its own allocator's fedcdl {fed['overhead_vs_ideal']:.2f}x "
-          f"flower {flo['overhead_vs_ideal']:.2f}x")
+          f"flower {flo['overhead_vs_ideal']:.2f}x"
+          + (f"; fedcdl vs one plain process a silo {fed['round_ms_mean'] / per_silo['round_ms_mean']:.2f}x"
+             if per_silo else ""))
     return 0
 
 

@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def plain_worker(data: str, silos: list[int], rounds: int, seed: int, conn, algo: str = "cdl",
-                 allocator: str = "kept") -> None:
+                 allocator: str = "kept", start=None) -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
     from fedcdl.runtime.allocator import use_allocator
     from fedcdl.runtime.settings import RunConfig
@@ -55,6 +55,8 @@ def plain_worker(data: str, silos: list[int], rounds: int, seed: int, conn, algo
     dataset = open_dataset(data)
     config = RunConfig(silos=11, rounds=rounds, seed=seed, data=data, algo=algo)
     learners = [LocalLearner(config, dataset.train(i), dataset.image_size, i) for i in silos]
+    if start is not None:  # every worker built: they step together, as a round's silos do
+        start.wait(300)
     times = []
     for k in range(rounds):
         start = time.perf_counter()
@@ -78,10 +80,11 @@ def plain(data: str, rounds: int, workers: int, silos: int = 11, algo: str = "cd
     cpu0 = _children_cpu()
     ctx = mp.get_context("spawn")
     pipes, procs = [], []
+    start = ctx.Barrier(workers)
     for w in range(workers):
         parent, child = ctx.Pipe(duplex=False)
         proc = ctx.Process(target=plain_worker, args=(data, list(range(w, silos, workers)), rounds, 0, child, algo,
-                                                         allocator))
+                                                         allocator, start))
         proc.start()
         pipes.append(parent)
         procs.append(proc)
