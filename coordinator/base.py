@@ -23,9 +23,9 @@ from fedcdl.proto.control import Roster, listen, roster_key, send_roster
 from fedcdl.proto.inbox import Inbox
 from fedcdl.proto.liveness import Liveness, alive_silos, token_key
 from fedcdl.runtime.session import emulated_wan
+from fedcdl.runtime.allocator import release_freed_memory
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.learn.evaluate import evaluate_state, predict, scores
-from fedcdl.runtime.allocator import release_freed_memory
 from fedcdl.learn.learner import ArraySplit, init_model, model_recipe, state_arrays
 from fedcdl.learn.precision import prepare_model
 
