@@ -27,6 +27,9 @@ def table(
     plot_format: str = typer.Option("png", help="png | svg | pdf"),
     jobs: int = typer.Option(1, min=1, help="table processes sharing out the rows (one row a process at a time): "
                              "the file's rows run this many at once, e.g. one per core"),
+    keep_weights: bool = typer.Option(False, "--keep-weights", help="keep every silo's final backbone and the "
+                                      "checkpoints of each finished run [default: off: only the fleet's model, "
+                                      "the records and the summary stay]"),
 ) -> None:
     """Run every row of an experiment file (finished rows are kept) and write <out>/<table>-<scale>.md/.csv/.png."""
     import dataclasses
@@ -98,10 +101,11 @@ def table(
         workers: list = []
         try:
             if jobs > 1:
-                workers = _start_workers(spec, file, scale, seeds, out, data, data_iid, only, jobs - 1)
+                workers = _start_workers(spec, file, scale, seeds, out, data, data_iid, only, jobs - 1, keep_weights)
             with progress:
                 run_table(spec, scale, seed_list, out, default_cache_dir(), data, data_iid,
-                          on_start=on_start, on_round=on_round, on_done=on_done, on_busy=on_busy)
+                          on_start=on_start, on_round=on_round, on_done=on_done, on_busy=on_busy,
+                          keep_weights=keep_weights)
             failed = _wait_workers(workers)
         except (TableError, ValueError, RuntimeError, FileNotFoundError) as err:
             _stop_workers(workers)
@@ -121,7 +125,7 @@ def table(
 
 
 def _start_workers(spec, file: Path, scale: str, seeds: str, out: Path, data: Optional[Path],
-                   data_iid: Optional[Path], only: str, count: int) -> list:
+                   data_iid: Optional[Path], only: str, count: int, keep_weights: bool = False) -> list:
     """``count`` more ``fedcdl table`` processes on the same rows (they share them out through
     the rows' lock files), after every row's dataset is built here once (two processes must not
     build one cache at the same time). Each one's output goes to a log beside the rows."""
@@ -138,7 +142,7 @@ def _start_workers(spec, file: Path, scale: str, seeds: str, out: Path, data: Op
     folder.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, "-m", "fedcdl", "table", str(file), "--scale", scale, "--seeds", seeds, "--out", str(out)]
     command += (["--only", only] if only else []) + (["--data", str(data)] if data else []) + \
-        (["--data-iid", str(data_iid)] if data_iid else [])
+        (["--data-iid", str(data_iid)] if data_iid else []) + (["--keep-weights"] if keep_weights else [])
     workers = []
     for k in range(count):
         log_path = folder / f".worker-{k + 1}.log"

@@ -350,8 +350,11 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
               on_start: Callable[[RowRun, int, int], None] | None = None,
               on_round: Callable[[int, Any], None] | None = None,
               on_done: Callable[[RowRun, dict | None, float], None] | None = None,
-              on_busy: Callable[[RowRun, str], None] | None = None) -> list[RowRun]:
+              on_busy: Callable[[RowRun, str], None] | None = None,
+              keep_weights: bool = False) -> list[RowRun]:
     """Run every unfinished (row, seed); finished ones (summary.json present) are kept.
+    A run's silo backbones and checkpoints are removed once it has finished (its summary holds
+    their hashes and both evaluation views; the fleet model stays) unless ``keep_weights``.
 
     Each (row, seed) is run under a lock file beside its run directory: a (row, seed) that
     another process is running is left to it (``on_busy``), never started over under it, so
@@ -387,6 +390,8 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
                 on_start(run, index, len(runs))
             started = time.perf_counter()
             summary = execute_run(run.config, run.run_dir, on_round)
+            if not keep_weights and RunDir(run.run_dir).finished():
+                RunDir(run.run_dir).drop_silo_weights()
             if on_done is not None:
                 on_done(run, summary, time.perf_counter() - started)
         finally:

@@ -7,7 +7,8 @@
     records/coordinator.jsonl  cycle times and evaluations per round
     records/own-test-<i>.json  silo i's own final models scored on its own test (and validation) frames
     records/run.json       run facts (parameter count, baselines, final hashes, wall time)
-    backbones/silo-<i>.safetensors, backbones/global.safetensors   final weights
+    backbones/silo-<i>.safetensors, backbones/global.safetensors   final weights (a table keeps only
+                           the global one, unless --keep-weights)
     checkpoints/<role>/    periodic checkpoints
     summary.json           the headline numbers
     plots/*.png            convergence and cycle-time plots
@@ -18,6 +19,7 @@ Every process writes into it and the reports read it all, so it lives in ``runti
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets as _secrets
 from dataclasses import dataclass
@@ -82,6 +84,23 @@ class RunDir:
 
     def checkpoints(self, role: str) -> Path:
         return self.root / "checkpoints" / role
+
+    def drop_silo_weights(self) -> int:
+        """Remove each silo's final backbone and every checkpoint of a finished run, keeping the
+        fleet's model (``backbones/global.safetensors``), the records and the summary; returns the
+        bytes freed. For tables of hundreds of runs, whose results are their summaries: 11 silo
+        backbones a run filled a disk once (60 runs of the backbones table took 6.2 GB)."""
+        if not self.finished():
+            raise ValueError(f"{self.root}: the run is not finished; its silos' weights are what a resume needs")
+        freed = 0
+        paths = sorted((self.root / "backbones").glob("silo-*.safetensors"))
+        paths += sorted(p for p in (self.root / "checkpoints").rglob("*") if p.is_file())
+        for path in paths:
+            with contextlib.suppress(FileNotFoundError):
+                size = path.stat().st_size
+                path.unlink()
+                freed += size
+        return freed
 
     def create(self) -> "RunDir":
         for folder in (self.root, self.records, self.root / "backbones", self.plots, self.logs):

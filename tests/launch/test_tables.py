@@ -205,6 +205,10 @@ def test_a_mini_table_runs_end_to_end_and_resumes(tmp_path):
     run_table(table, "smoke", [0], out, cache, on_done=lambda run, summary, _: done.append((run.row.name,
                                                                                            summary is None)))
     assert done == [("cll-dronet", False), ("sfl-star", False), ("dfl-cdl", False)]
+    # a finished run keeps the fleet's model, its records and summary; its silos' weights go
+    for run in plan(table, "smoke", [0], out):
+        assert (run.run_dir / "backbones" / "global.safetensors").exists() and (run.run_dir / "summary.json").exists()
+        assert list((run.run_dir / "backbones").glob("silo-*")) == [] and (run.run_dir / "records").is_dir()
     paths = write_table(table, "smoke", [0], out)
     for kind in ("md", "csv", "convergence", "per_silo"):
         assert paths[kind].exists() and paths[kind].stat().st_size > 100, kind
