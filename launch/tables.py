@@ -390,8 +390,9 @@ def run_table(table: Table, scale: str, seeds: list[int], out: Path, cache_dir: 
                 on_start(run, index, len(runs))
             started = time.perf_counter()
             summary = execute_run(run.config, run.run_dir, on_round)
-            if not keep_weights and RunDir(run.run_dir).finished():
-                RunDir(run.run_dir).drop_silo_weights()
+            layout = RunDir(run.run_dir)
+            if not keep_weights and layout.finished():  # without a fleet model a run keeps everything
+                layout.drop_silo_weights()
             if on_done is not None:
                 on_done(run, summary, time.perf_counter() - started)
         finally:
