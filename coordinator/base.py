@@ -364,13 +364,9 @@ def write_run_facts(layout: Any, config: RunConfig, model: Any, dataset: Any, wa
     from fedcdl.learn.learner import exchanged_float_count, run_parameter_count
 
     global_hash = None if final_state is None else state_hash(final_state)
-    if final_state is not None:
-        if layout.global_backbone.exists():
-            logging.getLogger("fedcdl.coordinator").error(
-                "%s exists already (a finished run's model): left as it is", layout.global_backbone)
-        else:
-            save_arrays(layout.global_backbone, final_state,
-                        {"model": config.model, "image_size": str(dataset.image_size), "run": config.run_id})
+    # run.json first, the model second: the model marks the run finished (RunDir.finished), so
+    # a coordinator stopped between the two is resumed and writes both again, and one stopped
+    # after the model leaves run.json for the summary a resume writes from the records
     write_run_meta(layout, {
         "params": run_parameter_count(model, config.algo),
         "exchanged_floats": exchanged_float_count(model, config.algo),
@@ -378,3 +374,10 @@ def write_run_facts(layout: Any, config: RunConfig, model: Any, dataset: Any, wa
         "baselines": baselines(dataset), "backbone_hashes": backbone_hashes, "global_hash": global_hash,
         **(extra or {}),
     })
+    if final_state is not None:
+        if layout.global_backbone.exists():
+            logging.getLogger("fedcdl.coordinator").error(
+                "%s exists already (a finished run's model): left as it is", layout.global_backbone)
+        else:
+            save_arrays(layout.global_backbone, final_state,
+                        {"model": config.model, "image_size": str(dataset.image_size), "run": config.run_id})

@@ -66,6 +66,10 @@ def run_coordinator(run_dir: Path, resume: bool = False) -> int:
     config = RunConfig.load(layout.config)
     prepare_process(config.bus.kind)
     if resume and layout.finished():
+        if not layout.summary.exists():  # stopped after writing the run's model, before its summary
+            log.warning("%s: the run's model is there but not its summary: written now from the records",
+                        layout.root)
+            return _result_status(finalize(layout))
         log.info("%s: the run is finished (its model is %s): nothing to resume, nothing changed", layout.root,
                  layout.global_backbone)
         return 0
@@ -142,7 +146,11 @@ def _close(layout: RunDir, config: RunConfig, coordinator, dataset, started: flo
             extra["final"] = final
     write_run_facts(layout, config, coordinator.model, dataset, time.perf_counter() - started,
                     backbone_hashes(layout, config.silos), coordinator.final_state, extra)
-    summary = finalize(layout)
+    return _result_status(finalize(layout))
+
+
+def _result_status(summary: dict) -> int:
+    """0 for a run with a finite final evaluation, else the exit status that says what is wrong."""
     rmse, mae = summary.get("rmse"), summary.get("mae")
     if rmse is None or mae is None:
         log.error("the run has no final evaluation: its last round was neither observed nor left on disk")

@@ -13,6 +13,7 @@ import contextlib
 import ctypes
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -333,6 +334,13 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
     happens, a summary of what completed is written; the exit status is non-zero and names
     who failed and why.
     """
+    if resume and run_dir.finished() and not run_dir.summary.exists():  # stopped between its model and summary
+        from fedcdl.runtime.report import finalize
+
+        say(f"{run_dir.root}: the run's model is there but not its summary: written now from the records")
+        summary = finalize(run_dir)
+        finite = all(isinstance(summary.get(k), float) and math.isfinite(summary[k]) for k in ("rmse", "mae"))
+        return (0 if finite else 1), summary
     if resume and run_dir.finished():
         say(f"{run_dir.root}: the run is finished (its model is {run_dir.global_backbone}): nothing to resume, "
             "nothing changed; a new run needs another --out, or --force to move this one aside")

@@ -76,3 +76,28 @@ def test_an_observer_killed_at_the_last_round_and_restarted_gives_the_result(tri
     summary = json.loads(run_dir.summary.read_text())
     _has_a_result(summary)
     assert run_dir.global_backbone.exists() and summary["global_hash"]
+
+
+def test_a_run_stopped_between_its_model_and_its_summary_gets_its_summary_on_resume(triangle, tmp_path):
+    """The coordinator writes records/run.json, then the run's model (which marks the run
+    finished), then summary.json: one stopped after the model is resumed into writing the summary
+    from the records, by the coordinator alone or by `fedcdl run --resume`, and exits 0 (it once
+    exited 0 with no summary: "finished, nothing to resume")."""
+    import subprocess
+    import sys
+
+    gml, data = triangle
+    out = tmp_path / "run"
+    subprocess.run([sys.executable, "-m", "fedcdl", "run", "--mode", "dfl", "--algo", "plain", "--topology", str(gml),
+                    "--rounds", "3", "--batch-size", "8", "--data", str(data), "--bus", "zenoh", "--deadline", "20",
+                    "--out", str(out)],
+                   check=True, capture_output=True, timeout=240)
+    layout = RunDir(out)
+    whole = json.loads(layout.summary.read_text())
+    assert layout.finished() and (out / "records" / "run.json").exists()
+    for command in (["coordinator", "--run-dir", str(out), "--resume"], ["run", "--resume", str(out)]):
+        layout.summary.unlink()
+        done = subprocess.run([sys.executable, "-m", "fedcdl", *command], capture_output=True, text=True, timeout=240)
+        assert done.returncode == 0, done.stdout + done.stderr
+        again = json.loads(layout.summary.read_text())
+        assert again["rmse"] == whole["rmse"] and again["backbone_hashes"] == whole["backbone_hashes"], command
