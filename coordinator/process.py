@@ -8,7 +8,6 @@ rounds; then it waits for the silos to leave and writes the run's facts and summ
 from __future__ import annotations
 
 import logging
-import math
 import os
 import sys
 import time
@@ -25,7 +24,8 @@ from fedcdl.runtime.records import JsonlWriter, refuse_to_forget, truncate_recor
 from fedcdl.runtime.report import finalize
 from fedcdl.runtime.rundir import RunDir
 from fedcdl.proto.factory import open_bus, prepare_process
-from fedcdl.runtime.session import EXIT_BAD_RESULT, EXIT_NO_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm
+from fedcdl.runtime.session import (EXIT_BAD_RESULT, EXIT_NO_RESULT, EXIT_TOO_FEW, build_run_overlay, exit_on_sigterm,
+                                    result_status)
 from fedcdl.runtime.storage import atomic_write_json, os_error_line
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.learn.aggregate import state_hash
@@ -150,15 +150,14 @@ def _close(layout: RunDir, config: RunConfig, coordinator, dataset, started: flo
 
 
 def _result_status(summary: dict) -> int:
-    """0 for a run with a finite final evaluation, else the exit status that says what is wrong."""
-    rmse, mae = summary.get("rmse"), summary.get("mae")
-    if rmse is None or mae is None:
+    """:func:`runtime.session.result_status`, with a line that says what is wrong."""
+    status = result_status(summary)
+    if status == EXIT_NO_RESULT:
         log.error("the run has no final evaluation: its last round was neither observed nor left on disk")
-        return EXIT_NO_RESULT
-    if not all(math.isfinite(v) for v in (rmse, mae)):
-        log.error("the final evaluation is not finite (RMSE %s, MAE %s): the run failed", rmse, mae)
-        return EXIT_BAD_RESULT
-    return 0
+    elif status == EXIT_BAD_RESULT:
+        log.error("the final evaluation is not finite (RMSE %s, MAE %s): the run failed", summary.get("rmse"),
+                  summary.get("mae"))
+    return status
 
 
 def silos_done_on_disk(layout: RunDir, config: RunConfig) -> bool:

@@ -13,7 +13,6 @@ import contextlib
 import ctypes
 import dataclasses
 import json
-import math
 import os
 import signal
 import subprocess
@@ -26,7 +25,7 @@ from typing import Any
 
 from fedcdl.runtime.records import read_jsonl
 from fedcdl.runtime.rundir import RunDir
-from fedcdl.runtime.session import exit_reason
+from fedcdl.runtime.session import exit_reason, result_status
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.runtime.storage import atomic_write_json
 from fedcdl.runtime.slots import many_per_core, usable_cores
@@ -308,7 +307,8 @@ def prepare(run_dir: RunDir, config: RunConfig) -> RunConfig:
         # many silos per core: N steps at a time (peak memory N steps' working sets, not 80), and
         # no Zenoh shared-memory pool in each of 80 processes (every peer maps every pool it
         # receives from: /dev/shm and page tables grow with the pairs). Not for 11 silos on 2
-        # cores: there the queue's tail idles a core for about what time-slicing costs (docs/PERFORMANCE.md section 7).
+        # cores: there the queue's tail idles a core for about what time-slicing costs
+        # (docs/PERFORMANCE.md section 7).
         if not config.max_concurrent_compute:
             config = dataclasses.replace(config, max_concurrent_compute=usable_cores())
         config = dataclasses.replace(config, bus=dataclasses.replace(config.bus, shared_memory=False))
@@ -334,14 +334,13 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
     happens, a summary of what completed is written; the exit status is non-zero and names
     who failed and why.
     """
-    if resume and run_dir.finished() and not run_dir.summary.exists():  # stopped between its model and summary
-        from fedcdl.runtime.report import finalize
-
-        say(f"{run_dir.root}: the run's model is there but not its summary: written now from the records")
-        summary = finalize(run_dir)
-        finite = all(isinstance(summary.get(k), float) and math.isfinite(summary[k]) for k in ("rmse", "mae"))
-        return (0 if finite else 1), summary
     if resume and run_dir.finished():
+        if not run_dir.summary.exists():  # stopped between writing its model and its summary
+            from fedcdl.runtime.report import finalize
+
+            say(f"{run_dir.root}: the run's model is there but not its summary: written now from the records")
+            summary = finalize(run_dir)
+            return result_status(summary), summary
         say(f"{run_dir.root}: the run is finished (its model is {run_dir.global_backbone}): nothing to resume, "
             "nothing changed; a new run needs another --out, or --force to move this one aside")
         return 0, run_dir.read_summary()

@@ -28,6 +28,19 @@ EXIT_REASONS = {EXIT_STARTUP_FAILED: "failed to start", EXIT_DIVERGED: "diverged
                 EXIT_NO_RESULT: "no final evaluation"}
 
 
+def result_status(summary: dict[str, Any]) -> int:
+    """The exit status a run's summary earns: 0 for a finite final evaluation, EXIT_NO_RESULT
+    for none, EXIT_BAD_RESULT for a non-finite one."""
+    import math
+
+    rmse, mae = summary.get("rmse"), summary.get("mae")
+    if rmse is None or mae is None:
+        return EXIT_NO_RESULT
+    if not all(math.isfinite(v) for v in (rmse, mae)):
+        return EXIT_BAD_RESULT
+    return 0
+
+
 def exit_reason(code: int) -> str:
     """How a process's exit status reads in a summary: ``diverged``, ``killed (signal 9)``, ..."""
     if code == 0:
