@@ -74,7 +74,7 @@ def prepare(
             raise fail(f"{out}: already holds a run (config.toml); pass --overwrite to replace it")
         if overwrite:
             clear_run_outputs(layout.root)
-        settings = write_run_files(layout, settings)
+        settings = write_run_files(layout, settings, launched_here=False)
     typer.echo(f"prepared run {settings.run_id} in {layout.root}: {settings.mode.upper()} {settings.algo} on "
                f"{settings.topology}, {settings.silos} silos, routers {', '.join(settings.bus.routers)}, "
                f"data {settings.data}")

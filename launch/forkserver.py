@@ -67,6 +67,10 @@ def warm_up(run_dir: Path) -> object:
     preload(config.bus.kind)
     dataset = open_dataset(config.data)
     model = init_model(config.model, dataset.image_size, 0)
+    if config.max_concurrent_compute and config.shared_activations:
+        from fedcdl.runtime import arena
+
+        arena.reserve(config.max_concurrent_compute)  # before the fork: every silo maps the same arenas
     return build_run_overlay(config, exchanged_float_count(model, config.algo))
 
 

@@ -119,6 +119,17 @@ def big_run(config: RunConfig, cores: int | None = None) -> bool:
     return many_per_core(config.silos, cores)
 
 
+def arenas_pay(config: RunConfig) -> bool:
+    """More silos than cores, forked, no cap asked for and arenas buildable here: the launcher
+    caps compute at the cores, and the steps share one activation arena a core (runtime/arena.py).
+    Gaia on 2 cores: peak memory 1.99 against 3.79 GB, the round 1.03x (docs/PERFORMANCE.md
+    section 7). Without arenas a cap gives each step's memory back, 1.5x the round: no cap then."""
+    from fedcdl.runtime import arena
+
+    return (not config.max_concurrent_compute and config.shared_activations and config.silos > usable_cores()
+            and fork_silos_wanted(config) and arena.why_not_here() is None)
+
+
 def fork_silos_wanted(config: RunConfig) -> bool:
     """FEDCDL_LAUNCH=fork|exec forces the choice; otherwise fork on Linux whenever there are two
     or more silos. Forking saves each silo its interpreter's start-up (importing torch is ~2.5 s
@@ -292,8 +303,9 @@ class Children:
             log.close()
 
 
-def prepare(run_dir: RunDir, config: RunConfig) -> RunConfig:
-    """Pick the ports, write config.toml and the secret: everything a child needs to start."""
+def prepare(run_dir: RunDir, config: RunConfig, launched_here: bool = True) -> RunConfig:
+    """Pick the ports, write config.toml and the secret: everything a child needs to start.
+    ``launched_here``: this launcher starts the processes (not compose or a hand recipe later)."""
     bus = config.bus
     if bus.zenoh_mode == "peer" and bus.base_port == 0:
         from fedcdl.proto.ports import free_port_range
@@ -306,12 +318,13 @@ def prepare(run_dir: RunDir, config: RunConfig) -> RunConfig:
     if big_run(config):
         # many silos per core: N steps at a time (peak memory N steps' working sets, not 80), and
         # no Zenoh shared-memory pool in each of 80 processes (every peer maps every pool it
-        # receives from: /dev/shm and page tables grow with the pairs). Not for 11 silos on 2
-        # cores: there the queue's tail idles a core for about what time-slicing costs
-        # (docs/PERFORMANCE.md section 7).
+        # receives from: /dev/shm and page tables grow with the pairs). Fewer silos a core (Gaia
+        # on 2 cores) get the cap only where their steps can share arenas (arenas_pay).
         if not config.max_concurrent_compute:
             config = dataclasses.replace(config, max_concurrent_compute=usable_cores())
         config = dataclasses.replace(config, bus=dataclasses.replace(config.bus, shared_memory=False))
+    elif launched_here and arenas_pay(config):
+        config = dataclasses.replace(config, max_concurrent_compute=usable_cores())
     run_dir.create()
     config.save(run_dir.config)
     run_dir.write_secret()

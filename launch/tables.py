@@ -417,7 +417,8 @@ def stale_reason(run_dir: Path, wanted: RunConfig) -> str | None:
     for side in (a, b):
         side.pop("bus", None)
         side.pop("run_id", None)
-        side.pop("max_concurrent_compute", None)  # a machine knob the launcher sets, not the experiment
+        side.pop("max_concurrent_compute", None)  # machine knobs the launcher sets, not the experiment
+        side.pop("shared_activations", None)
         side["data"] = Path(str(side.get("data", ""))).name
     changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     return None if not changed else "changed: " + ", ".join(changed)

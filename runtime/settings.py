@@ -190,6 +190,7 @@ class RunConfig:
     checkpoint_every: int = 5         # silos checkpoint every K rounds (0: never); SFL server every round
     min_silos: int = 0                # fewer silos up by the join deadline fail the run at once; 0: any one
     max_concurrent_compute: int = 0   # silos training at once on this machine (lock files in the run dir); 0: no cap
+    shared_activations: bool = True   # with a cap, forked silos step in one shared arena a slot (runtime/arena.py)
     processes: str = "per_silo"       # per_silo: one OS process per silo and one coordinator | one: every role here
     train: TrainConfig = field(default_factory=TrainConfig)
     bus: BusConfig = field(default_factory=BusConfig)

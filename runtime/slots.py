@@ -25,6 +25,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+from fedcdl.runtime import arena
 from fedcdl.runtime.allocator import release_freed_memory
 
 
@@ -77,10 +78,13 @@ class ComputeSlots:
     waited out: 200 silos on 2 slots queue for longer than a round deadline, and giving up on
     them put every silo back on the cores at once (2026-12-21: 156 of 200 overran). Each
     acquisition stamps ``progress`` (its mtime). ``release_memory`` frees the step's
-    activations after each hold, so that 79 silos hold N steps' memory, not 79."""
+    activations after each hold, so that 79 silos hold N steps' memory, not 79; with
+    ``arenas`` (runtime/arena.py, installed in this process) the body allocates in the slot's
+    shared arena instead, and only what spilled out of it is given back."""
 
     def __init__(self, folder: str | os.PathLike, slots: int, preferred: int = 0,
-                 release_memory: bool = True, poll_s: float = 0.001, max_wait_s: float | None = None) -> None:
+                 release_memory: bool = True, poll_s: float = 0.001, max_wait_s: float | None = None,
+                 arenas: bool = False) -> None:
         if slots < 0:
             raise ValueError(f"slots must be >= 0, got {slots}")
         self.folder = Path(folder)
@@ -89,6 +93,7 @@ class ComputeSlots:
         self.release_memory = release_memory
         self.poll_s = poll_s
         self.max_wait_s = max_wait_s
+        self.arenas = arenas
         self.waited_s = 0.0  # time spent waiting for a slot by the last hold()
         self.overrun = False  # the last hold() gave up waiting and ran without a slot
         self._fds: list[int] = []
@@ -212,11 +217,16 @@ class ComputeSlots:
         index = self.acquire()
         self.waited_s = time.perf_counter() - start
         self.overrun = index is None
+        spilled = None
         try:
-            yield
+            if self.arenas and index is not None:
+                with arena.scope(index) as spilled:
+                    yield
+            else:
+                yield
         finally:
-            if self.release_memory:  # free the step's activations before the next silo runs
-                gc.collect(0)
+            if self.release_memory and (spilled is None or spilled()):
+                gc.collect(0)  # free the step's activations before the next silo runs
                 release_freed_memory()
             if index is not None:
                 self.release(index)

@@ -88,8 +88,17 @@ def _start(run_dir: Path, silo_id: int, resume: bool, overlay: object = None):
     if config.max_concurrent_compute:
         from fedcdl.runtime.slots import ComputeSlots
 
+        arenas = False
+        if config.shared_activations:
+            from fedcdl.runtime import arena
+
+            arenas = arena.install(config.max_concurrent_compute)
+            if arenas:
+                log.info("compute slots: %d, each with a shared activation arena", config.max_concurrent_compute)
+            elif silo_id == 0:  # one line for the run, not one a silo
+                log.warning("%s; each step's memory is given back after it instead", arena.unavailable())
         role.compute_slots = ComputeSlots(layout.root / "slots", config.max_concurrent_compute, preferred=silo_id,
-                                          max_wait_s=config.bus.deadline_s)
+                                          max_wait_s=config.bus.deadline_s, arenas=arenas)
     start_round = 0
     if resume:
         start_round = role.restore(layout.checkpoints(f"silo-{silo_id}"), layout.resume_round_limit(config.run_id))

@@ -12,6 +12,7 @@ from fedcdl.launch.launcher import big_run, fork_silos_wanted
 from runs_support import ROUNDS, fedcdl, missed_and_logs, run_args, summary_of
 from fedcdl.runtime.settings import RunConfig
 from fedcdl.launch.forkserver import parse_ids
+from fedcdl.runtime import arena
 
 
 def test_parse_ids():
@@ -53,7 +54,7 @@ def test_a_forked_child_is_named_after_its_role(tmp_path):
     assert out.read_text().strip() == "silo-7"
 
 
-def test_a_launch_caps_concurrent_steps_at_the_cores_for_many_silos_per_core(tmp_path, monkeypatch):
+def test_a_launch_caps_concurrent_steps_at_the_cores_for_more_silos_than_cores(tmp_path, monkeypatch):
     """What the launcher writes into the run's config.toml (the silos read it from there)."""
     from fedcdl.launch import launcher as launch_launcher
     from fedcdl.runtime import slots as runtime_slots
@@ -62,10 +63,26 @@ def test_a_launch_caps_concurrent_steps_at_the_cores_for_many_silos_per_core(tmp
 
     for module in (runtime_slots, launch_launcher):
         monkeypatch.setattr(module, "usable_cores", lambda: 2)
-    for silos, asked, written in [(79, 0, 2), (11, 0, 0), (79, 5, 5)]:
-        run_dir = RunDir(tmp_path / f"run-{silos}-{asked}")
-        prepare(run_dir, RunConfig(silos=silos, max_concurrent_compute=asked))
-        assert RunConfig.load(run_dir.config).max_concurrent_compute == written, (silos, asked)
+    monkeypatch.setenv("FEDCDL_LAUNCH", "fork")
+    assert arena.why_not_here() is None  # this machine builds arenas (a compiler, torch's headers)
+    # (silos, asked, shared activations, launched here) -> the cap written
+    cases = [((79, 0, True, True), 2), ((79, 5, True, True), 5),
+             ((11, 0, True, True), 2),  # more silos than cores, forked, arenas: capped at the cores
+             ((11, 0, False, True), 0),  # no arenas: a cap would give each step's memory back
+             ((11, 0, True, False), 0),  # compose or a hand recipe starts the silos: no shared server
+             ((2, 0, True, True), 0)]   # no more silos than cores
+    for (silos, asked, shared, here), written in cases:
+        run_dir = RunDir(tmp_path / f"run-{silos}-{asked}-{shared}-{here}")
+        prepare(run_dir, RunConfig(silos=silos, max_concurrent_compute=asked, shared_activations=shared),
+                launched_here=here)
+        assert RunConfig.load(run_dir.config).max_concurrent_compute == written, (silos, asked, shared, here)
+    monkeypatch.setenv("FEDCDL_LAUNCH", "exec")  # exec'd silos share no fork server
+    prepare(RunDir(tmp_path / "exec"), RunConfig(silos=11))
+    assert RunConfig.load(RunDir(tmp_path / "exec").config).max_concurrent_compute == 0
+    monkeypatch.setenv("FEDCDL_LAUNCH", "fork")
+    monkeypatch.setenv("CXX", "no-such-compiler")  # arenas cannot be built: no cap
+    prepare(RunDir(tmp_path / "no-cxx"), RunConfig(silos=11))
+    assert RunConfig.load(RunDir(tmp_path / "no-cxx").config).max_concurrent_compute == 0
 
 
 def test_silos_are_forked_on_linux_unless_exec_is_asked_for(monkeypatch):
