@@ -10,6 +10,7 @@ to a :class:`proto.bus.Bus` through a :class:`proto.channel.Channel`. The DFL ro
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -365,7 +366,9 @@ class SiloRole:
         from fedcdl.learn.evaluate import own_scores
 
         models = self.learner.objective.own_models(self.learner)
-        return own_scores(self.silo_id, models, self.own_test, self.own_val)
+        slots = self.compute_slots  # inside a slot where the run caps compute: its memory too
+        with slots.hold() if slots is not None else contextlib.nullcontext():
+            return own_scores(self.silo_id, models, self.own_test, self.own_val)
 
     def save_own_test_scores(self, path: str | Path) -> Path | None:
         """Write :meth:`score_own_test` to ``path`` (records/own-test-<i>.json); None: nothing to score."""
