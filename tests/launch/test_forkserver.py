@@ -122,7 +122,9 @@ def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
     assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
                    for name, pid in pids.items() if name != "launcher")
     for i in range(11):  # not a big run: every silo keeps freed memory for its next step
-        assert "freed memory: kept" in (tmp_path / "fork" / "logs" / f"silo-{i}.log").read_text()
+        text = (tmp_path / "fork" / "logs" / f"silo-{i}.log").read_text()
+        assert "freed memory: kept" in text
+        assert "compute slots: 1, each with a shared activation arena" in text  # the bit-identity above holds with them
     assert (tmp_path / "fork" / "slots" / "compute-0.lock").exists()
     assert not (tmp_path / "fork" / "slots" / "compute-1.lock").exists()  # the cap is 1
     rows = []
@@ -137,3 +139,18 @@ def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
     shortest = min(r["t_train"] for r in rows)
     assert max(r["t_queue"] for r in rows) >= shortest, \
         sorted((r["t_queue"], r["t_train"]) for r in rows)[-3:]
+
+
+@pytest.mark.process
+def test_a_capped_run_without_arenas_says_why_once_and_gives_memory_back(gaia_tiny, tmp_path):
+    base = tmp_path / "base.toml"
+    base.write_text("[run]\nmax_concurrent_compute = 1\n")
+    done = fedcdl(*run_args(gaia_tiny, tmp_path / "run", "sfl", "zenoh", "--config", str(base)), timeout=300,
+                  env={"FEDCDL_LAUNCH": "fork", "CXX": "no-such-compiler", "FEDCDL_CACHE": str(tmp_path / "cache")})
+    assert done.returncode == 0, done.stdout + done.stderr
+    logs = [(tmp_path / "run" / "logs" / f"silo-{i}.log").read_text() for i in range(11)]
+    why = "shared activation arenas need a C++ compiler: 'no-such-compiler' is not on PATH"
+    assert f"{why} (set CXX to one); each step's memory is given back after it instead" in logs[0]
+    assert not any(why in text for text in logs[1:])  # one line for the run
+    assert not any("shared activation arena" in text for text in logs[1:])
+    assert summary_of(tmp_path / "run")["status"] == "complete"
