@@ -55,6 +55,7 @@ int g_slots = 0;
 uint64_t g_min_bytes = 65536;
 c10::Allocator* g_prev = nullptr;
 c10::DeleterFnPtr g_prev_delete = nullptr;
+pid_t g_installer = 0;  // the process that installed the routing (not a child it forks)
 uint64_t g_populated[64];  // per arena: how far this process has mapped the carved pages
 thread_local int tl_slot = -1;
 std::atomic<uint64_t> g_taken{0}, g_spilled{0};
@@ -133,7 +134,8 @@ void give_back(void* p) {
     const uint32_t mid = (lo + hi) / 2;
     if (h->blocks[mid].offset < offset) lo = mid + 1; else hi = mid;
   }
-  if (lo < h->nblocks && h->blocks[lo].offset == offset && h->blocks[lo].owner != 0) {
+  // only the holder frees: a process forked from it inherits its tensors, not its blocks
+  if (lo < h->nblocks && h->blocks[lo].offset == offset && h->blocks[lo].owner == int32_t(getpid())) {
     h->held -= h->blocks[lo].size;
     h->blocks[lo].owner = 0;
   }
@@ -148,7 +150,7 @@ void routed_delete(void* p) {
 struct Routing final : c10::Allocator {
   c10::DataPtr allocate(size_t n) override {
     const int k = tl_slot;
-    if (k >= 0 && n >= g_min_bytes) {
+    if (k >= 0 && n >= g_min_bytes && getpid() == g_installer) {
       if (void* p = take(k, n)) {
         g_taken++;
         return {p, p, &routed_delete, c10::Device(c10::DeviceType::CPU)};
@@ -196,6 +198,7 @@ int fedcdl_arena_install(uint64_t min_bytes) {
   g_prev = prev;
   g_prev_delete = prev->raw_deleter();
   g_min_bytes = min_bytes;
+  g_installer = getpid();
   for (int k = 0; k < g_slots; ++k) {
     init_header(header(k));
     g_populated[k] = first_offset();

@@ -180,3 +180,28 @@ def test_no_compiler_says_so_in_one_line(tmp_path, monkeypatch):
     monkeypatch.setenv("CXX", "no-such-compiler-here")
     with pytest.raises(arena.ArenaUnavailable, match="need a C.. compiler: 'no-such-compiler-here' is not on PATH"):
         arena.build()
+
+
+def test_a_process_forked_by_a_holder_neither_frees_its_blocks_nor_takes_new_ones(built, tmp_path):
+    got = run_script("""
+        assert arena.reserve(1, 64 << 20), arena.unavailable()
+
+        def holder():
+            arena.install(1)
+            with arena.scope(0):
+                kept = [torch.full((1 << 20,), 3.0)]  # 4 MB in the arena
+                me = os.getpid()
+
+                def child():
+                    fresh = torch.ones(1 << 20)  # inside the inherited scope, but not the holder
+                    mine = arena.usage(0, os.getpid())[0]
+                    kept.clear()  # the inherited tensor dies here, not in the holder
+                    return {"child_took": mine, "fresh": float(fresh.sum())}
+
+                seen = result(fork(child))
+                return {**seen, "still_held": arena.usage(0, me)[0], "intact": bool((kept[0] == 3.0).all())}
+
+        print(json.dumps(result(fork(holder))))
+    """, built, tmp_path)
+    assert got["child_took"] == 0, got
+    assert got["still_held"] >= 4 << 20 and got["intact"], got
