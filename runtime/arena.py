@@ -165,10 +165,6 @@ def install(slots: int) -> bool:
     return True
 
 
-def installed() -> bool:
-    return _installed
-
-
 def unavailable() -> str | None:
     """Why the last :func:`reserve` or :func:`install` gave no arenas (None if it did)."""
     return _why_not

@@ -154,7 +154,7 @@ def test_blocks_of_a_dead_holder_are_freed_by_the_next_one_and_overflow_spills(b
                 kept = torch.ones(2 << 20)  # 8 MB
             os._exit(0)  # without freeing it
 
-        pid, r = fork(dies_holding)
+        pid, _ = fork(dies_holding)
         os.waitpid(pid, 0)
         before = arena.usage(0, pid)[0]
 
