@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -232,6 +233,9 @@ def scale(args: argparse.Namespace, work: Path) -> int:
     print(json.dumps(result))
     if code != 0:
         print(tail)
+        kept = Path(tempfile.gettempdir()) / f"bench-ray-scale-{time.strftime('%Y%m%d-%H%M%S')}"
+        shutil.copytree(out, kept, ignore=shutil.ignore_patterns("backbones", "checkpoints"))
+        print(f"the run directory, kept for its logs and records (no weights): {kept}")
     print(f"ray {args.silos} silos on {args.nodes} nodes: peak PSS {result['peak_total_pss_gb']} GB, "
           f"first round {result['first_round_s']} s, {result['backbone_hashes']} backbone hashes in summary.json")
     return 0 if code == 0 else 1
