@@ -1,4 +1,4 @@
-"""Shared activation arenas: the silos of one machine step in N shared regions, not N+k heaps.
+"""Shared activation arenas: the silos of one machine step in N shared regions, not a heap each.
 
 A silo process that keeps freed memory (runtime/allocator.py) stays at its step's peak, about
 190 MB of activations for DroNet at 200 px and batch 32, so 11 silos on 2 cores hold 11 steps'
