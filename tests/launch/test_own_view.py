@@ -64,7 +64,7 @@ def _run(tmp_path, name: str, **settings) -> tuple[RunDir, dict]:
 
 
 def test_a_silo_trained_alone_beats_the_fleet_model_on_its_own_frames(tmp_path):
-    run_dir, summary = _run(tmp_path, "alone", mode="dfl", algo="plain", overlay="isolated", rounds=8)
+    run_dir, summary = _run(tmp_path, "alone", mode="dfl", algo="plain", overlay="isolated", rounds=12)
     views = summary["views"]
     own, fleet = views["own_own"], views["fleet_own"]
     assert own["name"] == VIEW_NAMES["own_own"] == "own model on own test"
@@ -137,7 +137,7 @@ def test_each_silo_scores_its_own_model_on_its_validation_frames_for_tuning(tmp_
     model on its own validation frames, beside (never instead of) the fleet model's score."""
     from fedcdl.launch.tables import validation_rmse
 
-    _, summary = _run(tmp_path, "val", mode="dfl", algo="plain", overlay="isolated", rounds=8)
+    _, summary = _run(tmp_path, "val", mode="dfl", algo="plain", overlay="isolated", rounds=12)
     val, own = summary["views"]["own_val"], summary["views"]["own_own"]
     assert val["name"] == VIEW_NAMES["own_val"] == "own model on own validation" and val["silos"] == 3
     assert val["frames"] == {"0": 32, "1": 32, "2": 32}  # the validation frames, not the 16 test frames
