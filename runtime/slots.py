@@ -19,7 +19,10 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import gc
+import hashlib
 import os
+import select
+import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -43,6 +46,70 @@ def try_lock(path: str | os.PathLike, note: str = "") -> int | None:
         os.ftruncate(fd, 0)
         os.pwrite(fd, note.encode(), 0)
     return fd
+
+
+class Doorbell:
+    """A wake-up for the one process waiting at a slots folder's gate: an abstract-namespace
+    Unix datagram socket named after the folder (Linux; no file, so a run directory stays plain
+    files). The gate holder binds it (``listen``) and sleeps in ``wait``; ``ring`` sends it one
+    empty datagram, a no-op when no one listens. Where the name cannot be bound (not Linux, or
+    another network namespace) the waiter polls instead: a doorbell is a speed-up, never what
+    correctness rests on."""
+
+    def __init__(self, folder: str | os.PathLike) -> None:
+        digest = hashlib.blake2b(os.fsencode(os.path.abspath(folder)), digest_size=12).hexdigest()
+        self.address = b"\0fedcdl-slots-" + digest.encode()
+        self._listener: socket.socket | None = None
+        self._sender: socket.socket | None = None
+
+    def listen(self) -> bool:
+        """Bind the doorbell (the caller holds the gate); False where it cannot be."""
+        if self._listener is None:
+            try:
+                sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            except (AttributeError, OSError):
+                return False
+            try:
+                sock.bind(self.address)
+            except OSError:
+                sock.close()
+                return False
+            sock.setblocking(False)
+            self._listener = sock
+        return True
+
+    def wait(self, timeout_s: float) -> None:
+        """Until a ring or ``timeout_s``; the rings that came are drained."""
+        sock = self._listener
+        if sock is None:
+            time.sleep(timeout_s)
+            return
+        ready, _, _ = select.select([sock], [], [], timeout_s)
+        while ready:
+            try:
+                sock.recv(16)
+            except (BlockingIOError, OSError):
+                break
+
+    def stop(self) -> None:
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
+
+    def ring(self) -> None:
+        try:
+            if self._sender is None:
+                self._sender = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+                self._sender.setblocking(False)
+            self._sender.sendto(b"", self.address)
+        except (AttributeError, OSError):  # no one listening (ECONNREFUSED), a full queue
+            pass
+
+    def close(self) -> None:
+        self.stop()
+        if self._sender is not None:
+            self._sender.close()
+            self._sender = None
 
 
 def release_lock(fd: int) -> None:
@@ -70,8 +137,12 @@ class ComputeSlots:
     """``with slots.hold(): ...`` runs the body while holding one of ``slots`` lock files.
 
     A waiter takes whichever slot frees first: the waiters queue on one gate lock (a blocking
-    ``flock``, no CPU while they wait), and the one holding the gate polls the slots every
-    ``poll_s`` (a slot's ``flock`` cannot be waited on together with the others).
+    ``flock``, no CPU while they wait), and the one holding the gate sleeps on a wake-up socket
+    (:class:`Doorbell`) to which every release sends a datagram, trying the slots when one comes
+    (a slot's ``flock`` cannot be waited on together with the others). A holder that dies sends
+    nothing: the kernel frees its ``flock`` and the gate holder finds it within ``poll_s``. (The
+    gate holder polled every millisecond before: 2 % of a core for each wait, a wake-up that
+    preempted a stepping silo each time.)
     ``max_wait_s`` bounds a wait that makes no progress: when no process has taken a slot for
     that long (every holder hung), the body runs without a slot (the cap is advisory: a hung
     holder must not stall every other silo) and ``overrun`` says so. A long queue that moves is
@@ -83,7 +154,7 @@ class ComputeSlots:
     shared arena instead, and only what spilled out of it is given back."""
 
     def __init__(self, folder: str | os.PathLike, slots: int, preferred: int = 0,
-                 release_memory: bool = True, poll_s: float = 0.001, max_wait_s: float | None = None,
+                 release_memory: bool = True, poll_s: float = 0.05, max_wait_s: float | None = None,
                  arenas: bool = False) -> None:
         if slots < 0:
             raise ValueError(f"slots must be >= 0, got {slots}")
@@ -98,6 +169,7 @@ class ComputeSlots:
         self.overrun = False  # the last hold() gave up waiting and ran without a slot
         self._fds: list[int] = []
         self._progress = -1
+        self.doorbell = Doorbell(self.folder)
         if slots:
             self.folder.mkdir(parents=True, exist_ok=True)
 
@@ -116,6 +188,7 @@ class ComputeSlots:
             with contextlib.suppress(OSError):
                 os.close(fd)
         self._fds, self._progress = [], -1
+        self.doorbell.close()
 
     def _took(self, index: int) -> int:
         """Stamp the progress file (a slot changed hands) and return ``index``."""
@@ -155,6 +228,7 @@ class ComputeSlots:
         gate = self._take_gate(since)
         if gate is None:
             return None
+        listening = self.doorbell.listen()  # before the first try: no release is missed
         try:
             while True:
                 index = self._try_any()
@@ -162,8 +236,12 @@ class ComputeSlots:
                     return self._took(index)
                 if self._stalled(since):
                     return None
-                time.sleep(self.poll_s)
+                if listening:
+                    self.doorbell.wait(self.poll_s)
+                else:
+                    time.sleep(self.poll_s)
         finally:
+            self.doorbell.stop()
             with contextlib.suppress(OSError):
                 fcntl.flock(gate, fcntl.LOCK_UN)
             os.close(gate)
@@ -205,6 +283,7 @@ class ComputeSlots:
 
     def release(self, index: int) -> None:
         fcntl.flock(self._fds[index], fcntl.LOCK_UN)
+        self.doorbell.ring()
 
     @contextlib.contextmanager
     def hold(self) -> Iterator[None]:

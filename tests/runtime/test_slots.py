@@ -131,6 +131,44 @@ def test_a_waiter_takes_whichever_slot_frees_first(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(60)
+def test_a_release_wakes_the_waiter_at_once_by_its_doorbell(tmp_path: Path) -> None:
+    """The waiter sleeps on its doorbell, not on a clock: with a 30 s poll it still takes a slot
+    freed after 0.5 s at once (it used to poll every millisecond, 2 % of a core per waiter)."""
+    folder, log = tmp_path / "slots", tmp_path / "held.log"
+    holder = _hold_in_child(folder, 1, 0, log, 0.5)
+    _wait_for_lines(log, 1)
+    cap = ComputeSlots(folder, 1, release_memory=False, poll_s=30.0)
+    start = time.monotonic()
+    with cap.hold():
+        took = time.monotonic() - start
+    assert holder.wait(timeout=30) == 0
+    assert all(path.is_file() for path in folder.iterdir())  # no socket or FIFO in the run dir
+    assert took < 10, f"waited {took:.1f} s for a slot freed after 0.5 s"
+
+
+@pytest.mark.timeout(60)
+def test_a_holder_killed_while_others_wait_is_found_without_a_ring(tmp_path: Path) -> None:
+    """A holder killed by SIGKILL rings no doorbell: the kernel frees its flock and the
+    waiter finds the slot at its next poll."""
+    folder, log = tmp_path / "slots", tmp_path / "held.log"
+    holder = _hold_in_child(folder, 1, 0, log, 600)
+    _wait_for_lines(log, 1)
+    killer = __import__("threading").Timer(0.5, holder.kill)
+    killer.start()
+    try:
+        cap = ComputeSlots(folder, 1, release_memory=False, poll_s=0.2)
+        start = time.monotonic()
+        with cap.hold():
+            took = time.monotonic() - start
+            assert not cap.overrun
+        assert 0.3 < took < 15, took
+    finally:
+        killer.cancel()
+        holder.kill()
+        holder.wait(timeout=10)
+
+
+@pytest.mark.timeout(60)
 def test_the_wait_for_a_slot_is_bounded(tmp_path: Path) -> None:
     """A holder that never lets go (hung) costs the others max_wait_s, then they step without
     a slot and say so (overrun), instead of stalling the run."""
