@@ -141,7 +141,7 @@ class ComputeSlots:
     (:class:`Doorbell`) to which every release sends a datagram, trying the slots when one comes
     (a slot's ``flock`` cannot be waited on together with the others). A holder that dies sends
     nothing: the kernel frees its ``flock`` and the gate holder finds it within ``poll_s``. (The
-    gate holder polled every millisecond before: 2 % of a core for each wait, a wake-up that
+    gate holder polled every millisecond before: 2-3 % of a core for each wait, a wake-up that
     preempted a stepping silo each time.)
     ``max_wait_s`` bounds a wait that makes no progress: when no process has taken a slot for
     that long (every holder hung), the body runs without a slot (the cap is advisory: a hung
@@ -228,7 +228,7 @@ class ComputeSlots:
         gate = self._take_gate(since)
         if gate is None:
             return None
-        listening = self.doorbell.listen()  # before the first try: no release is missed
+        self.doorbell.listen()  # before the first try: no release is missed
         try:
             while True:
                 index = self._try_any()
@@ -236,10 +236,7 @@ class ComputeSlots:
                     return self._took(index)
                 if self._stalled(since):
                     return None
-                if listening:
-                    self.doorbell.wait(self.poll_s)
-                else:
-                    time.sleep(self.poll_s)
+                self.doorbell.wait(self.poll_s)
         finally:
             self.doorbell.stop()
             with contextlib.suppress(OSError):
