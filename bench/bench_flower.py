@@ -54,8 +54,10 @@ run does not do; the result also gives both frameworks' means from round 1. Over
 round / mean ideal round (A and B pooled) with the framework's own allocator setting; the result
 also gives each against both ideals.
 Start-up: launch of the run's command to the end of round 0. Peak memory: the largest sum of
-PSS over the launched process tree (psutil, sampled once a second, as bench_scale does; Ray's
-GCS, raylet and workers are descendants of the Flower driver). CPU a round: every process's
+PSS over the launched process tree (psutil, sampled every 5 s, as bench_scale does: each
+sample costs the kernel a walk of every mapped page; Ray's GCS, raylet and workers are
+descendants of the Flower driver); this process's own CPU while it watched is reported as
+the sampler's. CPU a round: every process's
 CPU time (psutil, same samples) by role, between the samples bracketing the measured rounds.
 ``--fedcdl-extra`` adds arguments to the fedcdl run (a variant; the default is its defaults). Target (issue 18): fedcdl's round
 at most 0.90x Flower's, and its overhead ratio below Flower's.
@@ -86,6 +88,7 @@ for _path in (str(ROOT), str(BENCH)):
 
 SILOS = 11
 GB = 1e9
+PSS_EVERY_S = 5.0  # seconds between PSS samples (watch)
 
 
 # -- the Flower side (runs under --flower-python; imported as module bench_flower there so that
@@ -224,12 +227,15 @@ def role_of(proc, root_pid: int) -> str:
     return name
 
 
-def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float) -> dict:
-    """Run ``cmd`` to its end, sampling its process tree once a second: the PSS (peak of the sum)
-    and each process's CPU seconds (user + system), summed by role (:func:`role_of`)."""
+def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float, pss_every_s: float = PSS_EVERY_S) -> dict:
+    """Run ``cmd`` to its end, sampling its process tree: each process's CPU seconds (user +
+    system) every second, summed by role (:func:`role_of`), and the PSS (peak of the sum) every
+    ``pss_every_s``: a PSS sample of fedcdl's 14 processes in their shared arenas costs the kernel
+    ~0.2 CPU-s (a walk of every mapped page), once a second 9 % of 2 cores taken from the run
+    measured. ``sampler_cpu_s``: what this process used meanwhile."""
     import psutil
 
-    from bench_scale import pss_of, tree
+    from bench_scale import pss_of, sampler_cpu, tree
 
     launch_ns, t0 = time.time_ns(), time.monotonic()
     with open(log_path, "wb") as log:
@@ -239,6 +245,7 @@ def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float) -> dict:
     roles: dict[int, str] = {}
     cpu_samples: list[tuple[int, dict[str, float]]] = []
     timed_out = False
+    last_pss, cpu0 = -float("inf"), sampler_cpu()
     while proc.poll() is None:
         now = time.monotonic() - t0
         if now > timeout_s:
@@ -257,7 +264,10 @@ def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float) -> dict:
             except psutil.Error:
                 pass
         cpu_samples.append((time.time_ns(), cpu))
-        pss = pss_of(procs)
+        if now - last_pss < pss_every_s:
+            time.sleep(max(0.0, 1.0 - ((time.monotonic() - t0) - now)))
+            continue
+        pss, last_pss = pss_of(procs), now
         if sum(pss.values()) > peak:
             names = {}
             for pid in pss:
@@ -266,7 +276,8 @@ def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float) -> dict:
         time.sleep(max(0.0, 1.0 - ((time.monotonic() - t0) - now)))
     return {"launch_ns": launch_ns, "wall_s": time.monotonic() - t0, "exit": proc.returncode,
             "timed_out": timed_out, "peak_pss_bytes": peak, "peak_processes": peak_procs,
-            "peak_process_names": names, "cpu_samples": cpu_samples, "command": " ".join(cmd), "log": str(log_path)}
+            "peak_process_names": names, "cpu_samples": cpu_samples, "command": " ".join(cmd), "log": str(log_path),
+            "sampler_cpu_s": sampler_cpu() - cpu0, "pss_every_s": pss_every_s}
 
 
 def cpu_between(samples: list[tuple[int, dict[str, float]]], start_ns: int, end_ns: int) -> tuple[float, dict]:
@@ -364,7 +375,8 @@ def framework_summary(run: dict, ideal_s: float, first: int, ideals_s: dict[str,
             "peak_processes": run["peak_processes"], "peak_process_names": run["peak_process_names"],
             "final_rmse": run["final_rmse"], "rounds_s": [round(x, 3) for x in every],
             "cpu_s_per_round": round(sum(per_round_cpu.values()), 3), "cpu_s_per_round_by_role": per_round_cpu,
-            "cores_busy": round(sum(cpu.values()) / span_s, 2) if span_s else None}
+            "cores_busy": round(sum(cpu.values()) / span_s, 2) if span_s else None,
+            "sampler_cpu_s_per_s": round(run["sampler_cpu_s"] / run["wall_s"], 3) if run["wall_s"] else None}
 
 
 def load_average() -> str:
@@ -533,7 +545,7 @@ def main() -> int:
         print(f"  {name:26} round {s['round_ms_mean']:8.1f} ms (p50 {s['round_ms_p50']:.1f}, sd {s['round_ms_stdev']:.1f})"
               f"  overhead {s['overhead_vs_ideal']:.3f}x  start-up {s['startup_s']:6.1f} s  peak PSS "
               f"{s['peak_pss_gb']:.2f} GB ({s['peak_processes']} procs)  wall {s['wall_s']} s  final RMSE "
-              f"{s['final_rmse']:.4f}")
+              f"{s['final_rmse']:.4f}  (the sampler: {s['sampler_cpu_s_per_s']:.3f} CPU-s a second)")
     print(f"  from round 1 (fedcdl's round 1 includes its coordinator's round-0 evaluation, "
           f"{f['coordinator_eval_s'][0]:.2f} s): fedcdl {fed['round_ms_mean_from_round_1']:.1f} ms "
           f"({fed['overhead_vs_ideal_from_round_1']:.3f}x), Flower {flo['round_ms_mean_from_round_1']:.1f} ms "

@@ -205,8 +205,8 @@ def scale(args: argparse.Namespace, work: Path) -> int:
     peak = {"pss": 0}
     stop = threading.Event()
 
-    def sample() -> None:
-        while not stop.wait(1.0):
+    def sample() -> None:  # every 5 s: a PSS sample of 200 processes costs the kernel seconds of CPU
+        while not stop.wait(5.0):
             peak["pss"] = max(peak["pss"], tree_pss(me))
 
     began = time.monotonic()

@@ -7,9 +7,13 @@ Exodus (79 silos, 200x200) by default; ``--silos N`` other than 79 runs the synt
 ``random:N`` underlay (topologies.underlay.random_underlay) at ``--image-size`` 64 unless given.
 
 Runs ``fedcdl run --bus zenoh --topology exodus`` (Siamese ResNet-8 at 200x200, batch 32)
-as a child and samples once a second: system used memory (/proc/meminfo MemTotal -
-MemAvailable, minus what was used before the launch) and the PSS of every process of the
-run (psutil ``memory_full_info().pss``). Reports: completed or not, peak total PSS, the
+as a child and samples once a second the system used memory (/proc/meminfo MemTotal -
+MemAvailable, minus what was used before the launch) and every ``--pss-every`` seconds
+(default 5) the PSS of every process of the run (psutil ``memory_full_info().pss``). A PSS
+sample is not free: the kernel walks every page each process maps, ~1.4 CPU-s of system time
+for Exodus's 82 processes in their shared arenas and ~0.2 s for Gaia's 14 (2026-12-25), so
+sampled each second it took 20 % of the 2 cores from the run it measured; the result gives
+what the sampler itself used (``sampler_cpu_s``). Reports: completed or not, peak total PSS, the
 largest single-process PSS, the peak system used-memory delta, time from fedcdl.launch to round
 0 done by every silo (target <= 60 s for Exodus, <= 90 s for 200 silos), and total wall time.
 Peak target: <= 16 GB.
@@ -25,6 +29,7 @@ import datetime
 import json
 import os
 import platform
+import resource
 import shutil
 import subprocess
 import sys
@@ -72,6 +77,12 @@ def tree(root: psutil.Process) -> list[psutil.Process]:
         return []
 
 
+def sampler_cpu() -> float:
+    """CPU seconds (user + system) this benchmark process has used: what its sampling costs."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def pss_of(procs: list[psutil.Process]) -> dict[int, int]:
     out = {}
     for proc in procs:
@@ -109,6 +120,8 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=None, help="default: /tmp/fedcdl-bench/<topology>-<px>-run")
     parser.add_argument("--timeout", type=float, default=3600.0)
     parser.add_argument("--extra", default="", help="extra arguments for fedcdl run, space separated")
+    parser.add_argument("--pss-every", type=float, default=5.0, metavar="S",
+                        help="seconds between PSS samples (each costs the kernel a walk of every mapped page)")
     args = parser.parse_args()
     exodus = args.silos == 79 and args.topology in (None, "exodus")
     args.topology = args.topology or ("exodus" if exodus else f"random:{args.silos}")
@@ -137,6 +150,9 @@ def main() -> int:
     peak = {"total_pss": 0, "max_pss": 0, "max_pss_pid": None, "used_delta": 0, "procs": 0, "roles": {}}
     roles: dict[int, str] = {}
     timed_out = False
+    pss: dict[int, int] = {}
+    last_pss = -float("inf")
+    cpu0 = sampler_cpu()
     while launcher.poll() is None:
         now = time.monotonic() - t0
         if now > args.timeout:
@@ -145,7 +161,9 @@ def main() -> int:
             launcher.wait(30)
             break
         procs = tree(root)
-        pss = pss_of(procs)
+        sampled = now - last_pss >= args.pss_every
+        if sampled:
+            pss, last_pss = pss_of(procs), now
         used = used_memory() - base_used
         total = sum(pss.values())
         for proc in procs:
@@ -169,9 +187,11 @@ def main() -> int:
         done = rounds_done(args.out, args.silos) if args.out.exists() else -1
         if first_round_s is None and done >= 0:
             first_round_s = now
-        samples.append({"t": round(now, 2), "procs": len(pss), "pss": total, "used_delta": used, "round": done})
+        samples.append({"t": round(now, 2), "procs": len(procs), "pss": total if sampled else None,
+                        "used_delta": used, "round": done})
         time.sleep(max(0.0, 1.0 - ((time.monotonic() - t0) - now)))
     wall = time.monotonic() - t0
+    sampler_cpu_s = sampler_cpu() - cpu0
     code = launcher.returncode
     done = rounds_done(args.out, args.silos) if args.out.exists() else -1
     per_round = []
@@ -206,13 +226,14 @@ def main() -> int:
         "round_s_p50": round(sorted(per_round)[len(per_round) // 2], 2) if per_round else None,
         "t_train_p50_s": round(train[len(train) // 2], 3) if train else None,
         "t_queue_p50_s": round(queue[len(queue) // 2], 3) if queue else None,
+        "pss_every_s": args.pss_every, "sampler_cpu_s": round(sampler_cpu_s, 1),
     }
     (args.out.parent / "bench_scale.samples.json").write_text(json.dumps(samples))
     (args.out.parent / "bench_scale.result.json").write_text(json.dumps(result, indent=2))
     print(f"scale run, {args.topology}, {args.silos} silos at {args.image_size} px, {stamp}, {result['machine']}")
     for key in ("completed", "rounds_done", "exit", "wall_s", "first_round_s", "peak_total_pss_gb",
                 "peak_max_process_pss_mb", "biggest_role", "peak_pss_mb_by_role", "peak_processes", "peak_used_delta_gb", "round_s_mean", "round_s_p50",
-                "t_train_p50_s", "t_queue_p50_s"):
+                "t_train_p50_s", "t_queue_p50_s", "pss_every_s", "sampler_cpu_s"):
         print(f"  {key:24} {result[key]}")
     print(f"targets: peak total PSS <= 16 GB, first round <= {target_first_round_s} s after launch")
     print(f"rerun: {result['command']}")
