@@ -59,7 +59,10 @@ sample costs the kernel a walk of every mapped page; Ray's GCS, raylet and worke
 descendants of the Flower driver); this process's own CPU while it watched is reported as
 the sampler's. CPU a round: every process's
 CPU time (psutil, same samples) by role, between the samples bracketing the measured rounds.
-``--fedcdl-extra`` adds arguments to the fedcdl run (a variant; the default is its defaults). Target (issue 18): fedcdl's round
+``--fedcdl-extra`` adds arguments to the fedcdl run (the default is its defaults); each ``--variant
+NAME=ARGS`` is another fedcdl run, and with variants fedcdl runs default, variants, variants
+reversed, default again, so that each variant is also given against the default over both runs
+of each (a run's place in the sitting alone moved its round by up to 23 % on these VMs). Target (issue 18): fedcdl's round
 at most 0.90x Flower's, and its overhead ratio below Flower's.
 
 Writes ``<out-dir>/bench_flower.result.json`` (default /tmp/fedcdl-bench/); the data cache is
@@ -405,8 +408,10 @@ def main() -> int:
                         help="extra arguments for fedcdl run, space separated (e.g. '--set max_concurrent_compute=2'); "
                              "the default measures fedcdl's defaults")
     parser.add_argument("--variant", action="append", default=[], metavar="NAME=ARGS",
-                        help="another fedcdl run in the same sitting, right after the default one (e.g. "
-                             "'cap2=--set max_concurrent_compute=2'); its round and memory against Flower's are printed too")
+                        help="another fedcdl run in the same sitting (e.g. 'cap2=--set max_concurrent_compute=2'); "
+                             "its round and memory against Flower's are printed too. With variants, fedcdl runs "
+                             "default, variants, variants reversed, default, and each variant's round is also "
+                             "given against the default's over both its runs (the order alone moves a round here)")
     parser.add_argument("--flower-allocator", choices=ALLOCATORS, default="system",
                         help="Flower's workers with the system allocator's defaults (Flower's own) or with "
                              "fedcdl's kept freed memory (runtime/allocator.py), to see what that setting is worth there")
@@ -465,6 +470,18 @@ def main() -> int:
         print(f"fedcdl, variant {name} ...", flush=True)
         variants[name] = (extra, run_fedcdl(args.data, args.rounds, args.out_dir / f"bench_flower-fedcdl-{name}",
                                             args.timeout, extra.split()))
+    # and back again, so that each setting has a run early and a run late in the sitting: on these
+    # VMs a variant run after the default looked 2-23 % faster by its place alone (2026-12-25)
+    again, f_again = {}, None
+    for spec in reversed(args.variant):
+        name, _, extra = spec.partition("=")
+        print(f"fedcdl, variant {name} again ...", flush=True)
+        again[name] = run_fedcdl(args.data, args.rounds, args.out_dir / f"bench_flower-fedcdl-{name}-again",
+                                 args.timeout, extra.split())
+    if args.variant:
+        print("fedcdl again ...", flush=True)
+        f_again = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run-again", args.timeout,
+                             args.fedcdl_extra.split())
     loads["after_fedcdl"] = load_average()
     print("Flower ...", flush=True)
     w = run_flower(args.flower_python, args.data, args.rounds, args.seed, args.out_dir, args.timeout,
@@ -504,6 +521,12 @@ def main() -> int:
         v["round_ratio_fedcdl_over_flower"] = round(v["round_ms_mean"] / flo["round_ms_mean"], 3)
         v["memory_ratio_fedcdl_over_flower"] = round(v["peak_pss_gb"] / flo["peak_pss_gb"], 3)
         v["round_vs_default"] = round(v["round_ms_mean"] / fed["round_ms_mean"], 3)
+    if f_again is not None:
+        default_ms = statistics.mean([fed["round_ms_mean"], framework_summary(f_again, ideals_s["kept"], args.first)["round_ms_mean"]])
+        for name, v in var.items():
+            v["round_ms_mean_both_runs"] = round(statistics.mean(
+                [v["round_ms_mean"], framework_summary(again[name], ideals_s["kept"], args.first)["round_ms_mean"]]), 1)
+            v["round_vs_default_both_runs"] = round(v["round_ms_mean_both_runs"] / default_ms, 3)
     stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor())
@@ -558,7 +581,9 @@ def main() -> int:
                                                             result["flower"]["client_means_ms"].items()))
     for name, v in var.items():
         print(f"  variant {name} ({v['extra']}): round {v['round_ms_mean']:.1f} ms (p50 {v['round_ms_p50']:.1f}), "
-              f"{v['round_vs_default']:.3f}x the default's, {v['round_ratio_fedcdl_over_flower']:.2f}x Flower's; peak PSS "
+              f"{v['round_vs_default']:.3f}x the default's, {v['round_ratio_fedcdl_over_flower']:.2f}x Flower's "
+              f"(both runs of each, interleaved: {v['round_ms_mean_both_runs']:.1f} ms, "
+              f"{v['round_vs_default_both_runs']:.3f}x the default's); peak PSS "
               f"{v['peak_pss_gb']:.2f} GB, {v['memory_ratio_fedcdl_over_flower']:.2f}x Flower's; final RMSE {v['final_rmse']:.4f}")
     print(f"  results: {path}")
     print(f"round fedcdl {fed['round_ms_mean']:.0f} ms flower {flo['round_ms_mean']:.0f} ms ratio {ratio:.2f}x "
