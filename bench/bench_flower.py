@@ -91,7 +91,6 @@ for _path in (str(ROOT), str(BENCH)):
 
 SILOS = 11
 GB = 1e9
-PSS_EVERY_S = 5.0  # seconds between PSS samples (watch)
 
 
 # -- the Flower side (runs under --flower-python; imported as module bench_flower there so that
@@ -230,7 +229,7 @@ def role_of(proc, root_pid: int) -> str:
     return name
 
 
-def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float, pss_every_s: float = PSS_EVERY_S) -> dict:
+def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float, pss_every_s: float | None = None) -> dict:
     """Run ``cmd`` to its end, sampling its process tree: each process's CPU seconds (user +
     system) every second, summed by role (:func:`role_of`), and the PSS (peak of the sum) every
     ``pss_every_s``: a PSS sample of fedcdl's 14 processes in their shared arenas costs the kernel
@@ -238,7 +237,9 @@ def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float, pss_every
     measured. ``sampler_cpu_s``: what this process used meanwhile."""
     import psutil
 
-    from bench_scale import pss_of, sampler_cpu, tree
+    from bench_scale import PSS_EVERY_S, pss_of, sampler_cpu, tree
+
+    pss_every_s = PSS_EVERY_S if pss_every_s is None else pss_every_s
 
     launch_ns, t0 = time.time_ns(), time.monotonic()
     with open(log_path, "wb") as log:
@@ -267,15 +268,13 @@ def watch(cmd: list[str], env: dict, log_path: Path, timeout_s: float, pss_every
             except psutil.Error:
                 pass
         cpu_samples.append((time.time_ns(), cpu))
-        if now - last_pss < pss_every_s:
-            time.sleep(max(0.0, 1.0 - ((time.monotonic() - t0) - now)))
-            continue
-        pss, last_pss = pss_of(procs), now
-        if sum(pss.values()) > peak:
-            names = {}
-            for pid in pss:
-                names[roles.get(pid, "?")] = names.get(roles.get(pid, "?"), 0) + 1
-        peak, peak_procs = max(peak, sum(pss.values())), max(peak_procs, len(pss))
+        if now - last_pss >= pss_every_s:
+            pss, last_pss = pss_of(procs), now
+            if sum(pss.values()) > peak:
+                names = {}
+                for pid in pss:
+                    names[roles.get(pid, "?")] = names.get(roles.get(pid, "?"), 0) + 1
+            peak, peak_procs = max(peak, sum(pss.values())), max(peak_procs, len(pss))
         time.sleep(max(0.0, 1.0 - ((time.monotonic() - t0) - now)))
     return {"launch_ns": launch_ns, "wall_s": time.monotonic() - t0, "exit": proc.returncode,
             "timed_out": timed_out, "peak_pss_bytes": peak, "peak_processes": peak_procs,
@@ -522,11 +521,13 @@ def main() -> int:
         v["memory_ratio_fedcdl_over_flower"] = round(v["peak_pss_gb"] / flo["peak_pss_gb"], 3)
         v["round_vs_default"] = round(v["round_ms_mean"] / fed["round_ms_mean"], 3)
     if f_again is not None:
-        default_ms = statistics.mean([fed["round_ms_mean"], framework_summary(f_again, ideals_s["kept"], args.first)["round_ms_mean"]])
+        def both_ms(*runs: dict) -> float:
+            return statistics.mean(statistics.mean(per_round(run["round_ends_ns"], args.first)) for run in runs) * 1e3
+
+        default_ms = both_ms(f, f_again)
         for name, v in var.items():
-            v["round_ms_mean_both_runs"] = round(statistics.mean(
-                [v["round_ms_mean"], framework_summary(again[name], ideals_s["kept"], args.first)["round_ms_mean"]]), 1)
-            v["round_vs_default_both_runs"] = round(v["round_ms_mean_both_runs"] / default_ms, 3)
+            v["round_ms_mean_both_runs"] = round(both_ms(variants[name][1], again[name]), 1)
+            v["round_vs_default_both_runs"] = round(both_ms(variants[name][1], again[name]) / default_ms, 3)
     stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor())

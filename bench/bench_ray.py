@@ -142,13 +142,9 @@ def round_window(run_dir: Path) -> tuple[int, int, int]:
 
 
 def tree_pss(root: psutil.Process) -> int:
-    total = 0
-    for proc in [root, *root.children(recursive=True)]:
-        try:
-            total += proc.memory_full_info().pss
-        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
-            pass
-    return total
+    from bench_scale import pss_of, tree
+
+    return sum(pss_of(tree(root)).values())
 
 
 def compare(args: argparse.Namespace, work: Path) -> int:
@@ -205,8 +201,10 @@ def scale(args: argparse.Namespace, work: Path) -> int:
     peak = {"pss": 0}
     stop = threading.Event()
 
-    def sample() -> None:  # every 5 s: a PSS sample of 200 processes costs the kernel seconds of CPU
-        while not stop.wait(5.0):
+    from bench_scale import PSS_EVERY_S  # a PSS sample of 200 processes costs the kernel seconds of CPU
+
+    def sample() -> None:
+        while not stop.wait(PSS_EVERY_S):
             peak["pss"] = max(peak["pss"], tree_pss(me))
 
     began = time.monotonic()

@@ -42,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 GB = 1e9
+PSS_EVERY_S = 5.0  # seconds between PSS samples: each costs the kernel a walk of every mapped page
 
 
 def used_memory() -> int:
@@ -120,7 +121,7 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=None, help="default: /tmp/fedcdl-bench/<topology>-<px>-run")
     parser.add_argument("--timeout", type=float, default=3600.0)
     parser.add_argument("--extra", default="", help="extra arguments for fedcdl run, space separated")
-    parser.add_argument("--pss-every", type=float, default=5.0, metavar="S",
+    parser.add_argument("--pss-every", type=float, default=PSS_EVERY_S, metavar="S",
                         help="seconds between PSS samples (each costs the kernel a walk of every mapped page)")
     args = parser.parse_args()
     exodus = args.silos == 79 and args.topology in (None, "exodus")
