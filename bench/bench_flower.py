@@ -321,7 +321,7 @@ def run_fedcdl(data: str, rounds: int, out: Path, timeout_s: float, extra: list[
     coord = [json.loads(x) for x in (out / "records" / "coordinator.jsonl").read_text().splitlines() if x.strip()]
     last = next(r for r in reversed(coord) if r.get("round") == rounds - 1)
     parts = {col: statistics.mean(r[col] for rr in rows.values() for r in rr if r["round"] >= 1)
-             for col in ("t_train", "t_encode", "t_publish", "t_wait", "t_mix")}
+             for col in ("t_train", "t_train_cpu", "cpu_s", "t_encode", "t_publish", "t_wait", "t_mix")}
     evals = [float(r.get("t_eval") or 0.0) for r in coord if "round" in r]
     return {**watched, "round_ends_ns": ends, "final_rmse": last.get("rmse"), "silo_parts_s": parts,
             "coordinator_eval_s": evals}

@@ -135,7 +135,7 @@ def fedcdl(data: str, rounds: int, out: Path) -> dict:
     rows = silo_records(out)
     per_round = round_times(rows, rounds)
     parts = {}
-    for col in ("t_train", "t_encode", "t_publish", "t_wait", "t_mix"):
+    for col in ("t_train", "t_train_cpu", "cpu_s", "t_encode", "t_publish", "t_wait", "t_mix"):
         parts[col] = statistics.mean(r[col] for rr in rows.values() for r in rr if r["round"] >= 1)
     coord = [json.loads(x) for x in (out / "records" / "coordinator.jsonl").read_text().splitlines() if x.strip()]
     cycle = [r["cycle_time_ms"] / 1e3 for r in coord if r.get("round", 0) >= 1 and r.get("cycle_time_ms")]

@@ -80,6 +80,8 @@ class RoundRecord:
     t_queue: float = 0.0  # waiting for a compute slot ([run] max_concurrent_compute), not in t_train
     t_transfer: float = 0.0  # of t_wait: the awaited message in flight (send to verified arrival; docs/CYCLE_TIME.md)
     t_flight: float = float("nan")  # mean arrival - send of the messages received, s (across hosts: clock offset too)
+    t_train_cpu: float = 0.0  # of t_train: the stepping thread's own CPU (the rest: other threads ran on its core)
+    cpu_s: float = 0.0  # this silo process's CPU, every thread, since the previous round ended (round 0: since start)
 
     def as_row(self) -> dict[str, Any]:
         return asdict(self)
@@ -118,6 +120,7 @@ class SiloRole:
         self.first_round = 0                   # the round this process starts at (a resume: later)
         self._closed = threading.Condition()
         self._forged_peers: set[str] = set()   # peers whose name only another secret's process holds
+        self._cpu_mark = 0.0                   # process CPU when the last round ended (RoundRecord.cpu_s)
 
     # -- lifecycle -------------------------------------------------------------------------
     def connect(self, bus: Bus) -> None:
@@ -296,18 +299,20 @@ class SiloRole:
         """u local steps, inside a compute slot when the run caps concurrency (t_queue: the wait)."""
         slots = self.compute_slots
         if slots is None:
-            start = self.clock()
+            start, cpu = self.clock(), time.thread_time()
             losses = self.learner.train_round(round_k)
             record.t_train = self.clock() - start
+            record.t_train_cpu = time.thread_time() - cpu
         else:
             with slots.hold():
                 record.t_queue = slots.waited_s
                 if slots.overrun:
                     log.warning("%s: no compute slot freed in %.0f s (a hung holder?); round %d steps without one",
                                 self.name, slots.waited_s, round_k)
-                start = self.clock()
+                start, cpu = self.clock(), time.thread_time()
                 losses = self.learner.train_round(round_k)
                 record.t_train = self.clock() - start
+                record.t_train_cpu = time.thread_time() - cpu
         record.take_losses(losses)
         if not self.learner.is_finite():
             send_status(self.channel, "diverged", round_k)
@@ -343,6 +348,8 @@ class SiloRole:
         assert self.channel is not None
         record.backbone_hash = state_hash(self.learner.backbone_arrays())
         record.end_ns = time.time_ns()
+        cpu = time.process_time()
+        record.cpu_s, self._cpu_mark = cpu - self._cpu_mark, cpu
         if self.on_record is not None:
             self.on_record(record)
         meta = {k: v for k, v in record.as_row().items() if k not in ("heard", "missed", "rejected")}

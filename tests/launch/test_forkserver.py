@@ -132,6 +132,9 @@ def test_forked_capped_run_matches_the_in_memory_run(gaia_tiny, tmp_path):
         mine = [json.loads(x) for x in (tmp_path / "fork" / "records" / f"silo-{i}.jsonl").read_text().splitlines()]
         assert [r["round"] for r in mine] == list(range(ROUNDS))
         assert all("t_queue" in r and r["t_queue"] >= 0 for r in mine)
+        # a step's own CPU is part of its wall-clock, and of its process's CPU for the round
+        assert all(0 < r["t_train_cpu"] <= r["t_train"] + 0.005 for r in mine), [(r["t_train_cpu"], r["t_train"]) for r in mine]
+        assert all(r["cpu_s"] >= r["t_train_cpu"] for r in mine), [(r["cpu_s"], r["t_train_cpu"]) for r in mine]
         rows += mine
     # The cap held: 11 silos start round 0 together on one slot, so some silo waited for it at
     # least as long as the shortest local step (uncapped, a wait is a failed non-blocking
