@@ -46,3 +46,22 @@ def test_exchanged_state_is_parameters_and_bn_statistics():
 def test_unknown_model_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown model"):
         build_model("resnet9000")
+
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_is_finite_finds_one_bad_value_in_a_channels_last_weight_or_a_buffer_of_the_sub_network(toy, bad):
+    cfg = RunConfig(algo="cdl").validate()
+    learner = LocalLearner(cfg, toy(8, 32), image_size=32)
+    assert learner.is_finite()
+    conv = next(v for v in learner.backbone.state_dict().values() if v.dim() == 4 and v.shape[1] > 1)
+    assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
+    buffer = next(v for n, v in learner.sub_network.state_dict().items() if n.endswith("running_var"))
+    for tensor in (conv, buffer):
+        index = tuple(size - 1 for size in tensor.shape)  # the last element, wherever its memory lies
+        with torch.no_grad():
+            old = tensor[index].item()
+            tensor[index] = bad
+            assert not learner.is_finite(), (tuple(tensor.shape), bad)
+            tensor[index] = old
+        assert learner.is_finite()
