@@ -253,7 +253,7 @@ class RoundProgress:
     def __init__(self, total: int, label: str) -> None:
         self.progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                                  TextColumn("{task.fields[status]}"), TimeElapsedColumn(), console=console,
-                                 transient=False)
+                                 transient=False, refresh_per_second=2)  # rich's 10 a second: a thread's CPU a round
         self.task = self.progress.add_task(label, total=total, status="")
         self.rmse: float | None = None
 

@@ -23,7 +23,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-from fedcdl.runtime.records import read_jsonl
+from fedcdl.runtime.records import JsonlTail
 from fedcdl.runtime.rundir import RunDir
 from fedcdl.runtime.session import exit_reason, result_status
 from fedcdl.runtime.settings import RunConfig
@@ -31,6 +31,7 @@ from fedcdl.runtime.storage import atomic_write_json
 from fedcdl.runtime.slots import many_per_core, usable_cores
 
 GRACE_S = 5.0
+WATCHDOG_EVERY_S = 1.0  # how often the launcher looks for a hung process (it polls the children every poll_s)
 STOPPED_CODES = (128 + signal.SIGINT, 128 + signal.SIGTERM, -signal.SIGTERM)  # a child the launcher stopped
 
 
@@ -387,7 +388,8 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
         atomic_write_json(run_dir.pids, {"launcher": os.getpid(), **children.pids()})
         watchdog = Watchdog(run_dir, config, suffix)
         reported: set[str] = set()
-        seen = 0
+        coordinator_rows = JsonlTail(run_dir.coordinator_records)
+        next_look = 0.0
         while True:
             if interrupted:
                 say(f"[yellow]signal {interrupted[0]}: stopping every process of the run[/]")
@@ -407,16 +409,16 @@ def launch(run_dir: RunDir, config: RunConfig, progress: Callable[[int, Any], No
             if "coordinator" in failed:
                 code = 1
                 break
-            for name in watchdog.hung(children):
-                hung.add(name)
-                say(f"[bold red]{name}: hung[/] (no progress for {watchdog.after_s:.0f} s while the others are "
-                    "done): stopping it")
-                children.procs[name].kill()
-            if progress is not None and run_dir.coordinator_records.exists():
-                rows = read_jsonl(run_dir.coordinator_records)
-                for row in rows[seen:]:
+            if time.monotonic() >= next_look:  # its limit is tens of seconds: a look a second will do
+                next_look = time.monotonic() + WATCHDOG_EVERY_S
+                for name in watchdog.hung(children):
+                    hung.add(name)
+                    say(f"[bold red]{name}: hung[/] (no progress for {watchdog.after_s:.0f} s while the others are "
+                        "done): stopping it")
+                    children.procs[name].kill()
+            if progress is not None:
+                for row in coordinator_rows.new_rows():
                     progress(row["round"], SimpleNamespace(**row))
-                seen = len(rows)
             if not children.running():
                 break
             time.sleep(poll_s)

@@ -71,6 +71,49 @@ def read_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
     return rows
 
 
+class JsonlTail:
+    """The rows another process has appended to a JSONL file since the last :meth:`new_rows`,
+    read from where that call stopped (a launcher watching a long run re-read and re-parsed the
+    whole file five times a second). A line not yet ended by a newline waits for the next call;
+    a file replaced (a resumed role rewrites its records) is read again from its start, its
+    first rows, as many as were seen before, skipped."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self._inode: int | None = None
+        self._offset = 0
+        self._line = 0   # lines consumed from the current file
+        self._rows = 0   # rows read from the current file
+        self._skip = 0   # rows of a replaced file already given
+
+    def new_rows(self) -> list[dict[str, Any]]:
+        try:
+            info = os.stat(self.path)
+            if info.st_ino != self._inode or info.st_size < self._offset:
+                self._skip, self._inode = max(self._skip, self._rows), info.st_ino
+                self._offset = self._line = self._rows = 0
+            with open(self.path, "rb") as handle:
+                handle.seek(self._offset)
+                data = handle.read()
+        except FileNotFoundError:
+            return []
+        end = data.rfind(b"\n") + 1
+        rows = []
+        for line in data[:end].splitlines():
+            self._line += 1
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{self.path}:{self._line}: not a JSON record: {err}") from None
+            self._rows += 1
+            if self._rows > self._skip:
+                rows.append(row)
+        self._offset += end
+        return rows
+
+
 def truncate_records(path: str | os.PathLike, after_round: int) -> None:
     """Keep only the rows of rounds < ``after_round`` (a resumed role rewrites the rest)."""
     from fedcdl.runtime.storage import atomic_write_text
