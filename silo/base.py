@@ -81,7 +81,8 @@ class RoundRecord:
     t_transfer: float = 0.0  # of t_wait: the awaited message in flight (send to verified arrival; docs/CYCLE_TIME.md)
     t_flight: float = float("nan")  # mean arrival - send of the messages received, s (across hosts: clock offset too)
     t_train_cpu: float = 0.0  # of t_train: the stepping thread's own CPU (the rest: other threads ran on its core)
-    cpu_s: float = 0.0  # this silo process's CPU, every thread, since the previous round ended (round 0: since start)
+    cpu_s: float = 0.0  # this process's CPU, every thread, since our previous round ended (round 0: since start;
+                        # the in-memory engine: every role's, they share the process)
 
     def as_row(self) -> dict[str, Any]:
         return asdict(self)
