@@ -48,7 +48,6 @@ def test_unknown_model_is_a_clear_error():
         build_model("resnet9000")
 
 
-
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
 def test_is_finite_finds_one_bad_value_in_a_channels_last_weight_or_a_buffer_of_the_sub_network(toy, bad):
     cfg = RunConfig(algo="cdl").validate()
