@@ -48,6 +48,9 @@ def try_lock(path: str | os.PathLike, note: str = "") -> int | None:
     return fd
 
 
+UNHEARD_POLL_S = 0.001  # the gate holder's poll where no doorbell can be bound
+
+
 class Doorbell:
     """A wake-up for the one process waiting at a slots folder's gate: an abstract-namespace
     Unix datagram socket named after the folder (Linux; no file, so a run directory stays plain
@@ -79,10 +82,12 @@ class Doorbell:
         return True
 
     def wait(self, timeout_s: float) -> None:
-        """Until a ring or ``timeout_s``; the rings that came are drained."""
+        """Until a ring or ``timeout_s``; the rings that came are drained. Not listening (the
+        name could not be bound), at most ``UNHEARD_POLL_S``: the poll the gate holder kept
+        before it had a doorbell, not one a ``poll_s`` meant for dead holders only."""
         sock = self._listener
         if sock is None:
-            time.sleep(timeout_s)
+            time.sleep(min(timeout_s, UNHEARD_POLL_S))
             return
         ready, _, _ = select.select([sock], [], [], timeout_s)
         while ready:

@@ -6,14 +6,16 @@ import os
 import signal
 import subprocess
 import sys
+import socket
 import textwrap
+import threading
 import time
 from pathlib import Path
 
 import pytest
 
 from fedcdl.runtime.settings import ConfigError, RunConfig
-from fedcdl.runtime.slots import ComputeSlots
+from fedcdl.runtime.slots import ComputeSlots, Doorbell
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -147,13 +149,35 @@ def test_a_release_wakes_the_waiter_at_once_by_its_doorbell(tmp_path: Path) -> N
 
 
 @pytest.mark.timeout(60)
+def test_without_a_doorbell_the_waiter_polls_as_it_did_before_it_had_one(tmp_path: Path) -> None:
+    """Where the doorbell's name cannot be bound (here: taken by another socket; elsewhere, a
+    platform without the abstract namespace), a slot freed after 0.5 s is still taken within
+    moments, not at the next 30 s ``poll_s``."""
+    folder, log = tmp_path / "slots", tmp_path / "held.log"
+    squatter = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    squatter.bind(Doorbell(folder).address)
+    try:
+        holder = _hold_in_child(folder, 1, 0, log, 0.5)
+        _wait_for_lines(log, 1)
+        cap = ComputeSlots(folder, 1, release_memory=False, poll_s=30.0)
+        assert not cap.doorbell.listen()
+        start = time.monotonic()
+        with cap.hold():
+            took = time.monotonic() - start
+        assert holder.wait(timeout=30) == 0
+        assert took < 10, f"waited {took:.1f} s for a slot freed after 0.5 s"
+    finally:
+        squatter.close()
+
+
+@pytest.mark.timeout(60)
 def test_a_holder_killed_while_others_wait_is_found_without_a_ring(tmp_path: Path) -> None:
     """A holder killed by SIGKILL rings no doorbell: the kernel frees its flock and the
     waiter finds the slot at its next poll."""
     folder, log = tmp_path / "slots", tmp_path / "held.log"
     holder = _hold_in_child(folder, 1, 0, log, 600)
     _wait_for_lines(log, 1)
-    killer = __import__("threading").Timer(0.5, holder.kill)
+    killer = threading.Timer(0.5, holder.kill)
     killer.start()
     try:
         cap = ComputeSlots(folder, 1, release_memory=False, poll_s=0.2)
