@@ -299,21 +299,16 @@ class SiloRole:
     def _train(self, round_k: int, record: RoundRecord) -> None:
         """u local steps, inside a compute slot when the run caps concurrency (t_queue: the wait)."""
         slots = self.compute_slots
-        if slots is None:
-            start, cpu = self.clock(), time.thread_time()
-            losses = self.learner.train_round(round_k)
-            record.t_train = self.clock() - start
-            record.t_train_cpu = time.thread_time() - cpu
-        else:
-            with slots.hold():
+        with slots.hold() if slots is not None else contextlib.nullcontext():
+            if slots is not None:
                 record.t_queue = slots.waited_s
                 if slots.overrun:
                     log.warning("%s: no compute slot freed in %.0f s (a hung holder?); round %d steps without one",
                                 self.name, slots.waited_s, round_k)
-                start, cpu = self.clock(), time.thread_time()
-                losses = self.learner.train_round(round_k)
-                record.t_train = self.clock() - start
-                record.t_train_cpu = time.thread_time() - cpu
+            start, cpu = self.clock(), time.thread_time()
+            losses = self.learner.train_round(round_k)
+            record.t_train = self.clock() - start
+            record.t_train_cpu = time.thread_time() - cpu
         record.take_losses(losses)
         if not self.learner.is_finite():
             send_status(self.channel, "diverged", round_k)
