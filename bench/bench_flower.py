@@ -463,20 +463,17 @@ def main() -> int:
     print("fedcdl ...", flush=True)
     f = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run", args.timeout,
                    args.fedcdl_extra.split())
-    variants = {}
-    for spec in args.variant:
+    def run_variant(spec: str, again: str = "") -> tuple[str, str, dict]:
         name, _, extra = spec.partition("=")
-        print(f"fedcdl, variant {name} ...", flush=True)
-        variants[name] = (extra, run_fedcdl(args.data, args.rounds, args.out_dir / f"bench_flower-fedcdl-{name}",
-                                            args.timeout, extra.split()))
+        print(f"fedcdl, variant {name}{' again' if again else ''} ...", flush=True)
+        return name, extra, run_fedcdl(args.data, args.rounds, args.out_dir / f"bench_flower-fedcdl-{name}{again}",
+                                       args.timeout, extra.split())
+
+    variants = {name: (extra, run) for name, extra, run in map(run_variant, args.variant)}
     # and back again, so that each setting has a run early and a run late in the sitting: on these
     # VMs a variant run after the default looked 2-23 % faster by its place alone (2026-12-25)
-    again, f_again = {}, None
-    for spec in reversed(args.variant):
-        name, _, extra = spec.partition("=")
-        print(f"fedcdl, variant {name} again ...", flush=True)
-        again[name] = run_fedcdl(args.data, args.rounds, args.out_dir / f"bench_flower-fedcdl-{name}-again",
-                                 args.timeout, extra.split())
+    again = {name: run for name, _, run in (run_variant(spec, "-again") for spec in reversed(args.variant))}
+    f_again = None
     if args.variant:
         print("fedcdl again ...", flush=True)
         f_again = run_fedcdl(args.data, args.rounds, args.out_dir / "bench_flower-fedcdl-run-again", args.timeout,
@@ -526,8 +523,9 @@ def main() -> int:
 
         default_ms = both_ms(f, f_again)
         for name, v in var.items():
-            v["round_ms_mean_both_runs"] = round(both_ms(variants[name][1], again[name]), 1)
-            v["round_vs_default_both_runs"] = round(both_ms(variants[name][1], again[name]) / default_ms, 3)
+            mine_ms = both_ms(variants[name][1], again[name])
+            v["round_ms_mean_both_runs"] = round(mine_ms, 1)
+            v["round_vs_default_both_runs"] = round(mine_ms / default_ms, 3)
     stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor())
