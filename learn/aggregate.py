@@ -81,7 +81,7 @@ def state_hash(state: State) -> str:
         value = np.ascontiguousarray(state[name], dtype=np.float32)
         digest.update(name.encode())
         digest.update(str(value.shape).encode())
-        digest.update(value.astype("<f4", copy=False).tobytes())
+        digest.update(value.astype("<f4", copy=False))  # the array's own buffer: no copy
     return digest.hexdigest()
 
 

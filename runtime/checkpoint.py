@@ -4,6 +4,12 @@ Written atomically (temporary file, fsync, rename) as ``round-<k>.safetensors`` 
 role's folder; the two newest are kept. Each file carries a sha256 of its tensors, so a
 truncated or bit-flipped checkpoint is detected on load and the previous one is used.
 No pickle: tensors are safetensors, everything else JSON.
+
+The file is laid out here, not by ``safetensors.torch.save``, which copies every tensor twice
+on the way (a clone, then one bytes object of the whole file): here each tensor's bytes go from
+its own memory to the hash and to the file. A CDL silo's checkpoint (309 tensors, 7.4 MB) took
+37 ms of CPU the old way and takes 19 (bench/bench_checkpoint.py, 2-core EPYC). safetensors
+reads every file, and files of the old writer load as before.
 """
 
 from __future__ import annotations
@@ -12,6 +18,8 @@ import hashlib
 import json
 import logging
 import re
+import struct
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +27,7 @@ from typing import Any
 
 import torch
 
-from fedcdl.runtime.storage import atomic_write_bytes
+from fedcdl.runtime.storage import atomic_write_chunks
 
 log = logging.getLogger("fedcdl.checkpoint")
 
@@ -40,27 +48,68 @@ class Checkpoint:
     path: Path
 
 
+# safetensors' names of the dtypes a role's state holds (parameters, optimiser moments, step
+# counts, BN counters, RNG states)
+_DTYPES = {torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
+           torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8", torch.uint8: "U8",
+           torch.bool: "BOOL"}
+_MAX_HEADER = 64 * 2**20  # a header longer than this is not a checkpoint's
+
+
+def _raw(value: torch.Tensor) -> Any:
+    """A contiguous tensor's bytes in memory order, viewed, not copied (a numpy uint8 array)."""
+    return value.reshape(-1).view(torch.uint8).numpy()
+
+
 def _digest(tensors: Mapping[str, torch.Tensor]) -> str:
     digest = hashlib.sha256()
     for name in sorted(tensors):
         value = tensors[name].contiguous()
         digest.update(name.encode())
         digest.update(str(tuple(value.shape)).encode() + str(value.dtype).encode())
-        digest.update(value.reshape(-1).view(torch.uint8).numpy().tobytes() if value.numel() else b"")
+        if value.numel():
+            digest.update(_raw(value))
     return digest.hexdigest()
+
+
+def _layout(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> list[Any]:
+    """A safetensors file as chunks: the header's length (8 bytes, little-endian), the JSON
+    header (space-padded to 8 bytes), then each tensor's bytes, largest element size first so
+    that each starts aligned to its own (safetensors' own writer orders by dtype for the same reason)."""
+    header: dict[str, Any] = {"__metadata__": dict(metadata)}
+    chunks, offset = [], 0
+    for name in sorted(tensors, key=lambda n: (-tensors[n].element_size(), n)):
+        value = tensors[name]
+        if value.dtype not in _DTYPES:
+            raise CheckpointError(f"tensor {name!r}: dtype {value.dtype} has no safetensors name here")
+        size = value.numel() * value.element_size()
+        header[name] = {"dtype": _DTYPES[value.dtype], "shape": list(value.shape), "data_offsets": [offset, offset + size]}
+        if size:
+            chunks.append(_raw(value))
+        offset += size
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    return [struct.pack("<Q", len(text)), text, *chunks]
 
 
 def save_checkpoint(folder: Path, round_k: int, tensors: Mapping[str, torch.Tensor], meta: Mapping[str, Any],
                     keep: int = KEEP) -> Path:
-    """Write the checkpoint of completed round ``round_k``; prune all but the ``keep`` newest."""
-    from safetensors.torch import save
+    """Write the checkpoint of completed round ``round_k``; prune all but the ``keep`` newest.
 
+    The tensors are read while this runs (the caller's, not copies): nothing may change them
+    meanwhile, which holds for a role saving between its rounds."""
     folder = Path(folder)
     remove_stale_temporaries(folder)
-    clean = {name: t.detach().cpu().contiguous().clone() for name, t in tensors.items()}
+    clean = {name: t.detach().cpu().contiguous() for name, t in tensors.items()}
     header = {"format": FORMAT, "round": str(int(round_k)), "sha256": _digest(clean),
               "meta": json.dumps(dict(meta), sort_keys=True)}
-    path = atomic_write_bytes(folder / f"round-{int(round_k):06d}.safetensors", save(clean, metadata=header))
+    if sys.byteorder == "little":
+        chunks = _layout(clean, header)
+    else:  # safetensors files are little-endian; its own writer swaps the bytes
+        from safetensors.torch import save
+
+        chunks = [save({name: t.clone() for name, t in clean.items()}, metadata=header)]
+    path = atomic_write_chunks(folder / f"round-{int(round_k):06d}.safetensors", chunks)
     run_id = meta.get("run_id")
     ours = [p for p in list_checkpoints(folder) if run_id is None or _run_of(p) == run_id]
     for old in ours[keep:]:  # never another run's files, whatever their round numbers say
@@ -80,12 +129,14 @@ def remove_stale_temporaries(folder: Path) -> list[Path]:
 
 
 def _run_of(path: Path) -> str | None:
-    """The run id in a checkpoint's header, read without loading its tensors."""
-    from safetensors import safe_open
-
+    """The run id in a checkpoint's header, read without mapping its tensors."""
     try:
-        with safe_open(str(path), framework="pt") as handle:
-            return json.loads((handle.metadata() or {}).get("meta", "{}")).get("run_id")
+        with open(path, "rb") as handle:
+            (length,) = struct.unpack("<Q", handle.read(8))
+            if length > _MAX_HEADER:
+                return None
+            metadata = json.loads(handle.read(length)).get("__metadata__") or {}
+        return json.loads(metadata.get("meta", "{}")).get("run_id")
     except Exception:  # unreadable: not ours to judge here (load_latest reports it)
         return None
 

@@ -12,8 +12,9 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 
 def os_error_line(err: OSError) -> str:
@@ -47,13 +48,23 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, mode: int | None = 
 
     ``mode`` defaults to what ``open()`` would give (0o666 less the umask), not the 0o600 of
     the temporary file: tables, records and summaries are for people to read."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise TypeError(f"{path}: bytes to write, not {type(data).__name__}")
+    return atomic_write_chunks(path, [data], mode=mode)
+
+
+def atomic_write_chunks(path: str | os.PathLike, chunks: Iterable[Any], mode: int | None = None) -> Path:
+    """:func:`atomic_write_bytes` of the concatenation of ``chunks`` (bytes-like objects: bytes,
+    memoryviews, C-contiguous numpy arrays), written one after the other: a file made of many
+    tensors is never first joined into one copy in memory."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_umask() if mode is None else mode)
         with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
+            for chunk in chunks:
+                handle.write(chunk)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)

@@ -92,3 +92,66 @@ def test_a_half_written_checkpoint_left_by_a_kill_does_not_survive_the_next_save
     save_checkpoint(tmp_path, 4, {"w": torch.zeros(2)}, {"run_id": "r"})
     assert not stale.exists() and [p.name for p in list_checkpoints(tmp_path)] == ["round-000004.safetensors"]
     assert [p.name for p in tmp_path.iterdir()] == ["round-000004.safetensors"]
+
+
+def _mixed_state() -> dict[str, torch.Tensor]:
+    """Every dtype a role's state holds, a scalar, an empty tensor and a channels_last weight."""
+    g = torch.Generator().manual_seed(3)
+    return {"conv.weight": torch.randn(4, 3, 3, 3, generator=g).to(memory_format=torch.channels_last),
+            "opt.exp_avg": torch.randn(7, generator=g, dtype=torch.float64),
+            "bn.num_batches_tracked": torch.tensor(12, dtype=torch.int64),
+            "rng": torch.randint(0, 256, (5,), generator=g, dtype=torch.uint8),
+            "mask": torch.tensor([True, False, True]),
+            "half": torch.randn(3, generator=g).to(torch.bfloat16),
+            "codes": torch.tensor([-3, 4], dtype=torch.int32),
+            "none": torch.zeros(0, 4)}
+
+
+def test_the_files_it_lays_out_are_safetensors_with_every_dtype_and_layout(tmp_path):
+    from safetensors import safe_open
+
+    state = _mixed_state()
+    path = save_checkpoint(tmp_path, 3, state, {"run_id": "r", "silo": 1})
+    with safe_open(str(path), framework="pt") as handle:  # safetensors' own reader validates the layout
+        assert set(handle.keys()) == set(state) and handle.metadata()["round"] == "3"
+        for name, value in state.items():
+            read = handle.get_tensor(name)
+            assert read.dtype == value.dtype and read.shape == value.shape and torch.equal(read, value.contiguous())
+    loaded = load_checkpoint(path)  # the checksum too
+    assert loaded.round == 3 and loaded.meta == {"run_id": "r", "silo": 1}
+    assert all(torch.equal(loaded.tensors[name], value) for name, value in state.items())
+
+
+def test_a_checkpoint_of_the_previous_writer_still_loads_and_counts_as_its_runs(tmp_path):
+    """Files written through safetensors.torch.save (every checkpoint before the writer here) have
+    the same header and checksum: a resume reads them, and pruning knows their run."""
+    import json
+
+    from safetensors.torch import save
+
+    from fedcdl.runtime.checkpoint import FORMAT, _digest
+
+    state = {name: value.contiguous() for name, value in _mixed_state().items()}
+    header = {"format": FORMAT, "round": "2", "sha256": _digest(state), "meta": json.dumps({"run_id": "r"})}
+    (tmp_path / "round-000002.safetensors").write_bytes(save(state, metadata=header))
+    for k in (3, 4):
+        save_checkpoint(tmp_path, k, state, {"run_id": "r"})
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["round-000004.safetensors", "round-000003.safetensors"]
+    (tmp_path / "round-000002.safetensors").write_bytes(save(state, metadata=header))
+    (tmp_path / "round-000003.safetensors").unlink()
+    (tmp_path / "round-000004.safetensors").unlink()
+    old = load_latest(tmp_path, run_id="r")
+    assert old.round == 2 and all(torch.equal(old.tensors[n], v) for n, v in state.items())
+
+
+def test_a_header_that_claims_to_be_huge_is_not_read_as_a_run(tmp_path):
+    from fedcdl.runtime.checkpoint import _run_of
+
+    path = save_checkpoint(tmp_path, 1, {"w": torch.ones(3)}, {"run_id": "r"})
+    assert _run_of(path) == "r"
+    data = bytearray(path.read_bytes())
+    data[:8] = (2**62).to_bytes(8, "little")
+    path.write_bytes(bytes(data))
+    assert _run_of(path) is None
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_checkpoint(path)
