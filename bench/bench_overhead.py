@@ -14,12 +14,16 @@ Three phases, interleaved so all see the same (shared, noisy) machine:
    (``--eval-every R``, since the plain loop evaluates nothing), default checkpoints.
 3. plain B: as 1.
 
-Per-round wall-clock, rounds 1..R-1 (round 0 runs no sub-network forward and includes the
-start): fedcdl: max over silos of the round's ``end_ns`` minus the previous round's max;
+Per-round wall-clock, rounds ``--first``..R-1 (default 2, as bench_flower: round 0 runs no
+sub-network forward and includes the start, and round 1 shares the cores with the coordinator's
+evaluation of global model 0, the first point of the learning curve, about 3.4 CPU-s here, work
+the plain loop does not do; the ratios from round 1 are printed too): fedcdl: max over silos of
+the round's ``end_ns`` minus the previous round's max;
 plain: each worker's round time, the round's time being the slower worker's (the "2
 workers" baseline, 6 + 5 silos), and the balanced ideal: the sum of both workers' step
 time / workers (what perfect scheduling of the same steps on these cores would take).
-The ratio fedcdl / plain uses the mean of A and B. Target: fedcdl <= 1.10 x plain.
+The ratio fedcdl / plain uses the mean of A and B. Targets: fedcdl <= 1.10 x plain (the 2
+workers), and <= 1.05 x the balanced ideal.
 """
 
 from __future__ import annotations
@@ -123,7 +127,7 @@ def round_times(rows: dict[str, list[dict]], rounds: int) -> list[float]:
     return [(ends[k] - ends[k - 1]) / 1e9 for k in range(1, rounds)]
 
 
-def fedcdl(data: str, rounds: int, out: Path) -> dict:
+def fedcdl(data: str, rounds: int, out: Path, first: int = 1) -> dict:
     if out.exists():
         shutil.rmtree(out)
     exe = shutil.which("fedcdl") or "fedcdl"
@@ -136,7 +140,7 @@ def fedcdl(data: str, rounds: int, out: Path) -> dict:
     per_round = round_times(rows, rounds)
     parts = {}
     for col in ("t_train", "t_train_cpu", "cpu_s", "t_encode", "t_publish", "t_wait", "t_mix"):
-        parts[col] = statistics.mean(r[col] for rr in rows.values() for r in rr if r["round"] >= 1)
+        parts[col] = statistics.mean(r[col] for rr in rows.values() for r in rr if r["round"] >= first)
     coord = [json.loads(x) for x in (out / "records" / "coordinator.jsonl").read_text().splitlines() if x.strip()]
     cycle = [r["cycle_time_ms"] / 1e3 for r in coord if r.get("round", 0) >= 1 and r.get("cycle_time_ms")]
     return {"per_round": per_round, "parts": parts, "cycle_s": cycle, "wall_s": wall, "cpu_s": cpu, "command": " ".join(cmd)}
@@ -149,6 +153,7 @@ def summary(xs: list[float]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=25)
+    parser.add_argument("--first", type=int, default=2, help="the first round measured (module docstring)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--data", default=str(Path.home() / ".cache/fedcdl/synthetic-small-11silos-200px-seed0"))
     parser.add_argument("--out", type=Path, default=Path("/tmp/fedcdl-bench/overhead-run"))
@@ -156,31 +161,44 @@ def main() -> int:
     if not Path(args.data, "manifest.json").exists():
         subprocess.run([shutil.which("fedcdl") or "fedcdl", "data", "synth", "--preset", "small", "--out", args.data],
                        check=True)
+    if not 1 <= args.first < args.rounds:
+        parser.error(f"--first must be in 1..{args.rounds - 1}")
     a = plain(args.data, args.rounds, args.workers)
-    f = fedcdl(args.data, args.rounds, args.out)
+    f = fedcdl(args.data, args.rounds, args.out, args.first)
     b = plain(args.data, args.rounds, args.workers)
-    slowest = a["slowest"] + b["slowest"]
-    balanced = a["balanced"] + b["balanced"]
+    skip = args.first - 1  # every list holds rounds 1..R-1
+    slowest = a["slowest"][skip:] + b["slowest"][skip:]
+    balanced = a["balanced"][skip:] + b["balanced"][skip:]
+    fed = f["per_round"][skip:]
     stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     print(f"framework overhead, {stamp}, {platform.node()}, {os.cpu_count()} CPUs; Gaia 11 silos, CDL, "
-          f"Siamese ResNet-8 200x200, batch 32, u=1, {args.rounds} rounds (rounds 1..{args.rounds - 1} measured)")
-    print(f"  plain, {args.workers} workers (slowest)  {summary(slowest)}   [A {statistics.mean(a['slowest']):.3f}, "
-          f"B {statistics.mean(b['slowest']):.3f}]")
+          f"Siamese ResNet-8 200x200, batch 32, u=1, {args.rounds} rounds (rounds {args.first}..{args.rounds - 1} measured)")
+    print(f"  plain, {args.workers} workers (slowest)  {summary(slowest)}   [A {statistics.mean(a['slowest'][skip:]):.3f}, "
+          f"B {statistics.mean(b['slowest'][skip:]):.3f}]")
     print(f"  plain, balanced ideal     {summary(balanced)}")
-    print(f"  fedcdl over Zenoh         {summary(f['per_round'])}   (launch to exit {f['wall_s']:.1f} s)")
+    print(f"  fedcdl over Zenoh         {summary(fed)}   (launch to exit {f['wall_s']:.1f} s)")
     if f["cycle_s"]:
-        print(f"  coordinator cycle_time    {summary(f['cycle_s'])}")
+        print(f"  coordinator cycle_time    {summary(f['cycle_s'][skip:])}")
     print("  silo means per round: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in f["parts"].items()))
     for label, base in (("plain (workers)", slowest), ("balanced ideal", balanced)):
-        print(f"  ratio fedcdl / {label:16} mean {statistics.mean(f['per_round']) / statistics.mean(base):.3f}  "
-              f"p50 {statistics.median(f['per_round']) / statistics.median(base):.3f}")
+        print(f"  ratio fedcdl / {label:16} mean {statistics.mean(fed) / statistics.mean(base):.3f}  "
+              f"p50 {statistics.median(fed) / statistics.median(base):.3f}")
+    if args.first > 1:
+        every = a["balanced"] + b["balanced"]
+        print(f"  from round 1 (with the coordinator's evaluation of round 0): fedcdl / balanced ideal mean "
+              f"{statistics.mean(f['per_round']) / statistics.mean(every):.3f}")
     parts = f["parts"]
     bottom_up = (parts["t_encode"] + parts["t_publish"] + parts["t_mix"]) / parts["t_train"]
     print(f"  bottom-up: silo time in encode+publish+mix / time in local steps = {bottom_up:.3f}")
     print(f"  CPU seconds, whole phase incl. start-up: plain A {a['cpu_s']:.1f}, fedcdl {f['cpu_s']:.1f}, "
           f"plain B {b['cpu_s']:.1f} (fedcdl / plain {f['cpu_s'] / ((a['cpu_s'] + b['cpu_s']) / 2):.3f})")
-    print("target: ratio <= 1.10")
-    print(f"rerun: python bench/bench_overhead.py --rounds {args.rounds} --workers {args.workers} --data {args.data}")
+    ideal_step = statistics.mean(balanced) * args.workers / 11
+    print(f"  CPU a silo-round: every thread of a silo {parts['cpu_s'] * 1e3:.1f} ms, its step's thread "
+          f"{parts['t_train_cpu'] * 1e3:.1f} ms; the ideal's step {ideal_step * 1e3:.1f} ms (balanced ideal x "
+          f"{args.workers} workers / 11 silos); a silo's CPU / the ideal's step {parts['cpu_s'] / ideal_step:.3f}")
+    print("targets: fedcdl / plain (workers) <= 1.10; fedcdl / balanced ideal <= 1.05")
+    print(f"rerun: python bench/bench_overhead.py --rounds {args.rounds} --first {args.first} --workers {args.workers} "
+          f"--data {args.data}")
     print(f"fedcdl command: {f['command']}")
     return 0
 
