@@ -27,8 +27,10 @@ def weighted_sum(states: Mapping[int, State], weights: Mapping[int, float]) -> d
     out: dict[str, np.ndarray] = {}
     for name in names:
         acc = np.zeros_like(states[ids[0]][name], dtype=np.float32)
+        term = np.empty_like(acc)  # each w_j * theta_j, rounded to float32 as before it is added
         for j in ids:
-            acc += np.float32(weights[j]) * np.asarray(states[j][name], dtype=np.float32)
+            np.multiply(np.asarray(states[j][name], dtype=np.float32), np.float32(weights[j]), out=term)
+            acc += term
         out[name] = acc
     return out
 
