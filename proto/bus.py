@@ -50,6 +50,13 @@ class Bus(abc.ABC):
         (watching it if not yet). A count that moved means its holder came back, even when it
         went and returned between two looks at :meth:`alive` (a fast restart)."""
 
+    def alive_version(self) -> int | None:
+        """A number that changes whenever what :meth:`alive` and :meth:`token_arrivals` answer
+        may have changed (a token declared or gone, a liveliness get answered), so that a caller
+        polling them can keep its last reading until it moves; None where the bus keeps no such
+        number (every look then reads afresh)."""
+        return None
+
     def refresh_alive(self, key_expr: str, timeout_s: float = 1.0) -> None:
         """Re-read which tokens under ``key_expr`` exist now, dropping any whose going-away
         event was lost. A no-op where :meth:`alive` is exact (the in-memory bus)."""

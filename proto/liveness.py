@@ -8,6 +8,7 @@ with another secret, or another run's on the same router, is never counted as a 
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Iterable
 
@@ -16,8 +17,10 @@ from fedcdl.proto.bus import Bus
 from fedcdl.proto.inbox import DEAD_GRACE_S
 
 
+@functools.lru_cache(maxsize=4096)
 def token_tag(secret: bytes, run_id: str, role: str, ident: str) -> str:
-    """The signature a token of (run, role, id) carries: 128 bits of HMAC-SHA256 under the secret."""
+    """The signature a token of (run, role, id) carries: 128 bits of HMAC-SHA256 under the secret
+    (kept once computed: every look at who is alive checks every token against it)."""
     import hashlib
     import hmac
 
@@ -93,9 +96,22 @@ class Liveness:
         self.refresh_after_s = refresh_after_s  # the lease: no live session's token is gone longer
         self._gone_since: dict[str, float] = {}
         self._declared: dict[str, int] = {}  # name -> its token's declarations heard, at the last look
+        # the bus's token view at its alive_version: a wait polls this every 50 ms, and between
+        # two changes of the tokens the view is the same (tokens, forged names, declarations)
+        self._view: tuple[dict[str, str], set[str], dict[str, int]] | None = None
+        self._view_version: int | None = None
+
+    def _token_view(self) -> tuple[dict[str, str], set[str], dict[str, int]]:
+        look = getattr(self.bus, "alive_version", None)  # a bus that keeps none: read afresh
+        version = look() if look is not None else None  # read first: a change while we look moves it on
+        if version is None or self._view is None or version != self._view_version:
+            tokens, forged = silo_token_view(self.bus, self.run_id, self.secret)
+            self._view = (tokens, forged, {name: self.bus.token_arrivals(key) for name, key in tokens.items()})
+            self._view_version = version
+        return self._view
 
     def __call__(self) -> set[str]:
-        tokens, forged = silo_token_view(self.bus, self.run_id, self.secret)
+        tokens, forged, arrivals = self._token_view()
         # a name held only under another secret counts as seen and gone: its owner is not up
         # (an impostor's token earns no benefit of the doubt), and a real token later is a return
         self.seen |= forged
@@ -104,7 +120,7 @@ class Liveness:
         # link that broke and re-formed between two looks (what was sent meanwhile is lost, as
         # after a longer absence). A first count of 0 (seen by a get before its declaration
         # arrived) is not a return.
-        declared = {name: self.bus.token_arrivals(tokens[name]) for name in current}
+        declared = {name: arrivals[name] for name in current}
         redeclared = {name for name in current & self.seen
                       if self._declared.get(name, 0) >= 1 and declared[name] > self._declared[name]}
         self._declared.update(declared)

@@ -183,6 +183,7 @@ class ZenohBus(Bus):
         self._alive_watch: dict[str, zenoh.Subscriber] = {}
         self._alive: set[str] = set()
         self._arrivals: dict[str, int] = {}  # token key -> PUT samples heard (declarations)
+        self._alive_version = 0  # moves with every change to _alive or _arrivals (alive_version)
         self._alive_changed = threading.Condition(self._lock)
         self._closed = False
         self.bytes_tx = 0
@@ -290,6 +291,7 @@ class ZenohBus(Bus):
                         self._arrivals[key] = self._arrivals.get(key, 0) + 1
                     else:
                         self._alive.discard(key)
+                    self._alive_version += 1
                     self._alive_changed.notify_all()
 
             self._alive_watch[key_expr] = self._session.liveliness().declare_subscriber(
@@ -304,6 +306,7 @@ class ZenohBus(Bus):
             if ok is not None:
                 with self._alive_changed:
                     self._alive.add(str(ok.key_expr))
+                    self._alive_version += 1
                     self._alive_changed.notify_all()
 
     def refresh_alive(self, key_expr: str, timeout_s: float = 1.0) -> None:
@@ -318,10 +321,15 @@ class ZenohBus(Bus):
         now = {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
         with self._alive_changed:
             self._alive = {k for k in self._alive if not key_matches(key_expr, k)} | now
+            self._alive_version += 1
             self._alive_changed.notify_all()
 
     def _watched(self, key_expr: str) -> bool:
         return any(zenoh.KeyExpr(w).includes(zenoh.KeyExpr(key_expr)) for w in self._alive_watch)
+
+    def alive_version(self) -> int:
+        with self._lock:
+            return self._alive_version
 
     def token_arrivals(self, token_key: str) -> int:
         with self._lock:  # a counted token is watched already: skip the key-expression check

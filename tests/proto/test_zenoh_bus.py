@@ -459,3 +459,53 @@ def test_a_token_declared_again_is_counted_even_if_its_absence_was_never_seen(bu
     finally:
         for bus in reversed(opened):
             bus.close()
+
+
+def test_liveness_rereads_the_token_view_only_when_the_bus_says_it_moved(monkeypatch):
+    """A wait polls ``Liveness`` every 50 ms; over Zenoh the token view is read again only when
+    ``alive_version`` moved (a token declared or gone), and such a change is seen at the next look."""
+    from fedcdl.proto import liveness as liveness_module
+    from fedcdl.proto.liveness import Liveness, token_key
+
+    secret = b"s" * 32
+    reads = []
+    real_view = liveness_module.silo_token_view
+
+    def counted(*args, **kwargs):
+        reads.append(1)
+        return real_view(*args, **kwargs)
+
+    monkeypatch.setattr(liveness_module, "silo_token_view", counted)
+    port = free_tcp_port()
+    watcher = ZenohBus(ZenohConfig(listen=(loopback(port),), shared_memory=False))
+    opened = [watcher]
+    try:
+        first = ZenohBus(ZenohConfig(connect=(loopback(port),), shared_memory=False))
+        opened.append(first)
+        first.declare_alive(token_key(secret, RUN, "silo", "1"))
+        assert watcher.wait_for_alive([token_key(secret, RUN, "silo", "1")], 10.0) == set()
+        live = Liveness(watcher, RUN, 3, secret=secret)
+        assert "silo-1" in live() and "silo-1" in live.seen  # its first look starts the watch
+        settled = [watcher.alive_version()]  # whose history may still be arriving: let it land
+        for _ in range(50):
+            time.sleep(0.1)
+            settled.append(watcher.alive_version())
+            if settled[-1] == settled[-2] == settled[-3]:
+                break
+        live()
+        version, before = watcher.alive_version(), len(reads)
+        for _ in range(5):
+            assert "silo-1" in live()
+        assert len(reads) == before and watcher.alive_version() == version  # nothing moved: no re-read
+        second = ZenohBus(ZenohConfig(connect=(loopback(port),), shared_memory=False))
+        opened.append(second)
+        second.declare_alive(token_key(secret, RUN, "silo", "2"))
+        assert _wait_until(lambda: watcher.alive_version() != version)
+        assert _wait_until(lambda: "silo-2" in live() and "silo-2" in live.seen)  # seen, not merely unknown
+        assert len(reads) > before
+        opened.remove(first)
+        first.close()
+        assert _wait_until(lambda: "silo-1" not in live()) and "silo-1" in live.gone
+    finally:
+        for bus in reversed(opened):
+            bus.close()
