@@ -490,7 +490,7 @@ def test_liveness_rereads_the_token_view_only_when_the_bus_says_it_moved(monkeyp
         for _ in range(50):
             time.sleep(0.1)
             settled.append(watcher.alive_version())
-            if settled[-1] == settled[-2] == settled[-3]:
+            if len(settled) >= 3 and settled[-1] == settled[-2] == settled[-3]:
                 break
         live()
         version, before = watcher.alive_version(), len(reads)
