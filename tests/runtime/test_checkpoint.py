@@ -155,3 +155,18 @@ def test_a_header_that_claims_to_be_huge_is_not_read_as_a_run(tmp_path):
     assert _run_of(path) is None
     with pytest.raises(CheckpointError, match="unreadable"):
         load_checkpoint(path)
+
+
+def test_the_checkpoint_bench_runs_both_writers_and_checks_them_against_each_other(tmp_path):
+    """bench/bench_checkpoint.py: a short pass over both writers, its files loaded back equal."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[2] / "bench" / "bench_checkpoint.py"
+    done = subprocess.run([sys.executable, str(bench), "--saves", "3", "--algos", "plain", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "old/new CPU" in done.stdout and "same tensors loaded back: True" in done.stdout
+    assert sorted(p.name for p in (tmp_path / "plain" / "new").iterdir()) == \
+        ["round-000001.safetensors", "round-000002.safetensors"]
