@@ -22,7 +22,9 @@ pytestmark = pytest.mark.process
 def _has_a_result(summary: dict) -> None:
     assert isinstance(summary["rmse"], float) and math.isfinite(summary["rmse"]), summary
     assert all(value is not None and math.isfinite(value) for _, value in summary["rmse_curve"]), summary["rmse_curve"]
-    assert summary["status"] == ("degraded" if summary.get("observer_missed_rounds") else "complete"), summary
+    why = {key: summary.get(key) for key in ("status", "processes", "failed", "absent", "rounds_completed",
+                                             "missed_rounds_by_silo", "observer_missed_rounds")}
+    assert summary["status"] == ("degraded" if summary.get("observer_missed_rounds") else "complete"), why
 
 
 def test_a_paused_observer_catches_up_and_the_run_keeps_its_result(triangle, tmp_path):
