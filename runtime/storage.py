@@ -48,8 +48,6 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, mode: int | None = 
 
     ``mode`` defaults to what ``open()`` would give (0o666 less the umask), not the 0o600 of
     the temporary file: tables, records and summaries are for people to read."""
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise TypeError(f"{path}: bytes to write, not {type(data).__name__}")
     return atomic_write_chunks(path, [data], mode=mode)
 
 
