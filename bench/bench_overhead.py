@@ -142,7 +142,7 @@ def fedcdl(data: str, rounds: int, out: Path, first: int = 1) -> dict:
     for col in ("t_train", "t_train_cpu", "cpu_s", "t_encode", "t_publish", "t_wait", "t_mix"):
         parts[col] = statistics.mean(r[col] for rr in rows.values() for r in rr if r["round"] >= first)
     coord = [json.loads(x) for x in (out / "records" / "coordinator.jsonl").read_text().splitlines() if x.strip()]
-    cycle = [r["cycle_time_ms"] / 1e3 for r in coord if r.get("round", 0) >= 1 and r.get("cycle_time_ms")]
+    cycle = [r["cycle_time_ms"] / 1e3 for r in coord if r.get("round", 0) >= first and r.get("cycle_time_ms")]
     return {"per_round": per_round, "parts": parts, "cycle_s": cycle, "wall_s": wall, "cpu_s": cpu, "command": " ".join(cmd)}
 
 
@@ -178,7 +178,7 @@ def main() -> int:
     print(f"  plain, balanced ideal     {summary(balanced)}")
     print(f"  fedcdl over Zenoh         {summary(fed)}   (launch to exit {f['wall_s']:.1f} s)")
     if f["cycle_s"]:
-        print(f"  coordinator cycle_time    {summary(f['cycle_s'][skip:])}")
+        print(f"  coordinator cycle_time    {summary(f['cycle_s'])}")
     print("  silo means per round: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in f["parts"].items()))
     for label, base in (("plain (workers)", slowest), ("balanced ideal", balanced)):
         print(f"  ratio fedcdl / {label:16} mean {statistics.mean(fed) / statistics.mean(base):.3f}  "
